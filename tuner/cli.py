@@ -1,0 +1,197 @@
+"""``gait-tuner serve | plan | simulate | deploy | emulate | review``.
+
+Heavy modules are imported inside each command so that ``deploy`` and ``emulate`` run with only
+numpy and pyserial (the robot's onboard PC) and ``--help`` is instant. A :class:`TunerError` is
+printed as one clear line with exit code 2, never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import tomllib
+from pathlib import Path
+
+from tuner.errors import FileFormatError, TunerError
+
+# Short flags for the parameters people type most (the rest use the field name).
+_ALIASES = {"stride_length": "--stride", "stride_width": "--width", "step_period": "--period"}
+
+
+def _add_param_flags(parser: argparse.ArgumentParser) -> None:
+    from tuner.gait import GaitParams
+
+    group = parser.add_argument_group("gait parameters (SI units; defaults: the documented gait)")
+    group.add_argument("--params", type=Path, help="a TOML file of GaitParams fields")
+    for f in dataclasses.fields(GaitParams):
+        flags = [f"--{f.name.replace('_', '-')}"]
+        if f.name in _ALIASES:
+            flags.insert(0, _ALIASES[f.name])
+        kind = type(f.default) if f.default is not dataclasses.MISSING else float
+        kind = float if kind is int and f.name not in _INT_FIELDS else kind
+        group.add_argument(*flags, dest=f"p_{f.name}", type=_parse_bool if kind is bool else kind,
+                           default=None, help=(f.metadata.get("doc") or "").split("\n")[0])
+
+
+_INT_FIELDS = {"num_steps"}
+
+
+def _parse_bool(text: str) -> bool:
+    if text.lower() in ("1", "true", "yes", "on"):
+        return True
+    if text.lower() in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean (use true/false)")
+
+
+def params_from_args(args: argparse.Namespace):
+    """GaitParams from ``--params file.toml`` overlaid with the individual flags."""
+    from tuner.gait import GaitParams
+
+    values: dict[str, object] = {}
+    if args.params is not None:
+        try:
+            values.update(tomllib.loads(args.params.read_text()))
+        except (OSError, tomllib.TOMLDecodeError) as exc:
+            raise FileFormatError(f"cannot read parameters from {args.params}: {exc}") from exc
+    values.update({k[2:]: v for k, v in vars(args).items() if k.startswith("p_") and v is not None})
+    return GaitParams.from_dict(values)
+
+
+def _gait_from_args(args: argparse.Namespace):
+    from tuner.gait import Gait, plan
+
+    if getattr(args, "gait", None) is not None:
+        return Gait.load(args.gait)
+    return plan(params_from_args(args))
+
+
+def _cmd_plan(args: argparse.Namespace) -> int:
+    gait = _gait_from_args(args)
+    print(gait.summary())
+    if args.output is not None:
+        gait.save(args.output)
+        print(f"saved {args.output}")
+    return 0
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from tuner.sim import evaluate_robustness, simulate
+
+    gait = _gait_from_args(args)
+    result = simulate(gait)
+    report = {"verdict": result.verdict.to_dict()}
+    if args.robust:
+        robustness = evaluate_robustness(gait, nominal=result)
+        report["robustness"] = robustness.to_dict()
+    if args.record is not None:
+        from tuner.recording import Recording
+
+        with Recording(args.record) as rec:
+            rec.log_trial(result, robustness=report.get("robustness"))
+    if args.json:
+        json.dump(report, sys.stdout, indent=2)
+        print()
+    else:
+        print(gait.summary())
+        print(result.verdict.describe())
+        if args.robust:
+            print(robustness.describe())
+    return 0 if result.verdict.walked else 1
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from tuner.ui.app import serve
+
+    if args.host not in ("127.0.0.1", "localhost", "::1"):
+        print(f"WARNING: serving on {args.host}: anyone who can reach this machine can move the robot.",
+              file=sys.stderr)
+    serve(host=args.host, port=args.port, gaits_dir=args.gaits,
+          recording=None if args.no_record else (args.record or args.sessions))
+    return 0
+
+
+def _cmd_deploy(args: argparse.Namespace) -> int:
+    from tuner.robot.deploy import deploy_cli
+
+    return deploy_cli(gait_path=args.gait, port=args.port, offsets=args.offsets, yes=args.yes,
+                      force=args.force)
+
+
+def _cmd_emulate(args: argparse.Namespace) -> int:
+    from tuner.robot.emulator import emulate_cli
+
+    return emulate_cli(wire_time=args.wire_time, faults=args.fault)
+
+
+def _cmd_review(args: argparse.Namespace) -> int:
+    from tuner.recording import review
+
+    return review(args.file, sessions_dir=args.sessions)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="gait-tuner", description=__doc__.split("\n")[0])
+    sub = parser.add_subparsers(dest="command")
+
+    p = sub.add_parser("serve", help="the browser tuner (default)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--gaits", type=Path, default=Path("gaits"), help="folder of accepted gaits")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
+    p.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
+    p.add_argument("--no-record", action="store_true", help="do not record the session")
+    p.set_defaults(func=_cmd_serve)
+
+    p = sub.add_parser("plan", help="plan a gait and print its summary")
+    _add_param_flags(p)
+    p.add_argument("-o", "--output", type=Path, help="save the gait as .npz")
+    p.set_defaults(func=_cmd_plan, gait=None)
+
+    p = sub.add_parser("simulate", help="simulate a gait in MuJoCo and print the verdict")
+    p.add_argument("gait", type=Path, nargs="?", help="a saved gait (.npz); else plan from the flags")
+    _add_param_flags(p)
+    p.add_argument("--json", action="store_true", help="print the verdict and metrics as JSON")
+    p.add_argument("--robust", action="store_true", help="also run the perturbation set")
+    p.add_argument("--record", type=Path, help="record the trial to this .rrd file")
+    p.set_defaults(func=_cmd_simulate)
+
+    p = sub.add_parser("deploy", help="stream a saved gait to a DARwIn-OP over serial")
+    p.add_argument("gait", type=Path, help="a saved gait (.npz) with its simulated verdict")
+    p.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
+    p.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
+    p.add_argument("--yes", action="store_true", help="do not ask before moving")
+    p.add_argument("--force", action="store_true", help="deploy even if the simulated verdict is a fall")
+    p.set_defaults(func=_cmd_deploy)
+
+    p = sub.add_parser("emulate", help="a fake CM-730 + 20 MX-28 on a pseudo-terminal")
+    p.add_argument("--wire-time", action="store_true", help="delay replies by their 1 Mbps wire time")
+    p.add_argument("--fault", action="append", default=[], help="inject a fault (see --fault help)")
+    p.set_defaults(func=_cmd_emulate)
+
+    p = sub.add_parser("review", help="open a session recording in the rerun viewer")
+    p.add_argument("file", type=Path, nargs="?", help="a .rrd file (default: the newest session)")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"))
+    p.set_defaults(func=_cmd_review)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
+        argv = ["serve", *argv]
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except TunerError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
