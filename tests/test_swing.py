@@ -1,0 +1,87 @@
+"""Swing ankle path (thesis §2.3, errata 4–6): end points, clearance, continuity, any stride direction."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tuner.gait.swing import phase, swing_path
+
+PROFILES = ("thesis", "smooth")
+F_REF = np.array([-0.052, 0.074])
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.parametrize("stride", [(0.104, 0.01), (0.0, 0.0), (0.0, 0.02), (-0.06, -0.01)])
+def test_end_points_and_double_support(profile, stride):
+    """On the ground at f_ref until lift-off, at f_ref + S from touch-down (Eq. 2.30–2.32)."""
+    stride = np.array(stride)
+    path = swing_path(67, 3, 63, F_REF, stride, 0.025, 0.25, profile)
+    np.testing.assert_allclose(path[:4], np.tile([*F_REF, 0.0], (4, 1)), atol=1e-15)
+    np.testing.assert_allclose(path[63:], np.tile([*(F_REF + stride), 0.0], (4, 1)), atol=1e-15)
+    assert np.all(path[4:63, 2] > 0)
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+def test_peak_height_is_the_ground_clearance_and_held_in_midswing(profile):
+    u = np.linspace(0, 1, 2001)
+    _, h = phase(u, 0.25, profile)
+    assert h.max() == pytest.approx(1.0)
+    mid = (u >= 0.25) & (u <= 0.75)
+    np.testing.assert_allclose(h[mid], 1.0)
+    path = swing_path(101, 0, 100, F_REF, np.array([0.1, 0.0]), 0.025, 0.25, profile)
+    assert path[:, 2].max() == pytest.approx(0.025)
+
+
+@pytest.mark.parametrize("profile", PROFILES)
+@pytest.mark.parametrize("alpha", [0.1, 0.25, 0.5])
+def test_path_is_position_continuous_at_every_join(profile, alpha):
+    for join in (alpha, 1 - alpha):
+        eps = 1e-9
+        before = np.array(phase(np.array([join - eps]), alpha, profile))
+        after = np.array(phase(np.array([join + eps]), alpha, profile))
+        np.testing.assert_allclose(before, after, atol=1e-6)
+
+
+def test_thesis_profile_speed_jumps_by_pi_over_two_at_the_joins():
+    """Errata 4: the printed shape is only position continuous (speed ×π/2 at the joins)."""
+    alpha, eps = 0.25, 1e-7
+    sigma = lambda u: phase(np.array([u]), alpha, "thesis")[0][0]  # noqa: E731
+    left = (sigma(alpha) - sigma(alpha - eps)) / eps
+    right = (sigma(alpha + eps) - sigma(alpha)) / eps
+    assert left / right == pytest.approx(np.pi / 2, rel=1e-4)
+    height = lambda u: phase(np.array([u]), alpha, "thesis")[1][0]  # noqa: E731
+    assert height(eps) / eps == pytest.approx(np.pi / (2 * alpha), rel=1e-4)  # lifts off at speed
+
+
+def test_smooth_profile_starts_and_ends_at_rest_with_continuous_speed():
+    alpha = 0.25
+    u = np.linspace(0, 1, 100001)
+    sigma, h = phase(u, alpha, "smooth")
+    du = u[1] - u[0]
+    for signal in (sigma, h):
+        speed = np.gradient(signal, du)
+        assert abs(speed[0]) < 1e-3 and abs(speed[-1]) < 1e-3
+        assert np.abs(np.diff(speed)).max() < 1e-3  # no jump anywhere
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.floats(-0.12, 0.2), st.floats(-0.04, 0.04), st.floats(0.05, 0.5), st.sampled_from(PROFILES))
+def test_x_and_y_follow_the_same_phase_for_any_stride(sx, sy, alpha, profile):
+    """Errata 6: y is interpolated by the phase of x, so S_x = 0 and S_x < 0 work."""
+    stride = np.array([sx, sy])
+    path = swing_path(80, 5, 70, F_REF, stride, 0.02, alpha, profile)
+    sigma, h = phase((np.arange(80) - 5) / 65, alpha, profile)
+    np.testing.assert_allclose(path[:, :2], F_REF + sigma[:, None] * stride, atol=1e-15)
+    assert np.all(np.diff(sigma) >= -1e-15) and sigma[0] == 0 and sigma[-1] == 1
+    assert np.all((h >= 0) & (h <= 1))
+    # The foot never overshoots its start or end along the stride.
+    progress = (path[:, :2] - F_REF) @ stride
+    assert np.all(progress >= -1e-15) and np.all(progress <= stride @ stride + 1e-15)
+
+
+def test_unknown_profile_is_refused():
+    with pytest.raises(ValueError, match="swing profile"):
+        phase(np.array([0.5]), 0.25, "spline")

@@ -1,0 +1,90 @@
+"""Gait files (.npz with params inside) and the summary a person reads."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from tuner.errors import FileFormatError
+from tuner.gait import Gait, GaitParams, ReachViolation, plan
+from tuner.gait.trajectory import FORMAT, VERSION
+
+
+@pytest.fixture(scope="module")
+def gait():
+    return plan(GaitParams(num_steps=4, stride_length=0.08, swing_profile="smooth"))
+
+
+def _arrays(path):
+    with np.load(path, allow_pickle=False) as data:
+        return {k: data[k] for k in data.files}
+
+
+def test_save_load_round_trip(gait, tmp_path):
+    bad = dataclasses.replace(
+        gait, violations=(ReachViolation(1.5, "swing foot", 0.002, "m", "step 3 (walk)"),)
+    )
+    path = tmp_path / "walk.npz"
+    bad.save(path)
+    back = Gait.load(path)
+    assert back.params == gait.params and back.violations == bad.violations
+    assert back.reach_margin == gait.reach_margin and back.duration == gait.duration
+    for name in (
+        "t",
+        "q",
+        "com",
+        "zmp_ref",
+        "zmp_plan",
+        "left_ankle",
+        "right_ankle",
+        "stance",
+        "double_support",
+        "footprints",
+    ):
+        np.testing.assert_array_equal(getattr(back, name), getattr(gait, name))
+    assert back.stance.dtype == np.int8 and back.double_support.dtype == bool
+    data = _arrays(path)
+    assert str(data["format"]) == FORMAT and int(data["version"]) == VERSION
+    assert json.loads(str(data["params"]))["swing_profile"] == "smooth"
+
+
+def test_corrupt_and_foreign_files_are_refused(gait, tmp_path):
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"PK\x03\x04 not really a zip")
+    with pytest.raises(FileFormatError, match=r"junk\.npz"):
+        Gait.load(junk)
+    with pytest.raises(FileFormatError, match="cannot read"):
+        Gait.load(tmp_path / "missing.npz")
+    foreign = tmp_path / "foreign.npz"
+    np.savez(foreign, weights=np.zeros(3))
+    with pytest.raises(FileFormatError, match="not a gait file"):
+        Gait.load(foreign)
+
+    good = tmp_path / "good.npz"
+    gait.save(good)
+    data = _arrays(good)
+    for change, message in (
+        (dict(version=np.array(VERSION + 1)), "version"),
+        (dict(q=data["q"][:, :19]), "q has shape"),
+        (dict(com=np.full_like(data["com"], np.nan)), "finite"),
+        (dict(params=np.array('{"stride_length": 9.0}')), "stride_length"),
+        (dict(params=np.array("{not json")), "cannot read"),
+    ):
+        broken = tmp_path / "broken.npz"
+        np.savez(broken, **{**data, **change})
+        with pytest.raises(FileFormatError, match=message):
+            Gait.load(broken)
+
+
+def test_summary_names_steps_duration_speed_margin_and_violations(gait):
+    text = gait.summary()
+    assert "4 steps" in text and f"{gait.duration:.2f} s" in text and f"{gait.speed:.3f} m/s" in text
+    assert "reach margin" in text and "0 violation(s) (buildable)" in text
+    bad = dataclasses.replace(
+        gait, violations=tuple(ReachViolation(0.1 * i, "l_knee", 0.01, "rad", "step 2") for i in range(7))
+    )
+    text = bad.summary()
+    assert "7 violation(s)" in text and "l_knee" in text and "2 more" in text and not bad.buildable

@@ -1,0 +1,226 @@
+"""Every walking-controller parameter of the thesis in one frozen dataclass (SI units, angles in rad).
+
+The defaults are the thesis' best trial (Table 4.2, test 15; DESIGN.md §3) with the errata applied:
+the first half step lasts 0.8 s like T0 (errata 13), z_c is the pendulum height h_p at θkf = 40°
+(errata 2), and the swing parameters c_g and α, which the thesis never gives, are sane starts
+(errata 5). Each field carries ``metadata = {"doc", "unit", "range"}`` so the CLI and the UI can
+build their inputs from :func:`dataclasses.fields`; string fields carry ``"choices"`` instead of
+a numeric range (their ``"range"`` is ``None``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from dataclasses import dataclass, field
+from typing import Any
+
+from tuner import darwin
+from tuner.errors import ParameterError
+
+_DEG = math.pi / 180.0
+
+
+def pendulum_height(knee_flexion: float) -> float:
+    """Ankle-to-hip distance of a leg bent by ``knee_flexion`` (thesis Eq. 3.6, law of cosines); m."""
+    a = darwin.LEG_LINK
+    return math.sqrt(2.0 * a * a * (1.0 - math.cos(math.pi - knee_flexion)))
+
+
+_THESIS_ZC = round(pendulum_height(40.0 * _DEG), 4)
+"""h_p(θkf = 40°) = 0.1748 m, the value that reproduces the printed preview gains (errata 2)."""
+
+
+def _num(default: float | int, doc: str, unit: str, lo: float, hi: float) -> Any:
+    return field(default=default, metadata={"doc": doc, "unit": unit, "range": (lo, hi)})
+
+
+def _choice(default: str, doc: str, choices: tuple[str, ...]) -> Any:
+    return field(default=default, metadata={"doc": doc, "unit": "", "range": None, "choices": choices})
+
+
+@dataclass(frozen=True)
+class GaitParams:
+    """The parameters of one gait; change one with :func:`dataclasses.replace` (validated again)."""
+
+    stride_length: float = _num(
+        0.104,
+        "Stride length S_x: how far the swing foot moves forward per step (thesis S_i,x; walking speed "
+        "is S_x/(2T)); m",
+        "m",
+        -0.12,
+        0.20,
+    )
+    stride_width: float = _num(
+        0.0,
+        "Stride width S_y: sideways move of the swing foot per step (thesis S_i,y, Eq. 3.2); 0 keeps the "
+        "feet s_w = 0.074 m apart, positive walks left at S_y/(2T); m",
+        "m",
+        -0.04,
+        0.04,
+    )
+    step_period: float = _num(0.536, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
+    init_period: float = _num(
+        0.8,
+        "Initialisation period T0: double support that shifts the ZMP onto the left foot (S0); s",
+        "s",
+        0.2,
+        5.0,
+    )
+    first_step_fraction: float = _num(
+        0.5, "First step S1 as a fraction of the stride (thesis S1 = f_l/2 = half a stride); 1", "1", 0.0, 1.0
+    )
+    first_step_period: float = _num(
+        0.8, "Period of the first (half) step S1 (errata 13: 0.8 s in the trials); s", "s", 0.25, 2.0
+    )
+    num_steps: int = _num(
+        20,
+        "Number of swing steps of a finite walk, counting the first half step and the closing half step; 1",
+        "1",
+        2,
+        1000,
+    )
+    zmp_offset: float = _num(
+        0.011,
+        "ZMP reference offset δ towards the outer side of the stance foot (Eq. 3.5); m",
+        "m",
+        -0.02,
+        0.03,
+    )
+    body_pitch: float = _num(
+        10.0 * _DEG,
+        "Desired body pitch θbp_d, positive leans forward (Eq. 3.42); rad",
+        "rad",
+        -20 * _DEG,
+        30 * _DEG,
+    )
+    com_offset: float = _num(
+        0.005,
+        "CoM offset ν added to the CoM trajectory in y, positive = left (Eq. 3.45); m",
+        "m",
+        -0.03,
+        0.03,
+    )
+    knee_flexion: float = _num(
+        40.0 * _DEG, "Desired stance knee flexion θkf (Eq. 3.44); rad", "rad", 5 * _DEG, 80 * _DEG
+    )
+    knee_gain: float = _num(
+        0.10, "Knee flexion gain K_kf, per 8 ms tick (Eq. 3.44; 0.1 ≈ 76 ms time constant); 1", "1", 0.0, 1.0
+    )
+    body_pitch_gain: float = _num(
+        0.05, "Body pitch gain K_bp, per tick (Eq. 3.43; 0.05 ≈ 156 ms time constant); 1", "1", 0.0, 1.0
+    )
+    ground_clearance: float = _num(
+        0.025,
+        "Ground clearance c_g: swing ankle height in midswing (§2.3; not given in the thesis); m",
+        "m",
+        0.0,
+        0.08,
+    )
+    swing_fraction: float = _num(
+        0.25,
+        "Swing fraction α: share of single support spent in initial and in terminal swing (§2.3); 1",
+        "1",
+        0.05,
+        0.5,
+    )
+    sample_time: float = _num(
+        0.008, "Sample time Ts of the controller (one servo frame); s", "s", 0.001, 0.02
+    )
+    preview_time: float = _num(
+        1.6, "Preview horizon of the ZMP preview controller (§2.2.1); s", "s", 0.2, 4.0
+    )
+    qe: float = _num(0.1, "Preview controller weight Qe on the ZMP error (Eq. 2.14); 1", "1", 1e-4, 1e4)
+    r: float = _num(1e-6, "Preview controller weight R on the jerk increment (Eq. 2.14); 1", "1", 1e-10, 1e-1)
+    zc: float = _num(
+        _THESIS_ZC,
+        "Cart height z_c of the cart-table model; default h_p(40°) = 0.1748 (errata 2), not re-derived when "
+        "knee_flexion changes; m",
+        "m",
+        0.05,
+        0.5,
+    )
+    timing: str = _choice(
+        "zmp",
+        "DS/SS split: 'zmp' = where the planned ZMP enters/leaves the stance sole (Eq. 3.47), 'fixed' = "
+        "double_support_ratio",
+        ("zmp", "fixed"),
+    )
+    double_support_ratio: float = _num(
+        0.25,
+        "Share of each step in double support when timing='fixed' (half before, half after); 1",
+        "1",
+        0.0,
+        0.9,
+    )
+    swing_profile: str = _choice(
+        "thesis",
+        "Swing path: 'thesis' = the three-part ellipse path (§2.3), 'smooth' = minimum-jerk, zero speed at "
+        "lift-off and touch-down",
+        ("thesis", "smooth"),
+    )
+
+    hip_yaw: str = _choice(
+        "zero",
+        "Hip yaw: 'zero' = held at 0 as in the thesis (the torso yaws ~3° per step as a by-product), 'level' "
+        "= used to keep torso and swing sole square to the stance foot",
+        ("zero", "level"),
+    )
+
+    def __post_init__(self) -> None:
+        # Store plain Python numbers (numpy scalars, TOML ints, UI floats like 20.0 for an int field),
+        # so the parameters stay hashable, comparable and JSON-safe; anything else fails validate().
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if f.metadata["range"] is None or isinstance(value, bool) or not isinstance(value, numbers.Real):
+                continue
+            if f.type in (int, "int"):
+                if float(value).is_integer():
+                    object.__setattr__(self, f.name, int(value))
+            else:
+                object.__setattr__(self, f.name, float(value))
+        self.validate()
+
+    def validate(self) -> None:
+        """Raise :class:`ParameterError` naming the first field whose value is outside its range."""
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            choices = f.metadata.get("choices")
+            if choices is not None:
+                if not isinstance(value, str) or value not in choices:
+                    raise ParameterError(f.name, value, f"must be one of {', '.join(choices)}")
+                continue
+            lo, hi = f.metadata["range"]
+            if f.type in (int, "int"):
+                allowed = f"must be an integer within [{lo:g}, {hi:g}]"
+                if isinstance(value, bool) or not isinstance(value, int):
+                    raise ParameterError(f.name, value, allowed)
+            else:
+                allowed = f"must be a number within [{lo:g}, {hi:g}] {f.metadata['unit']}".rstrip()
+                if isinstance(value, bool) or not isinstance(value, float):
+                    raise ParameterError(f.name, value, allowed)
+            if not (math.isfinite(value) and lo <= value <= hi):
+                raise ParameterError(f.name, value, allowed)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any]) -> GaitParams:
+        """Parameters from a mapping (TOML, JSON, the CLI, the UI); missing keys keep their defaults.
+
+        Numbers of any kind are accepted where they fit (an int for a float field, 12.0 for
+        ``num_steps``); an unknown key raises :class:`ParameterError` listing the known ones.
+        """
+        known = [f.name for f in dataclasses.fields(cls)]
+        for key, value in values.items():
+            if key not in known:
+                raise ParameterError(key, value, f"unknown parameter; known: {', '.join(known)}")
+        return cls(**values)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-safe mapping of every field (the inverse of :meth:`from_dict`)."""
+        return dataclasses.asdict(self)
+
+    @property
+    def speed(self) -> float:
+        """Nominal walking speed S_x/(2T): the body moves half a stride per step; m/s."""
+        return self.stride_length / (2.0 * self.step_period)
