@@ -132,3 +132,29 @@ def angle_to_ticks(angle_rad: np.ndarray | float) -> np.ndarray:
 def ticks_to_angle(ticks: np.ndarray | int) -> np.ndarray:
     """Servo ticks -> servo angle (rad); the inverse of :func:`angle_to_ticks` up to rounding."""
     return (np.asarray(ticks, dtype=float) - TICK_CENTRE) * RAD_PER_TICK
+
+
+# --- MJCF names (models/darwin_op/; tested against the loaded model in tests/test_model.py) ------
+# Joints and actuators are named as JOINT_NAMES (actuators in ID order 1..20).
+ROOT_JOINT = "root"
+"""The torso's free joint."""
+TORSO_BODY = "torso"
+"""The free-floating base body; its origin is T (mid-plane, shoulder-axis height)."""
+FOOT_BODIES = {"left": "l_foot", "right": "r_foot"}
+"""Foot bodies (moved by the ankle roll); origin at the ankle point."""
+SOLE_GEOMS = {"left": "l_sole", "right": "r_sole"}
+"""The sole collision boxes (FOOT_LENGTH × FOOT_WIDTH)."""
+SOLE_SITES = {"left": "l_sole_centre", "right": "r_sole_centre"}
+"""Sites at the centre of each sole's bottom face."""
+FLOOR_GEOM = "floor"
+"""The floor plane (scene.xml)."""
+IMU_SITE = "imu"
+"""Site of the torso IMU (the CM-730's gyro and accelerometer)."""
+GYRO_SENSOR = "gyro"
+ACCEL_SENSOR = "accelerometer"
+ORIENTATION_SENSOR = "orientation"
+"""framequat of the IMU site, wxyz."""
+HOME_KEY = "home"
+"""Keyframe: every servo at 2048, soles on the floor."""
+WALK_READY_KEY = "walk_ready"
+"""Keyframe: the default gait's first pose, soles on the floor."""
