@@ -23,27 +23,23 @@ _ALIASES = {"stride_length": "--stride", "stride_width": "--width", "step_period
 def _add_param_flags(parser: argparse.ArgumentParser) -> None:
     from tuner.gait import GaitParams
 
-    group = parser.add_argument_group("gait parameters (SI units; defaults: the documented gait)")
+    group = parser.add_argument_group("gait parameters (SI units, angles in rad)")
     group.add_argument("--params", type=Path, help="a TOML file of GaitParams fields")
     for f in dataclasses.fields(GaitParams):
         flags = [f"--{f.name.replace('_', '-')}"]
         if f.name in _ALIASES:
             flags.insert(0, _ALIASES[f.name])
-        kind = type(f.default) if f.default is not dataclasses.MISSING else float
-        kind = float if kind is int and f.name not in _INT_FIELDS else kind
-        group.add_argument(*flags, dest=f"p_{f.name}", type=_parse_bool if kind is bool else kind,
-                           default=None, help=(f.metadata.get("doc") or "").split("\n")[0])
-
-
-_INT_FIELDS = {"num_steps"}
-
-
-def _parse_bool(text: str) -> bool:
-    if text.lower() in ("1", "true", "yes", "on"):
-        return True
-    if text.lower() in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"{text!r} is not a boolean (use true/false)")
+        choices = f.metadata.get("choices")
+        kind = str if choices else int if isinstance(f.default, int) else float
+        group.add_argument(
+            *flags,
+            dest=f"p_{f.name}",
+            type=kind,
+            choices=choices,
+            default=None,
+            metavar=f.name.upper(),
+            help=f.metadata["doc"],
+        )
 
 
 def params_from_args(args: argparse.Namespace):
@@ -106,18 +102,25 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from tuner.ui.app import serve
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"WARNING: serving on {args.host}: anyone who can reach this machine can move the robot.",
-              file=sys.stderr)
-    serve(host=args.host, port=args.port, gaits_dir=args.gaits,
-          recording=None if args.no_record else (args.record or args.sessions))
+        print(
+            f"WARNING: serving on {args.host}: anyone who can reach this machine can move the robot.",
+            file=sys.stderr,
+        )
+    serve(
+        host=args.host,
+        port=args.port,
+        gaits_dir=args.gaits,
+        recording=None if args.no_record else (args.record or args.sessions),
+    )
     return 0
 
 
 def _cmd_deploy(args: argparse.Namespace) -> int:
     from tuner.robot.deploy import deploy_cli
 
-    return deploy_cli(gait_path=args.gait, port=args.port, offsets=args.offsets, yes=args.yes,
-                      force=args.force)
+    return deploy_cli(
+        gait_path=args.gait, port=args.port, offsets=args.offsets, yes=args.yes, force=args.force
+    )
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
@@ -132,7 +135,8 @@ def _cmd_review(args: argparse.Namespace) -> int:
     return review(args.file, sessions_dir=args.sessions)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(param_flags: bool = True) -> argparse.ArgumentParser:
+    """The CLI; ``param_flags=False`` skips the GaitParams flags (and the scipy import they need)."""
     parser = argparse.ArgumentParser(prog="gait-tuner", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command")
 
@@ -146,13 +150,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("plan", help="plan a gait and print its summary")
-    _add_param_flags(p)
+    if param_flags:
+        _add_param_flags(p)
     p.add_argument("-o", "--output", type=Path, help="save the gait as .npz")
     p.set_defaults(func=_cmd_plan, gait=None)
 
     p = sub.add_parser("simulate", help="simulate a gait in MuJoCo and print the verdict")
     p.add_argument("gait", type=Path, nargs="?", help="a saved gait (.npz); else plan from the flags")
-    _add_param_flags(p)
+    if param_flags:
+        _add_param_flags(p)
     p.add_argument("--json", action="store_true", help="print the verdict and metrics as JSON")
     p.add_argument("--robust", action="store_true", help="also run the perturbation set")
     p.add_argument("--record", type=Path, help="record the trial to this .rrd file")
@@ -180,9 +186,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser()
-    if not argv or argv[0].startswith("-") and argv[0] not in ("-h", "--help"):
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["serve", *argv]
+    # deploy / emulate must run on the robot's PC with only numpy + pyserial: no gait import there.
+    parser = build_parser(param_flags=argv[0] in ("plan", "simulate"))
     args = parser.parse_args(argv)
     try:
         return args.func(args)

@@ -105,10 +105,8 @@ JOINT_INDEX: dict[str, int] = {j.name: i for i, j in enumerate(JOINTS)}
 LOWER_LIMITS = np.array([j.lower for j in JOINTS])
 UPPER_LIMITS = np.array([j.upper for j in JOINTS])
 
-LEG_JOINTS = {
-    side: tuple(f"{side[0]}_{n}" for n in ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll"))
-    for side in ("right", "left")
-}
+_LEG_JOINT_KINDS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")
+LEG_JOINTS = {side: tuple(f"{side[0]}_{kind}" for kind in _LEG_JOINT_KINDS) for side in ("right", "left")}
 """Each leg's joints from the torso outward."""
 
 # Arms and head while walking (ROBOTIS Walking init pose, facts §3.3 / bus §4), servo angles.
