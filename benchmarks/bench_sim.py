@@ -1,0 +1,104 @@
+"""Speed of simulate() and of the perturbation set (issue 3, "Speed"): ratios, not timed tests.
+
+Prints, for the 20-step default walk: simulated seconds per wall second of ``simulate`` with every
+per-tick measurement and the verdict, beside the bare ``mj_step`` rate of the same model replaying
+the same targets (no measurements) — both on one core; then the wall time of the 9-run
+perturbation set (``evaluate_robustness``) using both cores. The machine is shared: the one-core
+figures use this process's CPU time (``time.process_time``), so other processes do not distort the
+ratio; the two-core figure is wall time (printed with the load average). Each is the best of a few
+repeats. Run: ``PYTHONPATH=. python benchmarks/bench_sim.py ['{"stride_length": 0.09, ...}']`` (an
+optional JSON dict of GaitParams overrides; a gait that falls early makes short, flattering runs).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+import mujoco
+import numpy as np
+
+from tuner.gait import GaitParams, plan
+from tuner.sim import run
+from tuner.sim.model import ModelVariant
+from tuner.sim.robustness import evaluate_robustness, perturbation_set
+
+REPEATS = 3
+
+
+def _best(fn, clock=time.process_time) -> float:
+    times = []
+    for _ in range(REPEATS):
+        start = clock()
+        fn()
+        times.append(clock() - start)
+    return min(times)
+
+
+def _bare_replay(gait, robot) -> float:
+    """The same settle + walk + hold as simulate(), only ctrl writes and mj_step; returns simulated s."""
+    model = robot.model
+    data = mujoco.MjData(model)
+    data.qpos[:] = run._initial_qpos(robot, gait)
+    data.ctrl[:] = gait.q[0]
+    mujoco.mj_forward(model, data)
+    settle = round(run.SETTLE_TIME / model.opt.timestep)
+    mujoco.mj_step(model, data, nstep=settle)
+    nstep = round(gait.params.sample_time / model.opt.timestep)
+    targets = np.concatenate(
+        [gait.q, np.repeat(gait.q[-1:], round(run.HOLD_TIME / gait.params.sample_time), 0)]
+    )
+    for q in targets:
+        data.ctrl[:] = q
+        mujoco.mj_step(model, data, nstep=nstep)
+    return (settle + nstep * len(targets)) * model.opt.timestep
+
+
+def main() -> None:
+    overrides = json.loads(sys.argv[1]) if len(sys.argv) > 1 else {}
+    gait = plan(GaitParams.from_dict(overrides))
+    robot = run.robot_for(ModelVariant())
+    result = run.simulate(gait)  # warm up (model load, caches)
+    simulated = run.SETTLE_TIME + (result.t[-1] - result.t[0]) + gait.params.sample_time
+    print(
+        f"default walk: {gait.num_steps} steps, {simulated:.2f} s simulated (settle + walk + hold), "
+        f"{len(result.t)} ticks; walked={result.verdict.walked}"
+    )
+    wall_full = _best(lambda: run.simulate(gait))
+    wall_plan_free = _best(lambda: run.simulate(gait, planned_torque_peak=0.0))
+    wall_inverse = _best(lambda: run.planned_torque(gait))
+    bare_sim = _bare_replay(gait, robot)
+    wall_bare = _best(lambda: _bare_replay(gait, robot))
+    steps = bare_sim / robot.model.opt.timestep
+    print(
+        f"  bare mj_step replay:                {bare_sim / wall_bare:6.1f}x real time "
+        f"({steps / wall_bare:,.0f} steps/s at {1000 * robot.model.opt.timestep:g} ms)"
+    )
+    print(
+        f"  simulate, all per-tick measurements: {simulated / wall_plan_free:6.1f}x real time "
+        f"({wall_plan_free:.3f} s CPU)"
+    )
+    print(
+        f"  simulate + planned inverse dynamics: {simulated / wall_full:6.1f}x real time "
+        f"({wall_full:.3f} s CPU; inverse dynamics alone {wall_inverse:.3f} s)"
+    )
+    print(f"  measurement overhead: {100 * (wall_plan_free / wall_bare - 1):.0f} % over bare physics")
+
+    variants = perturbation_set()
+    nominal = run.simulate(gait)
+    report = evaluate_robustness(gait, nominal=nominal, variants=variants)
+    wall_set = _best(lambda: evaluate_robustness(gait, variants=variants), clock=time.perf_counter)
+    wall_rest = _best(
+        lambda: evaluate_robustness(gait, nominal=nominal, variants=variants), clock=time.perf_counter
+    )
+    print(
+        f"perturbation set of {len(variants)} runs (walked {report.walked} of {report.total}), both cores: "
+        f"{wall_set:.2f} s wall (with the nominal already simulated, as the UI does: {wall_rest:.2f} s); "
+        f"load average {os.getloadavg()[0]:.1f}"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,221 @@
+"""The verdict from measurements: falls, dragging, slip, foot–foot contact, JSON safety (no MuJoCo run)."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from tuner.gait import Gait, GaitParams, ReachViolation
+from tuner.sim import metrics
+
+TS = 0.008
+WEIGHT = 2.925 * 9.81
+
+
+def _gait(n: int, stance: np.ndarray, double: np.ndarray, landings=(), violations=()) -> Gait:
+    t = np.arange(n) * TS
+    x = np.linspace(0.0, 0.2, n)
+    com = np.column_stack([x, np.zeros(n), np.full(n, 0.2)])
+    prints = [[0, 0.037, 1, 0], [0, -0.037, -1, 0]] + [[0.0, 0.0, 1, tl] for tl in landings]
+    return Gait(
+        params=GaitParams(),
+        t=t,
+        q=np.zeros((n, 20)),
+        com=com,
+        zmp_ref=com[:, :2].copy(),
+        zmp_plan=com[:, :2].copy(),
+        left_ankle=np.zeros((n, 3)),
+        right_ankle=np.zeros((n, 3)),
+        stance=np.asarray(stance, dtype=np.int8),
+        double_support=np.asarray(double, dtype=bool),
+        footprints=np.array(prints, dtype=float),
+        violations=tuple(violations),
+        reach_margin=0.01,
+    )
+
+
+def _measure(gait: Gait, hold: int = 50, **override) -> metrics.Measurements:
+    """A perfect run of ``gait`` (follows the plan, upright, feet loaded as planned), then ``override``."""
+    n = len(gait.t)
+    k = n + hold
+    t = np.arange(k) * TS
+    idx = np.minimum(np.arange(k), n - 1)
+    com = gait.com[idx].copy()
+    stance = np.asarray(gait.stance)[idx]
+    load = np.where(stance[:, None] == 0, WEIGHT / 2, np.zeros((k, 2)))
+    load[stance > 0, 0] = WEIGHT
+    load[stance < 0, 1] = WEIGHT
+    square = np.array([[-0.05, -0.1], [0.05, -0.1], [0.05, 0.1], [-0.05, 0.1]])
+    poly = np.zeros((k, 8, 2))
+    poly[:, :4] = square + com[:, None, :2]
+    poly[:, 4:] = poly[:, :1]
+    fields = dict(
+        t=t,
+        n_gait=n,
+        base_pos=com + np.array([0.0, 0.0, 0.1]),
+        base_rot=np.tile(np.eye(3), (k, 1, 1)),
+        com=com,
+        cop=com[:, :2].copy(),
+        cop_valid=np.ones(k, bool),
+        polygon=poly,
+        polygon_count=np.full(k, 4),
+        foot_load=load,
+        sole_centre=np.zeros((k, 2, 3)),
+        ankle=np.zeros((k, 2, 3)),
+        foot_foot=np.zeros(k, bool),
+        qd=np.zeros((k, 20)),
+        tau=np.zeros((k, 20)),
+        weight=WEIGHT,
+        settled_height=0.3,
+        stopped_early=False,
+        peak_torque_frac_planned=0.5,
+    )
+    fields.update(override)
+    return metrics.Measurements(**fields)
+
+
+def _walk_gait(n_steps: int = 4, ss: int = 50, ds: int = 10) -> Gait:
+    stance, double, landings = [0] * 20, [True] * 20, []
+    side = 1
+    for _ in range(n_steps):
+        stance += [side] * (ss + ds)
+        double += [False] * ss + [True] * ds
+        landings.append(len(stance) - ds)
+        side = -side
+    stance += [0] * 20
+    double += [True] * 20
+    return _gait(len(stance), np.array(stance), np.array(double), landings=np.array(landings) * TS)
+
+
+def test_a_perfect_run_walks() -> None:
+    g = _walk_gait()
+    v = metrics.judge(g, _measure(g))
+    assert v.walked, v.reasons
+    assert v.distance == pytest.approx(0.2) and v.steps_completed == 4
+    assert v.zmp_margin_min == pytest.approx(0.05) and v.cop_error_rms == pytest.approx(0.0)
+    assert len(v.torso_roll_per_step) == 4
+    json.dumps(v.to_dict(), allow_nan=False)
+
+
+def test_fall_time_and_direction_from_the_tilt_trace() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    k = len(m.t)
+    tilt = np.clip((np.arange(k) - 100) * 0.01, 0.0, 1.2)  # starts tilting at tick 100, 0.01 rad per tick
+    rot = np.tile(np.eye(3), (k, 1, 1))
+    # roll about x by +tilt: the up axis leans toward -y (right)
+    rot[:, 1, 1] = np.cos(tilt)
+    rot[:, 1, 2] = -np.sin(tilt)
+    rot[:, 2, 1] = np.sin(tilt)
+    rot[:, 2, 2] = np.cos(tilt)
+    v = metrics.judge(g, _measure(g, base_rot=rot))
+    first = int(np.flatnonzero(tilt > metrics.FALL_TILT)[0])
+    assert v.fell and v.fall_time == pytest.approx(first * TS) and v.fall_direction == "right"
+    assert not v.walked and v.reasons[0].startswith("fell right")
+
+
+def test_sinking_below_half_height_is_a_fall() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    base = m.base_pos.copy()
+    base[150:, 2] = 0.14
+    v = metrics.judge(g, _measure(g, base_pos=base))
+    assert v.fell and v.fall_time == pytest.approx(150 * TS)
+
+
+def test_a_dragging_swing_foot_is_not_walking() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    load = m.foot_load.copy()
+    single = (np.asarray(g.stance) != 0) & ~np.asarray(g.double_support)
+    swing = np.where(np.asarray(g.stance) > 0, 1, 0)
+    rows = np.flatnonzero(single)
+    load[rows, swing[rows]] = 0.3 * WEIGHT  # the swing foot keeps 30 % of the weight all through the swing
+    v = metrics.judge(g, _measure(g, foot_load=load))
+    assert not v.walked and not v.fell
+    assert v.swing_load_max == pytest.approx(0.3) and v.swing_drag_fraction == pytest.approx(1.0)
+    assert any("dragged" in r for r in v.reasons)
+
+
+def test_an_early_touchdown_is_tolerated() -> None:
+    g = _walk_gait(ss=50)
+    m = _measure(g)
+    load = m.foot_load.copy()
+    single = (np.asarray(g.stance) != 0) & ~np.asarray(g.double_support)
+    swing = np.where(np.asarray(g.stance) > 0, 1, 0)
+    for _, b in metrics._runs(single):
+        load[b - 8 : b, swing[b - 1]] = 0.4 * WEIGHT  # lands 8 ticks (64 ms, 16 % of the swing) early
+    v = metrics.judge(g, _measure(g, foot_load=load))
+    assert v.walked, v.reasons
+    assert v.swing_load_max == pytest.approx(0.4) and v.swing_drag_fraction == pytest.approx(8 / 50)
+
+
+def test_repeated_foot_foot_contact_is_not_walking() -> None:
+    g = _walk_gait()
+    touch = np.zeros(len(g.t) + 50, bool)
+    touch[[60, 61, 120, 180]] = True  # three separate collisions
+    v = metrics.judge(g, _measure(g, foot_foot=touch))
+    assert v.foot_foot_contact == 3 and not v.walked
+
+
+def test_foot_slip_is_the_displacement_while_loaded() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    sole = m.sole_centre.copy()
+    loaded = np.flatnonzero(m.foot_load[:, 0] > 0.5 * WEIGHT)
+    a, b = metrics._runs(m.foot_load[:, 0] > 0.5 * WEIGHT)[0]
+    sole[a:b, 0, 0] = np.linspace(0.0, 0.004, b - a)  # the left sole slides 4 mm while loaded
+    assert loaded.size
+    v = metrics.judge(g, _measure(g, sole_centre=sole))
+    assert v.foot_slip == pytest.approx(0.004)
+
+
+def test_covering_too_little_ground_is_not_walking() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    com = m.com.copy()
+    com[:, 0] *= 0.5
+    v = metrics.judge(g, _measure(g, com=com))
+    assert not v.walked and any("less than 80%" in r for r in v.reasons)
+
+
+def test_not_standing_on_both_feet_at_the_end() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    load = m.foot_load.copy()
+    load[-1] = (WEIGHT, 0.0)
+    v = metrics.judge(g, _measure(g, foot_load=load))
+    assert not v.standing_at_end and not v.walked
+
+
+def test_unbuildable_verdict_is_json_safe_and_says_why() -> None:
+    g = _gait(
+        10,
+        np.zeros(10),
+        np.ones(10),
+        violations=[
+            ReachViolation(1.25, "swing foot", 0.0031, "m", "step 4"),
+            ReachViolation(1.5, "l_knee", 0.2, "rad", ""),
+        ],
+    )
+    v = metrics.unbuildable_verdict(g)
+    assert not v.walked and "t = 1.250 s: swing foot short by 0.0031 m (step 4)" in v.unbuildable
+    assert "l_knee" in v.unbuildable
+    d = v.to_dict()
+    json.dumps(d, allow_nan=False)
+    assert d["zmp_margin_min"] is None and d["torso_roll_per_step"] == []
+
+
+def test_to_dict_replaces_non_finite_numbers() -> None:
+    g = _walk_gait()
+    v = metrics.judge(g, _measure(g, peak_torque_frac_planned=math.nan))
+    assert v.to_dict()["peak_torque_frac_planned"] is None
+
+
+def test_unstable_physics_is_no_verdict() -> None:
+    g = _walk_gait()
+    v = metrics.judge(g, _measure(g, unstable_steps=2))
+    assert not v.walked and any("unstable 2 times" in r for r in v.reasons)

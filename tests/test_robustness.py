@@ -1,0 +1,78 @@
+"""Robustness over the perturbation set: variants, nominal first, forked runs equal serial runs."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import sim_gaits
+
+from tuner.gait import GaitParams, plan
+from tuner.sim.model import ModelVariant
+from tuner.sim.robustness import evaluate_robustness, perturbation_set
+
+
+def test_default_perturbation_set_is_nominal_plus_eight_combinations() -> None:
+    variants = perturbation_set()
+    assert len(variants) == 9
+    assert variants[0] == ModelVariant()
+    combos = {(v.stiffness_scale, v.floor_friction, round(v.torso_com_offset[0], 6)) for v in variants[1:]}
+    assert combos == {(k, f, x) for k in (0.9, 1.1) for f in (0.7, 1.0) for x in (-0.005, 0.005)}
+    assert len({v.name for v in variants}) == 9
+
+
+def test_perturbation_sizes_are_configurable() -> None:
+    variants = perturbation_set(stiffness=(0.8,), friction=(0.5, 0.9), torso_com_mm=(10.0,))
+    assert len(variants) == 3
+    assert {v.floor_friction for v in variants[1:]} == {0.5, 0.9}
+    assert all(
+        v.stiffness_scale == 0.8 and v.torso_com_offset[0] == pytest.approx(0.01) for v in variants[1:]
+    )
+
+
+def test_nominal_comes_first_and_forked_runs_equal_serial_runs() -> None:
+    gait = sim_gaits.standing(0.6)
+    variants = perturbation_set(stiffness=(0.9, 1.1), friction=(0.7,), torso_com_mm=(5.0,))
+    seen = []
+    forked = evaluate_robustness(gait, variants=variants, workers=2, on_nominal=seen.append)
+    assert len(seen) == 1 and seen[0].variant == variants[0]
+    serial = evaluate_robustness(gait, nominal=seen[0], variants=variants, workers=1)
+    assert forked.verdicts == serial.verdicts
+    assert forked.walked == forked.total == 3
+    report = forked.to_dict()
+    json.dumps(report, allow_nan=False)
+    assert report["walked"] == 3 and [r["variant"] for r in report["runs"]] == [v.name for v in variants]
+    assert "walked 3 of 3" in forked.describe()
+
+
+def test_worst_case_is_the_earliest_fall() -> None:
+    import math
+
+    gait = sim_gaits.topple(lean_start=0.3, duration=2.0, lean=math.radians(25.0))
+    report = evaluate_robustness(
+        gait, variants=perturbation_set(stiffness=(0.9,), friction=(0.7,), torso_com_mm=(5,)), workers=1
+    )
+    assert report.walked == 0
+    falls = [v.fall_time for v in report.verdicts]
+    assert report.verdicts[report.worst_index].fall_time == min(falls)
+
+
+@pytest.mark.slow
+def test_the_default_gait_walks_in_every_perturbation_run() -> None:
+    """Issue 3, item 6: ≥ 20 steps forward, no dragging, stops and stands — on every variant."""
+    gait = plan(GaitParams())
+    assert gait.params.num_steps >= 20
+    report = evaluate_robustness(gait)
+    assert report.walked == report.total, report.describe()
+    assert all(v.steps_completed >= 20 for v in report.verdicts)
+
+
+def test_a_nominal_run_of_another_variant_is_refused() -> None:
+    from tuner.errors import ParameterError
+    from tuner.sim.run import simulate
+
+    gait = sim_gaits.standing(0.1)
+    variants = perturbation_set(stiffness=(0.9,), friction=(0.7,), torso_com_mm=(5.0,))
+    other = simulate(gait, variants[1])
+    with pytest.raises(ParameterError, match="first variant"):
+        evaluate_robustness(gait, nominal=other, variants=variants)

@@ -1,0 +1,153 @@
+"""simulate() and kinematic_playback(): placement, per-tick measurements, falls, unbuildable gaits."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+import sim_gaits
+
+from tuner import darwin
+from tuner.gait import ReachViolation
+from tuner.sim.metrics import AFTER_FALL, FALL_TILT
+from tuner.sim.model import BODY_NAMES
+from tuner.sim.run import HOLD_TIME, SimResult, kinematic_playback, simulate
+
+ARRAYS = (
+    "t",
+    "base_pos",
+    "base_quat",
+    "com",
+    "cop",
+    "cop_valid",
+    "zmp_multibody",
+    "support_polygon",
+    "support_count",
+    "foot_load",
+    "q",
+    "qd",
+    "tau",
+    "body_pos",
+    "body_quat",
+)
+
+
+def _assert_finite_and_shaped(r: SimResult) -> None:
+    k = len(r.t)
+    nb = len(BODY_NAMES)
+    shapes = {
+        "t": (k,),
+        "base_pos": (k, 3),
+        "base_quat": (k, 4),
+        "com": (k, 3),
+        "cop": (k, 2),
+        "cop_valid": (k,),
+        "zmp_multibody": (k, 2),
+        "support_polygon": (k, 8, 2),
+        "support_count": (k,),
+        "foot_load": (k, 2),
+        "q": (k, 20),
+        "qd": (k, 20),
+        "tau": (k, 20),
+        "body_pos": (k, nb, 3),
+        "body_quat": (k, nb, 4),
+    }
+    for name in ARRAYS:
+        a = np.asarray(getattr(r, name))
+        assert a.shape == shapes[name], name
+        assert np.all(np.isfinite(a)), f"{name} has NaN/inf"
+    json.dumps(r.verdict.to_dict(), allow_nan=False)
+
+
+@pytest.fixture(scope="module")
+def stand() -> SimResult:
+    return simulate(sim_gaits.standing(2.0))
+
+
+def test_standing_still_does_not_fall_and_stands_at_the_end(stand) -> None:
+    v = stand.verdict
+    assert not v.fell and v.standing_at_end and v.walked
+    assert abs(v.distance) < 0.005 and abs(v.yaw_drift) < math.radians(1.0)
+    _assert_finite_and_shaped(stand)
+    # recorded: the gait's ticks, then the hold
+    assert len(stand.t) == 250 + round(HOLD_TIME / sim_gaits.TS)
+    np.testing.assert_allclose(np.diff(stand.t), sim_gaits.TS)
+
+
+def test_robot_is_placed_with_soles_on_the_floor(stand) -> None:
+    for side in ("left", "right"):
+        i = BODY_NAMES.index(darwin.FOOT_BODIES[side])
+        ankle_z = stand.body_pos[:, i, 2]
+        # ankle 0.0335 m above the sole, minus a fraction of a millimetre of contact penetration
+        np.testing.assert_allclose(ankle_z, darwin.ANKLE_TO_SOLE, atol=1e-3)
+    planned_mid = 0.5 * (stand.gait.left_ankle[0, :2] + stand.gait.right_ankle[0, :2])
+    feet = [BODY_NAMES.index(darwin.FOOT_BODIES[s]) for s in ("left", "right")]
+    np.testing.assert_allclose(stand.body_pos[0, feet, :2].mean(axis=0), planned_mid, atol=2e-3)
+
+
+def test_torque_and_servo_readings_are_consistent(stand) -> None:
+    # holding still: joint speeds ~0, and the knees carry the largest torque (bent knees, whole body weight)
+    assert np.abs(stand.qd[-10:]).max() < 0.01
+    knees = [darwin.JOINT_INDEX["r_knee"], darwin.JOINT_INDEX["l_knee"]]
+    assert np.argsort(np.abs(stand.tau[-1]))[-2:].tolist() in (knees, knees[::-1])
+    assert np.abs(stand.tau).max() <= 2.5 + 1e-9
+
+
+def _tilt(r: SimResult) -> np.ndarray:
+    x, y = r.base_quat[:, 1], r.base_quat[:, 2]
+    return np.arccos(np.clip(1 - 2 * (x * x + y * y), -1.0, 1.0))
+
+
+@pytest.mark.parametrize(
+    ("lean", "direction"), [(math.radians(25.0), "forward"), (-math.radians(25.0), "backward")]
+)
+def test_a_toppling_pose_is_reported_fallen_at_the_right_time(lean, direction) -> None:
+    r = simulate(sim_gaits.topple(lean_start=0.3, duration=3.0, lean=lean))
+    v = r.verdict
+    assert v.fell and not v.walked and v.fall_direction == direction
+    tilt = _tilt(r)
+    crossed = int(np.flatnonzero(tilt > FALL_TILT)[0])
+    assert v.fall_time == pytest.approx(r.t[crossed])
+    assert tilt[crossed - 1] <= FALL_TILT
+    assert 0.3 < v.fall_time < 1.5
+    # the run stops ~AFTER_FALL after the fall, not at the end of the gait
+    assert r.t[-1] - v.fall_time == pytest.approx(AFTER_FALL, abs=2 * sim_gaits.TS)
+    _assert_finite_and_shaped(r)
+    assert f"fell {direction}" in v.describe()
+
+
+def test_an_unbuildable_gait_is_a_verdict_not_a_simulation() -> None:
+    gait = dataclasses.replace(
+        sim_gaits.standing(1.0),
+        violations=(ReachViolation(t=0.5, target="stance hip", shortfall=0.012, unit="m", detail="step 3"),),
+    )
+    r = simulate(gait)
+    v = r.verdict
+    assert not v.walked and not v.fell
+    assert "t = 0.500 s" in v.unbuildable and "stance hip" in v.unbuildable and "0.012" in v.unbuildable
+    assert len(r.t) == 1
+    _assert_finite_and_shaped(r)
+    assert "NOT BUILDABLE" in v.describe()
+
+
+def test_kinematic_playback_pins_the_stance_foot_flat_at_its_planned_ankle() -> None:
+    gait = sim_gaits.default_gait()
+    poses = kinematic_playback(gait)
+    assert poses.pos.shape == (len(gait.t), len(BODY_NAMES), 3)
+    assert np.all(np.isfinite(poses.pos)) and np.all(np.isfinite(poses.quat))
+    np.testing.assert_allclose(np.linalg.norm(poses.quat, axis=2), 1.0, atol=1e-9)
+    left = BODY_NAMES.index(darwin.FOOT_BODIES["left"])
+    right = BODY_NAMES.index(darwin.FOOT_BODIES["right"])
+    stance_left = np.asarray(gait.stance) > 0
+    np.testing.assert_allclose(poses.pos[stance_left, left], gait.left_ankle[stance_left], atol=1e-9)
+    np.testing.assert_allclose(
+        poses.quat[stance_left, left], np.tile([1, 0, 0, 0], (stance_left.sum(), 1)), atol=1e-9
+    )
+    stance_right = np.asarray(gait.stance) < 0
+    np.testing.assert_allclose(poses.pos[stance_right, right], gait.right_ankle[stance_right], atol=1e-9)
+    # and the other foot lands where planned too (the IK is consistent with the model, item 5)
+    np.testing.assert_allclose(poses.pos[:, left], gait.left_ankle, atol=1e-6)
+    np.testing.assert_allclose(poses.pos[:, right], gait.right_ankle, atol=1e-6)

@@ -1,0 +1,446 @@
+"""The verdict on one simulated walk: did it walk, and the numbers that say how well (DESIGN.md §5).
+
+Everything here is a pure function of the per-tick measurements of :mod:`tuner.sim.run` and the
+planned :class:`~tuner.gait.Gait`; no MjData. The thresholds that decide ``walked`` are module
+constants, each with the reason for its value.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from tuner.darwin import NO_LOAD_SPEED, STALL_TORQUE
+from tuner.sim.contact import signed_distance_to_polygon
+
+if TYPE_CHECKING:
+    from tuner.gait import Gait
+
+FALL_HEIGHT_FRACTION = 0.5
+"""Fallen when the torso is below this fraction of its settled height (DESIGN.md §5); dimensionless."""
+FALL_TILT = math.radians(45.0)
+"""Fallen when the torso's up axis is tilted more than this from vertical (DESIGN.md §5); rad."""
+AFTER_FALL = 0.5
+"""A run stops this long after a fall (enough to see how it lands); s."""
+MIN_DISTANCE_FRACTION = 0.8
+"""A walk must cover at least this fraction of the planned forward distance; dimensionless."""
+LOADED_FRACTION = 0.25
+"""A foot carrying more than this fraction of the weight is 'loaded' for slip measurement; dimensionless."""
+SWING_LOAD_FRACTION = 0.15
+"""A swing foot carrying more than this fraction of the weight in single support is loaded; dimensionless."""
+SWING_LOAD_WINDOW = 5
+"""Ticks over which a swing load must persist to count (5 × 8 ms = 40 ms, longer than a touchdown bounce)."""
+MAX_DRAG_FRACTION = 0.25
+"""Not walking if, in any single-support phase, the swing foot is loaded for more than this fraction of
+the phase: a touchdown a little early (servo sag) is tolerated, a foot scraping the floor is not;
+dimensionless."""
+MAX_FOOT_FOOT_EVENTS = 1
+"""More foot–foot collisions than this ("repeatedly") and it is not walking; count."""
+STAND_LOAD_FRACTION = 0.1
+"""Standing at the end needs each foot to carry at least this fraction of the weight; dimensionless."""
+STAND_TILT = math.radians(20.0)
+"""Standing at the end needs the torso within this tilt from vertical; rad."""
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """Walked or not, and why; ``None`` marks a number that does not exist for this run (never NaN)."""
+
+    walked: bool
+    """No fall, walk completed, ≥ 80 % of the planned distance, no dragging, no repeated foot–foot
+    contact, standing at the end."""
+    fell: bool
+    """Torso below half its settled height or tilted past 45°."""
+    fall_time: float | None
+    """Gait time of the fall; s."""
+    fall_direction: str | None
+    """'forward' / 'backward' / 'left' / 'right' relative to the initial heading."""
+    unbuildable: str | None
+    """Why the gait cannot be built (IK reach / joint limits: time, target, shortfall); no physics ran."""
+    distance: float
+    """Forward (x) displacement of the whole-body CoM from the gait's start to its end or the fall; m."""
+    planned_distance: float
+    """Forward displacement of the planned CoM; m."""
+    speed: float
+    """Mean forward speed over the walk (until the fall if it fell); m/s."""
+    lateral_drift: float
+    """Final CoM y minus the planned final CoM y; m."""
+    yaw_drift: float
+    """Final torso yaw minus the initial yaw; rad."""
+    zmp_margin_min: float | None
+    """Minimum signed distance of the CoP to the support polygon's edge (+ inside); m."""
+    zmp_margin_p5: float | None
+    """5th percentile of that signed distance; m."""
+    cop_error_rms: float | None
+    """RMS distance between the measured CoP and the planned ZMP, each relative to its own support
+    (the stance ankle in single support, the ankles' midpoint in double support), so that drift of
+    the whole walk does not count as ZMP error; m."""
+    peak_torque_frac_planned: float | None
+    """Peak joint torque of the planned motion (inverse dynamics) / the 2.5 N·m stall torque; None if
+    not computed; dimensionless."""
+    peak_torque_frac: float
+    """Peak simulated actuator torque / 2.5 N·m; dimensionless."""
+    peak_speed_frac_planned: float
+    """Peak planned joint speed (finite differences of q) / 5.76 rad/s; dimensionless."""
+    peak_speed_frac: float
+    """Peak simulated joint speed / 5.76 rad/s; dimensionless."""
+    foot_slip: float
+    """Largest horizontal sole displacement while the foot stayed loaded; m."""
+    swing_load_max: float
+    """Largest swing-foot load in single support, sustained over 40 ms, / the weight; dimensionless."""
+    swing_drag_fraction: float
+    """Largest fraction of a single-support phase during which the swing foot was loaded; dimensionless."""
+    foot_foot_contact: int
+    """Number of separate foot/leg-to-leg collisions; count."""
+    torso_roll_per_step: tuple[float, ...]
+    """Peak |torso roll| during each step (between landings); rad."""
+    steps_completed: int
+    """Planned footprints that landed before the end (or the fall); count."""
+    standing_at_end: bool
+    """Both feet loaded and the torso upright at the end of the run."""
+    reach_margin: float | None
+    """The planned gait's IK reach margin (Gait.reach_margin); m."""
+    reasons: tuple[str, ...] = field(default=())
+    """Why ``walked`` is False (empty when it walked)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-safe dict (floats, ints, bools, strings, lists, None; never NaN)."""
+        return {k: _json_safe(v) for k, v in asdict(self).items()}
+
+    def describe(self) -> str:
+        """Multi-line text for a person."""
+        if self.unbuildable is not None:
+            return f"NOT BUILDABLE: {self.unbuildable}"
+        head = "WALKED" if self.walked else "DID NOT WALK"
+        if self.fell:
+            head += f" — fell {self.fall_direction} at t = {self.fall_time:.2f} s"
+            head += f" (run stopped {AFTER_FALL:g} s later)"
+        lines = [head]
+        lines += [f"  because: {r}" for r in self.reasons]
+        mm, pct = _fmt_mm, _fmt_pct
+        roll = math.degrees(max(self.torso_roll_per_step, default=0.0))
+        lines += [
+            f"  distance {self.distance:.3f} m of {self.planned_distance:.3f} m planned,"
+            f" speed {self.speed:.3f} m/s, steps {self.steps_completed}",
+            f"  drift: lateral {mm(self.lateral_drift)}, yaw {math.degrees(self.yaw_drift):.1f}°",
+            f"  ZMP margin: min {mm(self.zmp_margin_min)}, 5th pct {mm(self.zmp_margin_p5)};"
+            f" CoP vs planned ZMP rms {mm(self.cop_error_rms)}",
+            f"  peak torque {pct(self.peak_torque_frac)} of stall"
+            f" (planned {pct(self.peak_torque_frac_planned)}), peak speed {pct(self.peak_speed_frac)}"
+            f" of no-load (planned {pct(self.peak_speed_frac_planned)})",
+            f"  foot slip {mm(self.foot_slip)}, swing load max {pct(self.swing_load_max)} of weight"
+            f" (loaded {pct(self.swing_drag_fraction)} of a single support),"
+            f" foot–foot contacts {self.foot_foot_contact}",
+            f"  torso roll per step: max {roll:.1f}°,"
+            f" standing at end: {'yes' if self.standing_at_end else 'no'},"
+            f" IK reach margin {mm(self.reach_margin)}",
+        ]
+        return "\n".join(lines)
+
+
+def _fmt_mm(x: float | None) -> str:
+    return "n/a" if x is None else f"{1000 * x:.1f} mm"
+
+
+def _fmt_pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.0f} %"
+
+
+def _json_safe(v: Any) -> Any:
+    if isinstance(v, bool | int | str) or v is None:
+        return v
+    if isinstance(v, np.bool_ | np.integer):
+        return v.item()
+    if isinstance(v, float | np.floating):
+        return float(v) if math.isfinite(v) else None
+    if isinstance(v, list | tuple):
+        return [_json_safe(x) for x in v]
+    raise TypeError(f"cannot make {type(v).__name__} JSON-safe")
+
+
+def unbuildable_verdict(gait: Gait) -> Verdict:
+    """The verdict of a gait whose IK fails somewhere: names the first violations, nothing simulated."""
+    shown = gait.violations[:3]
+    text = "; ".join(
+        f"t = {v.t:.3f} s: {v.target} short by {v.shortfall:.4g} {v.unit}"
+        + (f" ({v.detail})" if v.detail else "")
+        for v in shown
+    )
+    if len(gait.violations) > len(shown):
+        text += f"; and {len(gait.violations) - len(shown)} more"
+    return Verdict(
+        walked=False,
+        fell=False,
+        fall_time=None,
+        fall_direction=None,
+        unbuildable=text,
+        distance=0.0,
+        planned_distance=float(gait.com[-1, 0] - gait.com[0, 0]),
+        speed=0.0,
+        lateral_drift=0.0,
+        yaw_drift=0.0,
+        zmp_margin_min=None,
+        zmp_margin_p5=None,
+        cop_error_rms=None,
+        peak_torque_frac_planned=None,
+        peak_torque_frac=0.0,
+        peak_speed_frac_planned=planned_peak_speed_fraction(gait),
+        peak_speed_frac=0.0,
+        foot_slip=0.0,
+        swing_load_max=0.0,
+        swing_drag_fraction=0.0,
+        foot_foot_contact=0,
+        torso_roll_per_step=(),
+        steps_completed=0,
+        standing_at_end=False,
+        reach_margin=_finite_or_none(gait.reach_margin),
+        reasons=("the gait cannot be built",),
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class Measurements:
+    """What :func:`judge` needs from a run, per control tick (k ticks, gait ticks first, then the hold)."""
+
+    t: np.ndarray
+    """(k,) gait time; s."""
+    n_gait: int
+    """Ticks that replay the gait (the rest hold its last pose); count."""
+    base_pos: np.ndarray
+    """(k, 3) torso position, world; m."""
+    base_rot: np.ndarray
+    """(k, 3, 3) torso orientation, world; rotation matrix."""
+    com: np.ndarray
+    """(k, 3) whole-body CoM, world; m."""
+    cop: np.ndarray
+    """(k, 2) CoP, world; m."""
+    cop_valid: np.ndarray
+    """(k,) bool."""
+    polygon: np.ndarray
+    """(k, 8, 2) support polygon, world; m."""
+    polygon_count: np.ndarray
+    """(k,) vertices; count."""
+    foot_load: np.ndarray
+    """(k, 2) vertical load (left, right); N."""
+    sole_centre: np.ndarray
+    """(k, 2, 3) sole centres (left, right), world; m."""
+    ankle: np.ndarray
+    """(k, 2, 3) ankle points (foot body origins; left, right), world; m."""
+    foot_foot: np.ndarray
+    """(k,) bool: legs touching each other."""
+    qd: np.ndarray
+    """(k, 20) joint speeds; rad/s."""
+    tau: np.ndarray
+    """(k, 20) actuator torques; N·m."""
+    weight: float
+    """Robot weight; N."""
+    settled_height: float
+    """Torso height after settling (the fall reference); m."""
+    stopped_early: bool
+    """The run stopped ~0.5 s after a fall instead of finishing."""
+    peak_torque_frac_planned: float | None
+    """From inverse dynamics of the planned motion, if computed; dimensionless."""
+    unstable_steps: int = 0
+    """Physics steps MuJoCo flagged as numerically unstable (it then resets the state); count."""
+
+
+def fall_index(base_pos: np.ndarray, base_rot: np.ndarray, settled_height: float) -> int | None:
+    """First tick at which the torso is below half its settled height or tilted past 45°."""
+    fallen = (base_pos[:, 2] < FALL_HEIGHT_FRACTION * settled_height) | (
+        base_rot[:, 2, 2] < math.cos(FALL_TILT)
+    )
+    idx = np.flatnonzero(fallen)
+    return int(idx[0]) if idx.size else None
+
+
+def planned_peak_speed_fraction(gait: Gait) -> float:
+    """Peak joint speed of the planned q (finite differences) / the MX-28 no-load speed."""
+    if len(gait.t) < 2:
+        return 0.0
+    qd = np.diff(gait.q, axis=0) / np.diff(gait.t)[:, None]
+    return float(np.abs(qd).max() / NO_LOAD_SPEED)
+
+
+def _yaw(rot: np.ndarray) -> np.ndarray:
+    return np.arctan2(rot[..., 1, 0], rot[..., 0, 0])
+
+
+def _roll(rot: np.ndarray) -> np.ndarray:
+    return np.arctan2(rot[..., 2, 1], rot[..., 2, 2])
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Half-open [start, end) index ranges where ``mask`` is True."""
+    padded = np.concatenate([[False], mask, [False]])
+    edges = np.flatnonzero(np.diff(padded.astype(np.int8)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True))
+
+
+def _foot_slip(sole_centre: np.ndarray, loaded: np.ndarray) -> float:
+    slip = 0.0
+    for side in (0, 1):
+        for a, b in _runs(loaded[:, side]):
+            d = np.linalg.norm(sole_centre[a:b, side, :2] - sole_centre[a, side, :2], axis=1)
+            slip = max(slip, float(d.max()))
+    return slip
+
+
+def _swing_load(gait: Gait, m: Measurements, end: int) -> tuple[float, float]:
+    """(max 40 ms-sustained swing load / weight, max loaded fraction of a single-support phase)."""
+    stance = np.asarray(gait.stance[:end])
+    single = (stance != 0) & ~np.asarray(gait.double_support[:end], dtype=bool)
+    swing_side = np.where(stance > 0, 1, 0)  # stance left (+1) -> right foot swings
+    load = m.foot_load[np.arange(end), swing_side] / m.weight
+    load = np.where(single, load, 0.0)
+    if end >= SWING_LOAD_WINDOW:
+        windows = np.lib.stride_tricks.sliding_window_view(load, SWING_LOAD_WINDOW)
+        sustained = float(windows.min(axis=1).max())
+    else:
+        sustained = 0.0
+    drag = 0.0
+    for a, b in _runs(single):
+        drag = max(drag, float(np.mean(load[a:b] > SWING_LOAD_FRACTION)))
+    return sustained, drag
+
+
+def _support_point(gait: Gait, end: int):
+    """A map (k, 2, 3) ankles -> (k, 2) point of support: stance ankle in single support, else midpoint."""
+    stance = np.asarray(gait.stance[:end])
+    single = (stance != 0) & ~np.asarray(gait.double_support[:end], dtype=bool)
+    weights = np.full((end, 2), 0.5)
+    weights[single] = np.where(stance[single, None] > 0, [1.0, 0.0], [0.0, 1.0])
+
+    def point(ankles: np.ndarray) -> np.ndarray:
+        return np.einsum("kf,kfi->ki", weights, ankles[:, :, :2])
+
+    return point
+
+
+def judge(gait: Gait, m: Measurements) -> Verdict:
+    """Turn one run's measurements into a :class:`Verdict` (DESIGN.md §5, thresholds above)."""
+    k = len(m.t)
+    fall = fall_index(m.base_pos, m.base_rot, m.settled_height)
+    end = min(m.n_gait, k) if fall is None else min(fall + 1, m.n_gait, k)
+    window = slice(0, end)
+    fell = fall is not None
+    fall_time = float(m.t[fall]) if fell else None
+    direction = None
+    if fell:
+        up = m.base_rot[fall, :, 2]
+        yaw0 = float(_yaw(m.base_rot[0]))
+        fwd = up[0] * math.cos(yaw0) + up[1] * math.sin(yaw0)
+        left = -up[0] * math.sin(yaw0) + up[1] * math.cos(yaw0)
+        if abs(fwd) >= abs(left):
+            direction = "forward" if fwd > 0 else "backward"
+        else:
+            direction = "left" if left > 0 else "right"
+
+    last = end - 1
+    distance = float(m.com[last, 0] - m.com[0, 0])
+    planned_distance = float(gait.com[-1, 0] - gait.com[0, 0])
+    elapsed = float(m.t[last] - m.t[0])
+    speed = distance / elapsed if elapsed > 0 else 0.0
+    lateral = float(m.com[last, 1] - gait.com[min(last, len(gait.t) - 1), 1])
+    yaw_drift = float(np.angle(np.exp(1j * (_yaw(m.base_rot[last]) - _yaw(m.base_rot[0])))))
+
+    ok = m.cop_valid[window] & (m.polygon_count[window] >= 3)
+    margin = signed_distance_to_polygon(m.cop[window], m.polygon[window], m.polygon_count[window])[ok]
+    zmp_min = float(margin.min()) if margin.size else None
+    zmp_p5 = float(np.percentile(margin, 5)) if margin.size else None
+    valid = m.cop_valid[window]
+    planned_ankles = np.stack([np.asarray(gait.left_ankle), np.asarray(gait.right_ankle)], axis=1)[:end]
+    support = _support_point(gait, end)
+    measured = m.cop[window] - support(m.ankle[window])
+    planned = np.asarray(gait.zmp_plan)[:end] - support(planned_ankles)
+    err = np.linalg.norm(measured[valid] - planned[valid], axis=1)
+    cop_rms = float(np.sqrt(np.mean(err**2))) if err.size else None
+
+    loaded = m.foot_load / m.weight > LOADED_FRACTION
+    slip = _foot_slip(m.sole_centre[window], loaded[window])
+    swing_max, drag = _swing_load(gait, m, end)
+    touching = m.foot_foot[window]
+    ff_events = int(np.count_nonzero(np.diff(np.concatenate([[False], touching]).astype(np.int8)) == 1))
+
+    roll = np.abs(_roll(m.base_rot[window]))
+    t0 = float(gait.t[0])
+    landings = np.sort(np.asarray(gait.footprints)[:, 3])
+    landings = landings[landings > t0 + 1e-9]
+    t_stop = float(m.t[last])
+    bounds = np.concatenate([[t0], landings[landings <= t_stop]])
+    rolls = []
+    for a, b in itertools.pairwise(bounds):
+        sel = (m.t[window] >= a) & (m.t[window] <= b)
+        if sel.any():
+            rolls.append(float(roll[sel].max()))
+    steps = (
+        int(np.count_nonzero(landings <= t_stop))
+        if not fell
+        else int(np.count_nonzero(landings <= fall_time))
+    )
+
+    final_load = m.foot_load[-1] / m.weight
+    standing = (
+        not fell
+        and not m.stopped_early
+        and bool(np.all(final_load >= STAND_LOAD_FRACTION))
+        and bool(m.base_rot[-1, 2, 2] >= math.cos(STAND_TILT))
+    )
+    reasons = []
+    if fell:
+        reasons.append(f"fell {direction} at t = {fall_time:.2f} s")
+    if planned_distance > 0.01 and distance < MIN_DISTANCE_FRACTION * planned_distance:
+        reasons.append(
+            f"covered {distance:.3f} m, less than {MIN_DISTANCE_FRACTION:.0%}"
+            f" of the planned {planned_distance:.3f} m"
+        )
+    if drag > MAX_DRAG_FRACTION:
+        reasons.append(
+            f"the swing foot dragged: loaded (> {SWING_LOAD_FRACTION:.0%} of weight)"
+            f" for {drag:.0%} of a single support"
+        )
+    if ff_events > MAX_FOOT_FOOT_EVENTS:
+        reasons.append(f"the legs collided {ff_events} times")
+    if not fell and not standing:
+        reasons.append("not standing on both feet at the end")
+    if m.unstable_steps:
+        reasons.append(
+            f"the physics went unstable {m.unstable_steps} times (MuJoCo reset the state): no verdict"
+        )
+    tau = np.abs(m.tau[window])
+    qd = np.abs(m.qd[window])
+    return Verdict(
+        walked=not reasons,
+        fell=fell,
+        fall_time=fall_time,
+        fall_direction=direction,
+        unbuildable=None,
+        distance=distance,
+        planned_distance=planned_distance,
+        speed=speed,
+        lateral_drift=lateral,
+        yaw_drift=yaw_drift,
+        zmp_margin_min=zmp_min,
+        zmp_margin_p5=zmp_p5,
+        cop_error_rms=cop_rms,
+        peak_torque_frac_planned=_finite_or_none(m.peak_torque_frac_planned),
+        peak_torque_frac=float(tau.max() / STALL_TORQUE) if tau.size else 0.0,
+        peak_speed_frac_planned=planned_peak_speed_fraction(gait),
+        peak_speed_frac=float(qd.max() / NO_LOAD_SPEED) if qd.size else 0.0,
+        foot_slip=slip,
+        swing_load_max=swing_max,
+        swing_drag_fraction=drag,
+        foot_foot_contact=ff_events,
+        torso_roll_per_step=tuple(rolls),
+        steps_completed=steps,
+        standing_at_end=standing,
+        reach_margin=_finite_or_none(gait.reach_margin),
+        reasons=tuple(reasons),
+    )

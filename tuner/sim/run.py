@@ -1,0 +1,468 @@
+"""Play a :class:`~tuner.gait.Gait` on the MuJoCo DARwIn-OP as the robot would, and measure it.
+
+The robot is placed on the floor in the gait's first pose (soles flat, torso turned and lifted by
+forward kinematics so the soles touch z = 0, the ankles where the plan put them) and settles for
+:data:`SETTLE_TIME` holding that pose. Then, every control tick (the gait's sample time, 8 ms as on
+the CM-730): read the measurements, write the tick's joint targets to the position servos, and step
+the physics ``nstep`` times (2 ms steps: the targets are a zero-order hold, DESIGN.md §5). After the
+gait, the last pose is held for :data:`HOLD_TIME` so "stops and stands" can be judged; a run stops
+:data:`AFTER_FALL` after a fall.
+
+Measured once per control tick, not per physics step: the servos only see a new target per tick,
+and the per-tick Python work (a few array copies and :func:`~tuner.sim.contact.read_contacts`) then
+costs about a third of the physics (``benchmarks/bench_sim.py``). Quantities derived from the state
+(body poses, CoM, contacts, torques) are those MuJoCo computed at the last physics step of the tick,
+i.e. one physics step (2 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
+"""
+
+from __future__ import annotations
+
+import copy
+import functools
+import math
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import mujoco
+import numpy as np
+
+from tuner import darwin
+from tuner.sim import contact
+from tuner.sim.metrics import (
+    AFTER_FALL,
+    FALL_HEIGHT_FRACTION,
+    FALL_TILT,
+    Measurements,
+    Verdict,
+    judge,
+    unbuildable_verdict,
+)
+from tuner.sim.model import (
+    BODY_NAMES,
+    ModelVariant,
+    joint_dof_adr,
+    joint_qpos_adr,
+    load_model,
+    standing_qpos,
+)
+
+if TYPE_CHECKING:
+    from tuner.gait import Gait
+
+SETTLE_TIME = 0.5
+"""Time the robot stands in the gait's first pose before the gait starts (not recorded); s."""
+HOLD_TIME = 1.0
+"""Time the gait's last pose is held after the gait (recorded: it shows whether it stands); s."""
+SUPPORT_LOAD_FRACTION = 0.02
+"""A foot is part of the support polygon when it carries more than this fraction of the weight."""
+
+
+@dataclass(frozen=True, eq=False)
+class BodyPoses:
+    """Poses of every robot body (order :data:`~tuner.sim.model.BODY_NAMES`) over time."""
+
+    t: np.ndarray
+    """(n,) time; s."""
+    pos: np.ndarray
+    """(n, nbody, 3) body origins, world; m."""
+    quat: np.ndarray
+    """(n, nbody, 4) body orientations, world, wxyz; dimensionless."""
+
+
+@dataclass(frozen=True, eq=False)
+class SimResult:
+    """One simulated walk: per-tick measurements (k ticks, starting at ``gait.t[0]``) and the verdict.
+
+    A gait that cannot be built is not simulated: k = 1, the robot standing in the first pose as
+    forward kinematics places it, and ``verdict.unbuildable`` says why.
+    """
+
+    gait: Gait
+    """The planned gait that was played."""
+    variant: ModelVariant
+    """The model variant it was played on."""
+    t: np.ndarray
+    """(k,) gait time of each tick (the gait's ticks, then the hold); s."""
+    base_pos: np.ndarray
+    """(k, 3) torso origin, world; m."""
+    base_quat: np.ndarray
+    """(k, 4) torso orientation, world, wxyz; dimensionless."""
+    com: np.ndarray
+    """(k, 3) whole-body centre of mass, world; m."""
+    cop: np.ndarray
+    """(k, 2) centre of pressure of the floor contacts (thesis Eq. 1.1), world; m. Where not
+    ``cop_valid`` (no load on the floor) it holds the CoM's ground projection."""
+    cop_valid: np.ndarray
+    """(k,) bool: the floor carries > 1 % of the weight."""
+    zmp_multibody: np.ndarray
+    """(k, 2) ZMP from the whole-body momentum (thesis App. A.2), world; m (the CoM's ground
+    projection where the ground reaction vanishes)."""
+    support_polygon: np.ndarray
+    """(k, 8, 2) convex hull of the loaded soles' corners, counter-clockwise, padded with the first
+    vertex; m."""
+    support_count: np.ndarray
+    """(k,) vertices of the support polygon (0 = no foot loaded); count."""
+    foot_load: np.ndarray
+    """(k, 2) vertical floor force on the (left, right) foot; N."""
+    q: np.ndarray
+    """(k, 20) joint angles, servo convention, ID order; rad."""
+    qd: np.ndarray
+    """(k, 20) joint speeds; rad/s."""
+    tau: np.ndarray
+    """(k, 20) actuator torques (the clipped P term); N·m."""
+    body_pos: np.ndarray
+    """(k, nbody, 3) body origins (order BODY_NAMES), world; m."""
+    body_quat: np.ndarray
+    """(k, nbody, 4) body orientations, world, wxyz; dimensionless."""
+    verdict: Verdict
+    """Walked or not, and the metrics."""
+
+
+@dataclass(frozen=True)
+class LoadedRobot:
+    """A model variant loaded, with everything the run loop indexes with, resolved once."""
+
+    model: mujoco.MjModel
+    """The compiled model with the variant applied (shared read-only; each run makes its MjData)."""
+    fcm: contact.FootContactModel
+    """Contact index tables."""
+    qpos_adr: np.ndarray
+    """(20,) qpos addresses of the servos in ID order; index."""
+    dof_adr: np.ndarray
+    """(20,) qvel addresses of the servos in ID order; index."""
+    torso: int
+    """Body id of the torso; index."""
+    foot_body: np.ndarray
+    """(2,) body ids of the (left, right) feet; index."""
+
+
+@functools.lru_cache(maxsize=16)
+def robot_for(variant: ModelVariant) -> LoadedRobot:
+    """The loaded model of ``variant`` and its index tables, cached per process (loading costs ~10 ms)."""
+    model = load_model(variant)
+    names = tuple(model.body(i).name for i in range(1, model.nbody))
+    if names != BODY_NAMES:
+        raise contact.ContactModelError(f"model bodies {names} differ from tuner.sim.model.BODY_NAMES")
+    fcm = contact.foot_contact_model(model)
+    return LoadedRobot(
+        model=model,
+        fcm=fcm,
+        qpos_adr=joint_qpos_adr(model),
+        dof_adr=joint_dof_adr(model),
+        torso=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, darwin.TORSO_BODY),
+        foot_body=np.array(fcm.foot_body),
+    )
+
+
+def _initial_qpos(robot: LoadedRobot, gait: Gait) -> np.ndarray:
+    """qpos of the first pose with both soles flat on z = 0 and the ankles' midpoint where planned."""
+    qpos = standing_qpos(robot.model, gait.q[0])
+    data = mujoco.MjData(robot.model)
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(robot.model, data)
+    ankles = data.xpos[robot.foot_body, :2].mean(axis=0)
+    planned = 0.5 * (np.asarray(gait.left_ankle[0, :2]) + np.asarray(gait.right_ankle[0, :2]))
+    qpos[:2] += planned - ankles
+    return qpos
+
+
+def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
+    """(..., 4) wxyz unit quaternions -> (..., 3, 3) rotation matrices."""
+    w, x, y, z = np.moveaxis(quat, -1, 0)
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
+        ],
+        axis=-2,
+    )
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of wxyz quaternions, broadcasting over leading axes."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def _unbuildable_result(gait: Gait, variant: ModelVariant, robot: LoadedRobot) -> SimResult:
+    data = mujoco.MjData(robot.model)
+    data.qpos[:] = _initial_qpos(robot, gait)
+    mujoco.mj_kinematics(robot.model, data)
+    mujoco.mj_comPos(robot.model, data)
+    com = data.subtree_com[robot.torso][None].copy()
+    poly, count = contact.support_polygons(
+        contact.sole_corners_in_world(
+            data.xpos[robot.foot_body][None], data.xmat[robot.foot_body].reshape(1, 2, 3, 3), robot.fcm
+        )[..., :2],
+        np.ones((1, 2), dtype=bool),
+    )
+    return SimResult(
+        gait=gait,
+        variant=variant,
+        t=np.asarray(gait.t[:1], dtype=float),
+        base_pos=data.xpos[robot.torso][None].copy(),
+        base_quat=data.xquat[robot.torso][None].copy(),
+        com=com,
+        cop=com[:, :2].copy(),
+        cop_valid=np.zeros(1, dtype=bool),
+        zmp_multibody=com[:, :2].copy(),
+        support_polygon=poly,
+        support_count=count,
+        foot_load=np.zeros((1, 2)),
+        q=np.asarray(gait.q[:1], dtype=float),
+        qd=np.zeros((1, darwin.NUM_JOINTS)),
+        tau=np.zeros((1, darwin.NUM_JOINTS)),
+        body_pos=data.xpos[1:][None].copy(),
+        body_quat=data.xquat[1:][None].copy(),
+        verdict=unbuildable_verdict(gait),
+    )
+
+
+def simulate(
+    gait: Gait, variant: ModelVariant | None = None, *, planned_torque_peak: float | None = None
+) -> SimResult:
+    """Play ``gait`` on the model ``variant`` (nominal by default) and judge it (never NaN).
+
+    ``planned_torque_peak`` (peak |τ| of :func:`planned_torque` / stall torque) is computed when not
+    given; the robustness runner passes the nominal run's, since it hardly depends on the variant.
+    """
+    variant = ModelVariant() if variant is None else variant
+    robot = robot_for(variant)
+    if not gait.buildable:
+        return _unbuildable_result(gait, variant, robot)
+    model, fcm = robot.model, robot.fcm
+    t_gait = np.asarray(gait.t, dtype=float)
+    ts = float(t_gait[1] - t_gait[0]) if len(t_gait) > 1 else darwin.CONTROL_PERIOD
+    nstep = max(1, round(ts / model.opt.timestep))
+    n_gait = len(t_gait)
+    n_hold = round(HOLD_TIME / ts)
+    k_max = n_gait + n_hold
+    targets = np.asarray(gait.q, dtype=float)
+
+    data = mujoco.MjData(model)
+    data.qpos[:] = _initial_qpos(robot, gait)
+    data.ctrl[:] = targets[0]
+    mujoco.mj_forward(model, data)
+    mujoco.mj_step(model, data, nstep=max(1, round(SETTLE_TIME / model.opt.timestep)))
+
+    nb = model.nbody - 1
+    body_pos = np.zeros((k_max, nb, 3))
+    body_quat = np.zeros((k_max, nb, 4))
+    com = np.zeros((k_max, 3))
+    linvel = np.zeros((k_max, 3))
+    angmom = np.zeros((k_max, 3))
+    cop = np.zeros((k_max, 2))
+    cop_valid = np.zeros(k_max, dtype=bool)
+    foot_load = np.zeros((k_max, 2))
+    foot_foot = np.zeros(k_max, dtype=bool)
+    q = np.zeros((k_max, darwin.NUM_JOINTS))
+    qd = np.zeros((k_max, darwin.NUM_JOINTS))
+    tau = np.zeros((k_max, darwin.NUM_JOINTS))
+    reading = contact.ContactReading(cop=np.zeros(2))
+    torso = robot.torso
+    settled_height = float(data.xpos[torso, 2])
+    low = settled_height * FALL_HEIGHT_FRACTION
+    cos_tilt = math.cos(FALL_TILT)
+    qpos_adr, dof_adr = robot.qpos_adr, robot.dof_adr
+    stop_at = k_max
+    fell_at = None
+    k = 0
+    while k < stop_at:
+        body_pos[k] = data.xpos[1:]
+        body_quat[k] = data.xquat[1:]
+        com[k] = data.subtree_com[torso]
+        mujoco.mj_subtreeVel(model, data)
+        linvel[k] = data.subtree_linvel[torso]
+        angmom[k] = data.subtree_angmom[torso]
+        contact.read_contacts(model, data, fcm, reading)
+        cop[k] = reading.cop
+        cop_valid[k] = reading.cop_valid
+        foot_load[k] = reading.foot_load
+        foot_foot[k] = reading.foot_foot
+        q[k] = data.qpos[qpos_adr]
+        qd[k] = data.qvel[dof_adr]
+        tau[k] = data.actuator_force
+        if fell_at is None and (data.xpos[torso, 2] < low or data.xmat[torso, 8] < cos_tilt):
+            fell_at = k
+            stop_at = min(k_max, k + 1 + round(AFTER_FALL / ts))
+        data.ctrl[:] = targets[min(k, n_gait - 1)]
+        mujoco.mj_step(model, data, nstep=nstep)
+        k += 1
+
+    t = t_gait[0] + ts * np.arange(k)
+    body_pos, body_quat = body_pos[:k], body_quat[:k]
+    com, cop, cop_valid = com[:k], cop[:k], cop_valid[:k]
+    cop[~cop_valid] = com[~cop_valid, :2]
+    foot_load = foot_load[:k]
+    feet = robot.foot_body - 1
+    foot_rot = _quat_to_mat(body_quat[:, feet])
+    corners = contact.sole_corners_in_world(body_pos[:, feet], foot_rot, fcm)
+    poly, count = contact.support_polygons(corners[..., :2], foot_load > SUPPORT_LOAD_FRACTION * fcm.weight)
+    zmp_mb, _ = contact.multibody_zmp(t, com, linvel[:k], angmom[:k], fcm.mass, fcm.gravity)
+    base_pos = body_pos[:, torso - 1]
+    base_quat = body_quat[:, torso - 1]
+    measurements = Measurements(
+        t=t,
+        n_gait=n_gait,
+        base_pos=base_pos,
+        base_rot=_quat_to_mat(base_quat),
+        com=com,
+        cop=cop,
+        cop_valid=cop_valid,
+        polygon=poly,
+        polygon_count=count,
+        foot_load=foot_load,
+        sole_centre=corners.mean(axis=2),
+        ankle=body_pos[:, feet],
+        foot_foot=foot_foot[:k],
+        qd=qd[:k],
+        tau=tau[:k],
+        weight=fcm.weight,
+        settled_height=settled_height,
+        stopped_early=k < k_max,
+        unstable_steps=int(data.warning[mujoco.mjtWarning.mjWARN_BADQACC].number),
+        peak_torque_frac_planned=(
+            float(np.abs(planned_torque(gait, variant)).max() / darwin.STALL_TORQUE)
+            if planned_torque_peak is None
+            else planned_torque_peak
+        ),
+    )
+    return SimResult(
+        gait=gait,
+        variant=variant,
+        t=t,
+        base_pos=base_pos.copy(),
+        base_quat=base_quat.copy(),
+        com=com,
+        cop=cop,
+        cop_valid=cop_valid,
+        zmp_multibody=zmp_mb,
+        support_polygon=poly,
+        support_count=count,
+        foot_load=foot_load,
+        q=q[:k],
+        qd=qd[:k],
+        tau=tau[:k],
+        body_pos=body_pos,
+        body_quat=body_quat,
+        verdict=judge(gait, measurements),
+    )
+
+
+def kinematic_playback(gait: Gait, variant: ModelVariant | None = None) -> BodyPoses:
+    """The planned walk's body poses: joints at ``gait.q``, the stance foot flat at its planned ankle.
+
+    In double support (stance 0) the foot of the nearest single-support phase is pinned. This is what
+    the controller intends, with no dynamics: the UI's "planned" playback, and the IK's check against
+    the model's own forward kinematics.
+    """
+    robot = robot_for(ModelVariant() if variant is None else variant)
+    model = robot.model
+    data = mujoco.MjData(model)
+    n = len(gait.t)
+    stance = _pinned_foot(np.asarray(gait.stance))
+    ankle_planned = np.where(
+        (stance > 0)[:, None], np.asarray(gait.left_ankle, float), np.asarray(gait.right_ankle, float)
+    )
+    nb = model.nbody - 1
+    pos = np.zeros((n, nb, 3))
+    quat = np.zeros((n, nb, 4))
+    data.qpos[:] = model.qpos0
+    data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
+    for i in range(n):
+        data.qpos[robot.qpos_adr] = gait.q[i]
+        mujoco.mj_kinematics(model, data)
+        pos[i] = data.xpos[1:]
+        quat[i] = data.xquat[1:]
+    # Bodies relative to the torso (placed at the origin, unrotated): pin the stance foot.
+    foot_idx = np.where(stance > 0, robot.foot_body[0], robot.foot_body[1]) - 1
+    rows = np.arange(n)
+    foot_quat = quat[rows, foot_idx]
+    base_quat = foot_quat * np.array([1.0, -1.0, -1.0, -1.0])  # inverse of the foot's rotation
+    base_rot = _quat_to_mat(base_quat)
+    base_pos = ankle_planned - np.einsum("nij,nj->ni", base_rot, pos[rows, foot_idx])
+    world_pos = base_pos[:, None, :] + np.einsum("nij,nbj->nbi", base_rot, pos)
+    world_quat = _quat_mul(base_quat[:, None, :], quat)
+    return BodyPoses(t=np.asarray(gait.t, dtype=float), pos=world_pos, quat=world_quat)
+
+
+def planned_torque(gait: Gait, variant: ModelVariant | None = None) -> np.ndarray:
+    """(n, 20) joint torques the planned motion needs (inverse dynamics of :func:`kinematic_playback`); N·m.
+
+    Velocities and accelerations by finite differences of the pinned-foot motion; ``mj_inverse`` with
+    constraints off gives the generalised forces, and the six the free base would need are supplied
+    by the ground through the supporting foot (both feet in double support, least-norm split):
+    solve ``J_baseᵀ λ = f_base`` for the feet's wrench λ, then ``τ = f_joints − J_jointsᵀ λ``.
+    Back-EMF damping is included (the servo must overcome it); friction is not.
+    """
+    variant = ModelVariant() if variant is None else variant
+    robot = robot_for(variant)
+    model = robot.model
+    poses = kinematic_playback(gait, variant)
+    n = len(gait.t)
+    if n < 3:
+        return np.zeros((n, darwin.NUM_JOINTS))
+    torso = robot.torso - 1
+    qpos = np.zeros((n, model.nq))
+    qpos[:, :3] = poses.pos[:, torso]
+    qpos[:, 3:7] = poses.quat[:, torso]
+    qpos[:, robot.qpos_adr] = gait.q
+    dt = float(gait.t[1] - gait.t[0])
+    qvel = np.zeros((n, model.nv))
+    for i in range(1, n):
+        mujoco.mj_differentiatePos(model, qvel[i], dt, qpos[i - 1], qpos[i])
+    qvel[0] = qvel[1]
+    qacc = np.gradient(qvel, dt, axis=0)
+    inverse_model = copy.copy(model)
+    inverse_model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    data = mujoco.MjData(inverse_model)
+    stance = np.asarray(gait.stance)
+    double = np.asarray(gait.double_support, dtype=bool) | (stance == 0)
+    jacp = np.zeros((3, model.nv))
+    jacr = np.zeros((3, model.nv))
+    dof = robot.dof_adr
+    f_base = np.zeros((n, 6))
+    f_joint = np.zeros((n, darwin.NUM_JOINTS))
+    jac = np.zeros((n, 12, model.nv))  # rows: left foot (force, torque), right foot; zero if unloaded
+    loaded = np.stack([double | (stance > 0), double | (stance < 0)], axis=1)
+    for i in range(n):
+        data.qpos[:] = qpos[i]
+        data.qvel[:] = qvel[i]
+        data.qacc[:] = qacc[i]
+        mujoco.mj_inverse(inverse_model, data)
+        f_base[i] = data.qfrc_inverse[:6]
+        f_joint[i] = data.qfrc_inverse[dof]
+        for side in (0, 1):
+            if loaded[i, side]:
+                mujoco.mj_jacBody(inverse_model, data, jacp, jacr, int(robot.foot_body[side]))
+                jac[i, 6 * side : 6 * side + 3] = jacp
+                jac[i, 6 * side + 3 : 6 * side + 6] = jacr
+    # Least-norm wrench: λ = A (Aᵀ A)⁻¹ f with A = J_base (12 × 6), zero rows for an unloaded foot.
+    a = jac[:, :, :6]
+    gram = np.einsum("nki,nkj->nij", a, a)
+    wrench = np.einsum("nki,ni->nk", a, np.linalg.solve(gram, f_base[..., None])[..., 0])
+    tau = f_joint - np.einsum("nkj,nk->nj", jac[:, :, dof], wrench)
+    return tau
+
+
+def _pinned_foot(stance: np.ndarray) -> np.ndarray:
+    """Stance side per tick with double support (0) filled from the nearest single-support tick."""
+    idx = np.flatnonzero(stance != 0)
+    if idx.size == 0:
+        return np.ones_like(stance)
+    nearest = idx[np.clip(np.searchsorted(idx, np.arange(len(stance))), 0, idx.size - 1)]
+    before = idx[np.clip(np.searchsorted(idx, np.arange(len(stance))) - 1, 0, idx.size - 1)]
+    pick = np.where(
+        np.abs(before - np.arange(len(stance))) < np.abs(nearest - np.arange(len(stance))), before, nearest
+    )
+    return stance[pick]
