@@ -11,12 +11,18 @@ from tuner import darwin
 from tuner.gait import GaitParams, plan
 from tuner.gait.footsteps import LEFT, RIGHT, SETTLE_TIME, distance_outside_sole, walk_steps, zmp_in_sole
 
+
+def thesis_params(**changes) -> GaitParams:
+    """These tests pin the controller as printed: the thesis' best trial, with ``changes``."""
+    return replace(GaitParams.thesis_best_trial(), **changes)
+
+
 SW = darwin.STANCE_WIDTH
 
 
 def test_hand_worked_four_step_walk():
     """S_x = 0.1, δ = 0.01, S1 = S/2, closing step: every f_ref, F origin and p_ref worked by hand."""
-    p = GaitParams(stride_length=0.1, stride_width=0.0, zmp_offset=0.01, num_steps=4)
+    p = thesis_params(stride_length=0.1, stride_width=0.0, zmp_offset=0.01, num_steps=4)
     steps = walk_steps(p)
     expected = [  # kind, stance, f_ref, S, F origin f_i (Eq. 3.9), p_ref (Eq. 3.5)
         ("start", LEFT, (0, -SW), (0, 0), (0, SW / 2), (0, 0)),
@@ -38,7 +44,7 @@ def test_hand_worked_four_step_walk():
 
 def test_references_follow_the_printed_recursions():
     """Eq. 3.2 f_i = −(f_{i−1} + S_{i−1}), Eq. 3.3/3.9 f_i origin = p_0 − Σ f_j^ref, stance alternates."""
-    p = GaitParams(stride_length=0.07, stride_width=0.012, num_steps=9)
+    p = thesis_params(stride_length=0.07, stride_width=0.012, num_steps=9)
     steps = walk_steps(p)
     p0 = np.array([0.0, -SW / 2])
     for i in range(2, len(steps) - 1):
@@ -56,7 +62,7 @@ def test_references_follow_the_printed_recursions():
 
 
 def test_the_walk_stops_with_the_feet_together_and_the_zmp_between_them():
-    p = GaitParams(stride_length=0.09, stride_width=-0.02, num_steps=7)
+    p = thesis_params(stride_length=0.09, stride_width=-0.02, num_steps=7)
     steps = walk_steps(p)
     stand = steps[-1]
     np.testing.assert_allclose(stand.foot_ref, [0.0, -stand.stance * SW], atol=1e-15)
@@ -65,7 +71,7 @@ def test_the_walk_stops_with_the_feet_together_and_the_zmp_between_them():
 
 
 def test_an_uneven_first_step_becomes_symmetric_after_one_transition():
-    p = GaitParams(first_step_fraction=0.3, num_steps=8)
+    p = thesis_params(first_step_fraction=0.3, num_steps=8)
     steps = walk_steps(p)
     ahead = [s.landing_in_stance[0] for s in steps[1:-2]]
     assert ahead[0] == pytest.approx(0.3 * 0.104)
@@ -74,7 +80,7 @@ def test_an_uneven_first_step_becomes_symmetric_after_one_transition():
 
 def test_speed_is_half_a_stride_per_step():
     """speed = S_x/(2T): measured from the CoM over the steady strides."""
-    gait = plan(GaitParams())
+    gait = plan(thesis_params())
     assert gait.speed == pytest.approx(0.104 / (2 * 0.536))
     t_land = gait.footprints[2:, 3]
     i0, i1 = (np.searchsorted(gait.t, t) for t in (t_land[4], t_land[14]))
@@ -85,7 +91,7 @@ def test_speed_is_half_a_stride_per_step():
 
 
 def test_sideways_walking_moves_both_feet_by_the_stride_width():
-    p = GaitParams(stride_length=0.0, stride_width=0.03, num_steps=10)
+    p = thesis_params(stride_length=0.0, stride_width=0.03, num_steps=10)
     steps = walk_steps(p)
     left = [s.stance_ankle[1] for s in steps[2:-1] if s.stance == LEFT]
     np.testing.assert_allclose(np.diff(left), 0.03, atol=1e-15)  # one S_y per two steps = S_y/(2T)
@@ -94,7 +100,7 @@ def test_sideways_walking_moves_both_feet_by_the_stride_width():
 @pytest.mark.parametrize("stance", [LEFT, RIGHT])
 def test_sole_test_uses_each_edge_of_the_foot(stance):
     """Errata 12: inner edge 0.022 m, outer 0.044 m, front/back 0.052 m from the ankle axis."""
-    step = walk_steps(GaitParams(num_steps=3))[2 if stance == RIGHT else 3]
+    step = walk_steps(thesis_params(num_steps=3))[2 if stance == RIGHT else 3]
     assert step.stance == stance
     out = np.array([0.0, stance])  # outward unit vector
     points = step.stance_ankle + np.array(
@@ -117,7 +123,7 @@ def test_sole_test_uses_each_edge_of_the_foot(stance):
 
 def test_zmp_timing_gives_the_short_double_support_of_errata_12():
     """With the thesis' gains the ZMP rule leaves about 6–8 % of each full step in double support."""
-    gait = plan(GaitParams(num_steps=8))
+    gait = plan(thesis_params(num_steps=8))
     walking = gait.stance != 0
     full = np.asarray(gait.t) > gait.footprints[2, 3] + 0.05  # after the first step
     ds = gait.double_support[walking & full].mean()

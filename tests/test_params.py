@@ -13,15 +13,15 @@ from hypothesis import strategies as st
 
 from tuner.errors import ParameterError, TunerError
 from tuner.gait import GaitParams
-from tuner.gait.params import pendulum_height
+from tuner.gait.params import THESIS_BEST_TRIAL, pendulum_height
 
 FIELDS = dataclasses.fields(GaitParams)
 NUMERIC = [f for f in FIELDS if f.metadata["range"] is not None]
 
 
-def test_defaults_are_the_thesis_best_trial():
+def test_thesis_best_trial_is_table_4_2_test_15():
     """Table 4.2 test 15 and DESIGN.md §3 (errata 2, 13)."""
-    p = GaitParams()
+    p = GaitParams.thesis_best_trial()
     assert (p.stride_length, p.step_period, p.zmp_offset, p.com_offset) == (0.104, 0.536, 0.011, 0.005)
     assert p.body_pitch == pytest.approx(math.radians(10)) and p.knee_flexion == pytest.approx(
         math.radians(40)
@@ -34,6 +34,13 @@ def test_defaults_are_the_thesis_best_trial():
     assert (p.num_steps, p.timing, p.double_support_ratio, p.swing_profile) == (20, "zmp", 0.25, "thesis")
     assert p.hip_yaw == "zero"
     assert p.speed == pytest.approx(0.104 / (2 * 0.536))
+
+
+def test_defaults_differ_from_the_thesis_only_where_documented():
+    """The defaults are the gait that walks on our model (issue 3); THESIS_BEST_TRIAL lists the rest."""
+    defaults, thesis = GaitParams().to_dict(), GaitParams.thesis_best_trial().to_dict()
+    changed = {k for k in defaults if defaults[k] != thesis[k]}
+    assert changed == set(THESIS_BEST_TRIAL)
 
 
 @pytest.mark.parametrize("f", FIELDS, ids=[f.name for f in FIELDS])

@@ -16,6 +16,12 @@ from tuner import darwin
 from tuner.errors import ParameterError
 from tuner.gait import GaitParams, Walker, ik, plan
 
+
+def thesis_params(**changes) -> GaitParams:
+    """These tests pin the controller as printed: the thesis' best trial, with ``changes``."""
+    return replace(GaitParams.thesis_best_trial(), **changes)
+
+
 ANKLE_Z = darwin.ANKLE_TO_SOLE
 MAX_STEP = 0.12
 """Largest servo move in one 8 ms tick of a sound plan (the thesis swing lifts a knee ~0.07 rad/tick); rad."""
@@ -23,7 +29,7 @@ MAX_STEP = 0.12
 
 @pytest.fixture(scope="module")
 def gait():
-    return plan(GaitParams())
+    return plan(thesis_params())
 
 
 def test_default_plan_is_complete_buildable_and_finite(gait):
@@ -42,7 +48,7 @@ def test_default_plan_is_complete_buildable_and_finite(gait):
 
 def test_plan_is_the_finite_walker(gait):
     """One machinery: the per-tick frames of Walker(endless=False) are the plan's rows."""
-    frames = list(Walker(GaitParams(), endless=False))
+    frames = list(Walker(thesis_params(), endless=False))
     assert len(frames) == gait.t.shape[0]
     np.testing.assert_array_equal(np.array([f.q for f in frames]), gait.q)
     np.testing.assert_array_equal(np.array([f.zmp_plan for f in frames]), gait.zmp_plan)
@@ -110,7 +116,7 @@ def test_knee_flexion_controller_returns_each_stance_knee_to_its_goal(gait):
 
 
 def test_endless_walker_changes_parameters_at_the_next_step_and_stops_cleanly():
-    p = GaitParams()
+    p = thesis_params()
     walker = Walker(p)
     chunks = []
     for chunk in walker.chunks():
@@ -137,32 +143,32 @@ def test_endless_walker_changes_parameters_at_the_next_step_and_stops_cleanly():
 
 def test_walker_refuses_a_new_sample_time():
     with pytest.raises(ParameterError, match="sample_time"):
-        Walker(GaitParams()).set_params(GaitParams(sample_time=0.01))
+        Walker(thesis_params()).set_params(thesis_params(sample_time=0.01))
 
 
 def test_stop_before_the_first_step_still_walks_a_clean_two_step_stop():
-    walker = Walker(GaitParams())
+    walker = Walker(thesis_params())
     walker.stop()
     kinds = [c.step.kind for c in walker.chunks()]
     assert kinds == ["start", "first", "close", "stand"]
 
 
 def test_unreachable_gait_is_reported_not_nan():
-    gait = plan(GaitParams(knee_flexion=math.radians(5), num_steps=6))
+    gait = plan(thesis_params(knee_flexion=math.radians(5), num_steps=6))
     assert not gait.buildable and np.all(np.isfinite(gait.q))
     targets = {v.target for v in gait.violations}
     assert "swing foot" in targets
     for v in gait.violations:
         assert 0 <= v.t <= gait.duration and v.shortfall > 0 and v.unit in ("m", "rad") and "step" in v.detail
     assert gait.reach_margin < 0
-    limits = plan(GaitParams(ground_clearance=0.08, knee_flexion=math.radians(80), num_steps=4))
+    limits = plan(thesis_params(ground_clearance=0.08, knee_flexion=math.radians(80), num_steps=4))
     assert any(v.target in darwin.JOINT_NAMES and v.unit == "rad" for v in limits.violations)
     assert np.all(limits.q >= darwin.LOWER_LIMITS) and np.all(limits.q <= darwin.UPPER_LIMITS)
 
 
 def test_zmp_that_never_reaches_the_sole_falls_back_to_fixed_timing():
     """A very lazy preview (huge R) never brings the planned ZMP onto the sole: say so, split by ratio."""
-    params = GaitParams(r=0.1, num_steps=4)
+    params = thesis_params(r=0.1, num_steps=4)
     chunks = list(Walker(params, endless=False).chunks())
     missed = [c for c in chunks if any(v.target == "support foot" for v in c.violations)]
     assert len(missed) >= 2
@@ -190,7 +196,7 @@ def test_zmp_that_never_reaches_the_sole_falls_back_to_fixed_timing():
     ],
 )
 def test_other_gaits_plan_cleanly(kw):
-    gait = plan(GaitParams(num_steps=6, **kw))
+    gait = plan(thesis_params(num_steps=6, **kw))
     assert gait.buildable and np.all(np.isfinite(gait.q))
     assert np.abs(np.diff(gait.q, axis=0)).max() < MAX_STEP
 
@@ -200,7 +206,7 @@ def test_smooth_profile_starts_the_swing_leg_from_rest():
     lift_speed = {}
     for profile in ("thesis", "smooth"):
         moves = []
-        for c in Walker(GaitParams(swing_profile=profile, num_steps=6), endless=False).chunks():
+        for c in Walker(thesis_params(swing_profile=profile, num_steps=6), endless=False).chunks():
             if c.step.kind == "walk":
                 knee = ik.leg_angles(c.q[c.lift : c.lift + 2], -c.step.stance)[:, ik.KNEE]
                 moves.append(abs(knee[1] - knee[0]) / 0.008)
@@ -225,7 +231,7 @@ def test_any_valid_parameters_plan_without_nan(
     sx, sy, period, delta, pitch, knee, clearance, timing, profile, yaw
 ):
     """Never NaN, never past a joint limit, one footprint per swing step, and every problem reported."""
-    p = GaitParams(
+    p = thesis_params(
         stride_length=sx,
         stride_width=sy,
         step_period=period,

@@ -1,11 +1,14 @@
 """Every walking-controller parameter of the thesis in one frozen dataclass (SI units, angles in rad).
 
-The defaults are the thesis' best trial (Table 4.2, test 15; DESIGN.md §3) with the errata applied:
-the first half step lasts 0.8 s like T0 (errata 13), z_c is the pendulum height h_p at θkf = 40°
-(errata 2), and the swing parameters c_g and α, which the thesis never gives, are sane starts
-(errata 5). Each field carries ``metadata = {"doc", "unit", "range"}`` so the CLI and the UI can
-build their inputs from :func:`dataclasses.fields`; string fields carry ``"choices"`` instead of
-a numeric range (their ``"range"`` is ``None``).
+The defaults are a gait that walks on our MuJoCo model in every run of the perturbation set;
+:meth:`GaitParams.thesis_best_trial` is the thesis' best trial (Table 4.2, test 15; DESIGN.md §3)
+and :data:`THESIS_BEST_TRIAL` lists where the two differ. Both apply the errata: the first half step
+lasts 0.8 s like T0 (errata 13), z_c is the pendulum height h_p at θkf = 40° (errata 2), and the
+swing parameters c_g and α, which the thesis never gives, are sane starts (errata 5).
+
+Each field carries ``metadata = {"doc", "unit", "range"}`` so the CLI and the UI can build their
+inputs from :func:`dataclasses.fields`; string fields carry ``"choices"`` instead of a numeric range
+(their ``"range"`` is ``None``).
 """
 
 from __future__ import annotations
@@ -45,7 +48,7 @@ class GaitParams:
     """The parameters of one gait; change one with :func:`dataclasses.replace` (validated again)."""
 
     stride_length: float = _num(
-        0.104,
+        0.09,
         "Stride length S_x: how far the swing foot moves forward per step (thesis S_i,x; walking speed "
         "is S_x/(2T)); m",
         "m",
@@ -60,7 +63,7 @@ class GaitParams:
         -0.04,
         0.04,
     )
-    step_period: float = _num(0.536, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
+    step_period: float = _num(0.62, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
     init_period: float = _num(
         0.8,
         "Initialisation period T0: double support that shifts the ZMP onto the left foot (S0); s",
@@ -82,21 +85,21 @@ class GaitParams:
         1000,
     )
     zmp_offset: float = _num(
-        0.011,
+        0.014,
         "ZMP reference offset δ towards the outer side of the stance foot (Eq. 3.5); m",
         "m",
         -0.02,
         0.03,
     )
     body_pitch: float = _num(
-        10.0 * _DEG,
+        18.0 * _DEG,
         "Desired body pitch θbp_d, positive leans forward (Eq. 3.42); rad",
         "rad",
         -20 * _DEG,
         30 * _DEG,
     )
     com_offset: float = _num(
-        0.005,
+        0.002,
         "CoM offset ν added to the CoM trajectory in y, positive = left (Eq. 3.45); m",
         "m",
         -0.03,
@@ -112,7 +115,7 @@ class GaitParams:
         0.05, "Body pitch gain K_bp, per tick (Eq. 3.43; 0.05 ≈ 156 ms time constant); 1", "1", 0.0, 1.0
     )
     ground_clearance: float = _num(
-        0.025,
+        0.028,
         "Ground clearance c_g: swing ankle height in midswing (§2.3; not given in the thesis); m",
         "m",
         0.0,
@@ -142,13 +145,13 @@ class GaitParams:
         0.5,
     )
     timing: str = _choice(
-        "zmp",
+        "fixed",
         "DS/SS split: 'zmp' = where the planned ZMP enters/leaves the stance sole (Eq. 3.47), 'fixed' = "
         "double_support_ratio",
         ("zmp", "fixed"),
     )
     double_support_ratio: float = _num(
-        0.25,
+        0.3,
         "Share of each step in double support when timing='fixed' (half before, half after); 1",
         "1",
         0.0,
@@ -162,7 +165,7 @@ class GaitParams:
     )
 
     hip_yaw: str = _choice(
-        "zero",
+        "level",
         "Hip yaw: 'zero' = held at 0 as in the thesis (the torso yaws ~3° per step as a by-product), 'level' "
         "= used to keep torso and swing sole square to the stance foot",
         ("zero", "level"),
@@ -220,7 +223,29 @@ class GaitParams:
         """A JSON-safe mapping of every field (the inverse of :meth:`from_dict`)."""
         return dataclasses.asdict(self)
 
+    @classmethod
+    def thesis_best_trial(cls) -> GaitParams:
+        """The thesis' best trial (Table 4.2, test 15; DESIGN.md §3), hip yaw held at 0 and the ZMP
+        timing rule (Eq. 3.47) — the controller exactly as printed, with the errata applied."""
+        return cls(**THESIS_BEST_TRIAL)
+
     @property
     def speed(self) -> float:
         """Nominal walking speed S_x/(2T): the body moves half a stride per step; m/s."""
         return self.stride_length / (2.0 * self.step_period)
+
+
+THESIS_BEST_TRIAL: dict[str, Any] = {
+    "stride_length": 0.104,
+    "step_period": 0.536,
+    "zmp_offset": 0.011,
+    "body_pitch": 10.0 * _DEG,
+    "com_offset": 0.005,
+    "ground_clearance": 0.025,
+    "timing": "zmp",
+    "double_support_ratio": 0.25,
+    "hip_yaw": "zero",
+}
+"""Where the defaults differ from the thesis' best trial. On our MuJoCo model that trial walks 0 of
+9 perturbed runs (the swing foot drags; soft servos fall backward), so the defaults are the set that
+walks 9 of 9 (tools/search_default_gait.py; the sim issue's closing note has the evidence)."""
