@@ -1,0 +1,665 @@
+"""Tuning sessions recorded to rerun: every trial, for review after the session (DESIGN.md §7).
+
+A tuning session is an experiment; people come back the next day, compare trials, and show a colleague
+why a gait fell. One :class:`Recording` writes one ``.rrd`` file (default ``sessions/<date_time>.rrd``,
+:func:`session_path`) that the rerun viewer replays: ``rerun file.rrd`` or ``gait-tuner review``.
+
+Entity layout — every trial gets its own subtree, so no trial overwrites another's replay:
+
+``world/trial_NNN/…`` (3D)
+    ``robot/<body>`` the simulated body poses (``Transform3D`` columns, xyzw, every ``REPLAY_EVERY``
+    ticks) and, static on the same entity, the body's shapes (boxes, capsules, spheres, cylinders from
+    :func:`tuner.sim.body_geometry`, in the body frame), logged once per lane;
+    ``footprints`` (planned soles), ``support`` (the support polygon per tick), ``cop``, ``zmp_ref`` and
+    ``com`` points per tick, ``com_path`` / ``com_path_planned`` lines. Each trial walks in its own lane,
+    ``LANE_SPACING`` to the right of the one before (a static lane offset on ``world/trial_NNN``; the data
+    under it stays in world coordinates), so playing ``sim_time`` races all trials side by side and the
+    one that fell stands out. Hide lanes in the viewer's blueprint panel to focus on some.
+``plots/zmp_x|zmp_y/trial_NNN/<series>``, ``plots/com/trial_NNN/x|y|z/<series>``
+    the planned ZMP reference, the planned (cart-table, thesis Eq. 2.11) ZMP, the measured CoP (Eq. 1.1,
+    only ticks with foot contact), the multibody ZMP (App. A.2) and the planned and simulated CoM, as
+    scalar series: one plot per quantity overlays the trials, so trial 3's CoP can be compared with
+    trial 5's; click a ``trial_NNN`` to hide it.
+``notes``
+    one markdown document per trial (verdict, robustness, parameters; "Accepted as …" once accepted)
+    on the ``trial`` timeline: the viewer shows one document at a time, so scrub ``trial`` to read them.
+``history/params/<field>``, ``history/metrics/<name>``
+    one scalar per trial on the ``trial`` timeline: how each parameter and metric moved over the session.
+``session/log``, ``session/accepted``
+    a text log line per trial / deployment, and a marker per accepted gait, on the ``trial`` timeline
+    (and at ``sim_time`` 0, so the log reads in full while replaying).
+``deploy/deploy_NNN/…``
+    a deployment to the robot on ``deploy_time`` (s since it started): the goals streamed per joint,
+    the servo positions read back, accelerometer, gyro, voltage, events, and the outcome.
+
+Timelines: ``sim_time`` (duration, restarting at 0 for every trial: trials are compared at equal
+times) and ``trial`` (sequence, the trial index 1, 2, …). Body poses carry both, so on the ``trial``
+timeline each lane shows where its robot ended. Why subtrees rather than one ``world/robot`` whose
+``sim_time`` restarts per trial: rerun answers "the pose at time t" with the latest row at or before
+t, so a shared entity would mix the last-logged trial with the tail of any longer earlier one, and a
+shared plot line would zig-zag between trials. Everything is bulk-logged with ``send_columns`` on a
+background writer that flushes the file after each trial, so a crash or a killed server keeps every
+trial logged more than a few tens of milliseconds before it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as _dt
+import json
+import os
+import queue
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Iterable
+from pathlib import Path
+from types import TracebackType
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from tuner import darwin
+from tuner.errors import FileFormatError, TunerError
+
+if TYPE_CHECKING:
+    from tuner.robot.deploy import DeployLog
+    from tuner.sim import SimResult
+    from tuner.sim.model import BodyGeometry, ModelVariant
+
+APPLICATION_ID = "darwin_gait_tuner"
+LANE_SPACING = 0.4
+"""Lateral distance between the lanes of consecutive trials in the 3D view; m."""
+REPLAY_EVERY = 2
+"""Body poses are logged every this many ticks (2 × 8 ms = 62.5 Hz, smooth to the eye): they are
+two thirds of a trial's bytes and of the writer's work; every plotted series keeps every tick; count."""
+_RRD_MAGIC = b"RRF"
+_WEB_VIEWER_URL = "http://localhost:9090/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A9876%2Fproxy"
+"""Where ``rerun --web-viewer`` (default ports: 9090 web, 9876 gRPC) serves a recording."""
+_SOLID = rr.components.FillMode.Solid
+
+# Series styling (name shown in the legend, colour, line width in UI points).
+_GREY, _BLUE, _RED, _GREEN, _ORANGE, _PURPLE = (
+    (150, 150, 150),
+    (40, 110, 220),
+    (220, 50, 40),
+    (40, 170, 80),
+    (240, 150, 20),
+    (150, 70, 200),
+)
+_STYLE = {
+    "zmp_ref": ("ZMP reference", _GREY, 1.5),
+    "zmp_plan": ("planned ZMP (cart-table)", _BLUE, 1.5),
+    "cop": ("measured CoP", _RED, 1.0),
+    "zmp_multibody": ("multibody ZMP", _GREEN, 1.0),
+    "com_plan": ("planned CoM", _PURPLE, 1.5),
+    "com": ("simulated CoM", _ORANGE, 1.5),
+}
+_SIDE_COLOR = {1: (60, 120, 230, 110), -1: (230, 80, 60, 110)}
+
+
+class RecordingError(TunerError):
+    """A session recording cannot be written (bad path, unwritable folder, closed, unknown trial)."""
+
+
+class RecordingNotFoundError(RecordingError, FileNotFoundError):
+    """There is no recording to review at the named path or in the sessions folder."""
+
+
+def session_path(sessions_dir: Path) -> Path:
+    """``sessions_dir/<YYYY-mm-dd_HH-MM-SS>.rrd`` for a session starting now (``_2``, ``_3`` … if taken)."""
+    stem = _dt.datetime.now().strftime("%Y-%m-%d_%H-%M-%S")
+    path = Path(sessions_dir) / f"{stem}.rrd"
+    n = 2
+    while path.exists():
+        path = Path(sessions_dir) / f"{stem}_{n}.rrd"
+        n += 1
+    return path
+
+
+def blueprint() -> rrb.Blueprint:
+    """The layout the viewer opens on: the 3D replay, ZMP x / ZMP y / CoM plots, the session log."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial3DView(origin="world", name="Robot (one lane per trial)"),
+                rrb.Tabs(
+                    rrb.TextLogView(origin="session", name="Session log"),
+                    rrb.TimeSeriesView(origin="history/metrics", name="Metrics per trial"),
+                    rrb.TimeSeriesView(origin="history/params", name="Parameters per trial"),
+                    rrb.TextDocumentView(origin="notes", name="Trial notes (trial timeline)"),
+                    rrb.TimeSeriesView(origin="deploy", name="Deployments"),
+                ),
+                row_shares=[3, 1],
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin="plots/zmp_x", name="ZMP x (forward)"),
+                rrb.TimeSeriesView(origin="plots/zmp_y", name="ZMP y (lateral)"),
+                rrb.TimeSeriesView(origin="plots/com", name="CoM"),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(timeline="sim_time", expanded=True),
+        collapse_panels=False,
+    )
+
+
+def _xyzw(quat_wxyz: np.ndarray) -> np.ndarray:
+    """MuJoCo/viser wxyz quaternions -> rerun's xyzw (DESIGN.md §2), any leading shape."""
+    return np.concatenate([quat_wxyz[..., 1:], quat_wxyz[..., :1]], axis=-1)
+
+
+def _on_floor(xy: np.ndarray, height: float = 0.003) -> np.ndarray:
+    """Floor points (n, 2) -> (n, 3) just above the floor, so they are not hidden in it; m."""
+    return np.column_stack([xy, np.full(len(xy), height)])
+
+
+def _z_axis(quat_wxyz: np.ndarray) -> np.ndarray:
+    """The rotated +z axis of each quaternion (n, 4) wxyz -> (n, 3)."""
+    w, x, y, z = quat_wxyz.T
+    return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
+
+
+def _geometry_archetypes(
+    kind: str, size: np.ndarray, pos: np.ndarray, quat: np.ndarray, rgba: np.ndarray
+) -> rr.AsComponents:
+    """One rerun archetype for all geoms of one kind of a body (MuJoCo sizes: half sizes / half lengths).
+
+    rerun capsules run from their translation along +z for ``length``; MuJoCo's are centred on ``pos``.
+    """
+    colors = np.clip(np.rint(rgba * 255), 0, 255).astype(np.uint8)
+    q = _xyzw(quat)
+    if kind == "box":
+        return rr.Boxes3D(half_sizes=size, centers=pos, quaternions=q, colors=colors, fill_mode=_SOLID)
+    if kind == "sphere":
+        return rr.Ellipsoids3D(
+            half_sizes=np.repeat(size[:, :1], 3, axis=1),
+            centers=pos,
+            quaternions=q,
+            colors=colors,
+            fill_mode=_SOLID,
+        )
+    if kind == "capsule":
+        return rr.Capsules3D(
+            lengths=2 * size[:, 1],
+            radii=size[:, 0],
+            translations=pos - _z_axis(quat) * size[:, 1:2],
+            quaternions=q,
+            colors=colors,
+            fill_mode=_SOLID,
+        )
+    if kind == "cylinder":
+        return rr.Cylinders3D(
+            lengths=2 * size[:, 1],
+            radii=size[:, 0],
+            centers=pos,
+            quaternions=q,
+            colors=colors,
+            fill_mode=_SOLID,
+        )
+    raise RecordingError(f"cannot draw a {kind!r} geom; allowed kinds: box, sphere, capsule, cylinder")
+
+
+def _robot_shapes(bodies: tuple[BodyGeometry, ...]) -> tuple[tuple[str, tuple[rr.AsComponents, ...]], ...]:
+    """``(body, archetypes)``: one Boxes3D / Capsules3D / … per kind of shape the body has.
+
+    They go on the body's own entity, beside its pose: one static log per body and lane."""
+    out = []
+    for body in bodies:
+        archetypes = []
+        for kind in sorted({g.kind for g in body.geoms}):
+            geoms = [g for g in body.geoms if g.kind == kind]
+            arrays = [
+                np.array([getattr(g, a) for g in geoms], dtype=float) for a in ("size", "pos", "quat", "rgba")
+            ]
+            archetypes.append(_geometry_archetypes(kind, *arrays))
+        if archetypes:
+            out.append((body.name, tuple(archetypes)))
+    return tuple(out)
+
+
+def _log_line(stream: rr.RecordingStream, entity: str, trial: int, text: str, level: str = "INFO") -> None:
+    """One session log line at ``trial`` on the trial timeline; also at ``sim_time`` 0, so that the log
+    reads in full while replaying on ``sim_time`` (the viewer shows only rows on the active timeline)."""
+    stream.send_columns(
+        entity,
+        indexes=[rr.TimeColumn("trial", sequence=[trial]), rr.TimeColumn("sim_time", duration=[0.0])],
+        columns=rr.TextLog.columns(text=[text], level=[level]),
+    )
+
+
+def _log_notes(stream: rr.RecordingStream, trial: int, text: str) -> None:
+    """A trial's notes at ``trial`` on the trial timeline (a later row for the same trial replaces it)."""
+    stream.send_columns(
+        "notes",
+        indexes=[rr.TimeColumn("trial", sequence=[trial])],
+        columns=rr.TextDocument.columns(text=[text], media_type=["text/markdown"]),
+    )
+
+
+def _numeric_items(values: dict[str, Any]) -> list[tuple[str, float]]:
+    """The entries of a dict that plot as one scalar (numbers and booleans; not None, text or lists)."""
+    return [(k, float(v)) for k, v in values.items() if isinstance(v, bool | int | float) and np.isfinite(v)]
+
+
+def _params_markdown(params: Any) -> str:
+    """A GaitParams as a markdown table with each field's unit (from the field metadata)."""
+    rows = ["| parameter | value | unit |", "|---|---|---|"]
+    for f in dataclasses.fields(params):
+        value = getattr(params, f.name)
+        shown = f"{value:.6g}" if isinstance(value, float) else str(value)
+        rows.append(f"| `{f.name}` | {shown} | {f.metadata.get('unit', '')} |")
+    return "\n".join(rows)
+
+
+class Recording:
+    """One tuning session written to one ``.rrd`` file; ``Recording(None)`` records nothing.
+
+    Writing happens on a background thread, so :meth:`log_trial` returns at once (the UI calls it from
+    its re-evaluation worker) and the next plan + simulate is not held up. The writer's own work
+    (turning a trial into rerun columns, compressing, writing) is about 20–30 ms of CPU for a 20-step
+    trial, a few to ten percent of simulating it (``benchmarks/bench_recording.py``), and overlaps the
+    next re-evaluation. The writer flushes the file after every trial; :meth:`flush` waits for it, and
+    :meth:`close` (or the ``with`` block) drains it. An existing file at ``path`` is replaced
+    (:func:`session_path` never names an existing one). Thread-safe; uses its own
+    ``rr.RecordingStream`` (not rerun's global one), so several can be open at once.
+    """
+
+    def __init__(self, path: Path | str | None) -> None:
+        self.path = None if path is None else Path(path)
+        self._lock = threading.Lock()
+        self._trials = 0
+        self._deployments = 0
+        self._closed = False
+        self._failure: BaseException | None = None
+        self._stream: rr.RecordingStream | None = None
+        # Used by the writer thread only:
+        self._shapes: dict[ModelVariant, tuple[tuple[str, tuple[rr.AsComponents, ...]], ...]] = {}
+        self._notes: dict[int, str] = {}
+        if self.path is None:
+            return
+        if self.path.suffix != ".rrd":
+            raise RecordingError(f"a recording is a .rrd file; got {self.path}")
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            stream = rr.RecordingStream(APPLICATION_ID)
+            stream.save(self.path, default_blueprint=blueprint())
+            stream.send_recording_name(self.path.stem)
+        except (OSError, RuntimeError) as exc:
+            raise RecordingError(f"cannot write the recording {self.path}: {exc}") from exc
+        stream.set_log_tick_enabled(False)
+        stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+        stream.flush()
+        self._stream = stream
+        self._jobs: queue.Queue[Callable[[], None] | None] = queue.Queue()
+        self._writer = threading.Thread(
+            target=self._write_jobs, name=f"recording {self.path.name}", daemon=True
+        )
+        self._writer.start()
+
+    @property
+    def enabled(self) -> bool:
+        """Whether anything is written (False for ``Recording(None)`` and after :meth:`close`)."""
+        return self._stream is not None and not self._closed
+
+    def __enter__(self) -> Recording:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    def log_trial(self, result: SimResult, robustness: dict[str, Any] | None = None) -> int:
+        """Append one simulated trial (its gait, parameters, verdict, series and replay); its index 1, 2, ….
+
+        ``robustness`` is ``RobustnessReport.to_dict()`` when the gait was also judged over the
+        perturbation set. Returns at once; the writer flushes the trial to disk a few tens of ms later.
+        """
+        with self._lock:
+            self._check_usable()
+            self._trials += 1
+            trial = self._trials
+            self._submit(lambda: self._write_trial(trial, result, robustness))
+        return trial
+
+    def mark_accepted(self, trial: int, name: str) -> None:
+        """Mark a logged trial's gait as accepted (saved) under ``name``, on the ``trial`` timeline."""
+        with self._lock:
+            self._check_usable()
+            if not 1 <= trial <= self._trials:
+                raise RecordingError(f"trial {trial} was not logged; logged trials are 1..{self._trials}")
+            self._submit(lambda: self._write_accepted(trial, name))
+
+    def log_deployment(self, log: DeployLog) -> int:
+        """Append one deployment to the robot under ``deploy/deploy_NNN`` on ``deploy_time``; its index."""
+        with self._lock:
+            self._check_usable()
+            self._deployments += 1
+            index, trial = self._deployments, self._trials
+            self._submit(lambda: _log_deployment(self._stream, index, trial, log))
+        return index
+
+    def flush(self) -> None:
+        """Wait until everything logged so far is written and flushed to the file."""
+        if self._stream is not None:
+            self._jobs.join()
+        self._raise_failure()
+
+    def close(self) -> None:
+        """Write what is queued, then close the file (it stays readable without this, up to the last
+        trial the writer flushed)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if self._stream is not None:
+            self._jobs.put(None)
+            self._writer.join()
+            self._stream.flush()
+            self._stream.disconnect()
+        self._raise_failure()
+
+    def _submit(self, job: Callable[[], None]) -> None:
+        if self._stream is not None:
+            self._jobs.put(job)
+
+    def _check_usable(self) -> None:
+        """Refuse to log after :meth:`close` (it would be silently lost) or after the writer failed."""
+        if self._closed:
+            raise RecordingError(f"the recording {self.path} is closed; nothing more can be logged to it")
+        self._raise_failure()
+
+    def _raise_failure(self) -> None:
+        if self._failure is not None:
+            raise RecordingError(
+                f"writing the recording {self.path} failed: {self._failure}"
+            ) from self._failure
+
+    def _write_jobs(self) -> None:
+        """The writer thread: one job per logged item, in order, each followed by a flush to disk."""
+        while (job := self._jobs.get()) is not None:
+            try:
+                if self._failure is None:
+                    job()
+                    self._stream.flush()
+            except Exception as exc:  # reported to the caller by the next call (see _check_usable)
+                self._failure = exc
+            finally:
+                self._jobs.task_done()
+        self._jobs.task_done()
+
+    def _write_trial(self, trial: int, result: SimResult, robustness: dict[str, Any] | None) -> None:
+        shapes = self._shapes.get(result.variant)
+        if shapes is None:
+            from tuner.sim import body_geometry, load_model
+
+            shapes = self._shapes[result.variant] = _robot_shapes(body_geometry(load_model(result.variant)))
+        self._notes[trial] = _TrialWriter(self._stream, trial, shapes).write(result, robustness)
+
+    def _write_accepted(self, trial: int, name: str) -> None:
+        stamp = _dt.datetime.now().isoformat(timespec="seconds")
+        self._notes[trial] = f"**Accepted** as `{name}` at {stamp}\n\n{self._notes[trial]}"
+        _log_notes(self._stream, trial, self._notes[trial])
+        _log_line(self._stream, "session/accepted", trial, f"accepted trial {trial} as {name!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class _TrialWriter:
+    """Writes one trial's entities (see the module docstring for the layout)."""
+
+    stream: rr.RecordingStream
+    trial: int
+    geometry: tuple[tuple[str, tuple[rr.AsComponents, ...]], ...]
+    """``(body, archetypes)`` of every body's shapes, from :func:`_robot_shapes`."""
+
+    @property
+    def tag(self) -> str:
+        return f"trial_{self.trial:03d}"
+
+    def write(self, result: SimResult, robustness: dict[str, Any] | None) -> str:
+        """Log everything about the trial; its notes (markdown) are returned for ``mark_accepted``."""
+        self._replay(result)
+        self._plots(result)
+        self._history(result, robustness)
+        return self._notes(result, robustness)
+
+    def _columns(
+        self, path: str, t: np.ndarray, columns: Iterable[rr.ComponentColumn], *, with_trial: bool = False
+    ) -> None:
+        """``send_columns`` on ``sim_time`` (and ``trial``); nothing for an empty series."""
+        if len(t) == 0:
+            return
+        indexes = [rr.TimeColumn("sim_time", duration=t)]
+        if with_trial:
+            indexes.append(rr.TimeColumn("trial", sequence=np.full(len(t), self.trial)))
+        self.stream.send_columns(path, indexes=indexes, columns=columns)
+
+    def _replay(self, result: SimResult) -> None:
+        from tuner.sim.model import BODY_NAMES
+
+        s, lane, gait = self.stream, f"world/{self.tag}", result.gait
+        s.log(lane, rr.Transform3D(translation=[0.0, -LANE_SPACING * (self.trial - 1), 0.0]), static=True)
+        ticks = slice(None, None, REPLAY_EVERY)
+        quat = _xyzw(np.asarray(result.body_quat[ticks]))
+        for b, body in enumerate(BODY_NAMES):
+            self._columns(
+                f"{lane}/robot/{body}",
+                result.t[ticks],
+                rr.Transform3D.columns(translation=result.body_pos[ticks, b], quaternion=quat[:, b]),
+                with_trial=True,
+            )
+        for body, shapes in self.geometry:
+            s.log(f"{lane}/robot/{body}", *shapes, static=True)
+
+        feet = np.asarray(gait.footprints, dtype=float).reshape(-1, 4)
+        side = np.where(feet[:, 2] > 0, 1, -1)
+        centre = np.column_stack(
+            [
+                feet[:, 0] + (darwin.FOOT_FRONT - darwin.FOOT_LENGTH / 2),
+                feet[:, 1] + side * (darwin.FOOT_OUTER - darwin.FOOT_WIDTH / 2),
+                np.full(len(feet), 0.001),
+            ]
+        )
+        s.log(
+            f"{lane}/footprints",
+            rr.Boxes3D(
+                centers=centre,
+                half_sizes=[[darwin.FOOT_LENGTH / 2, darwin.FOOT_WIDTH / 2, 0.001]] * len(feet),
+                colors=[_SIDE_COLOR[int(v)] for v in side],
+                fill_mode=_SOLID,
+            ),
+            static=True,
+        )
+
+        # Per tick on sim_time; colour and size are static per entity (one value, not one per row).
+        count = np.asarray(result.support_count)
+        has = count > 0
+        ring = np.concatenate([result.support_polygon, result.support_polygon[:, :1]], axis=1)[has]
+        ring = np.concatenate([ring, np.full((*ring.shape[:2], 1), 0.002)], axis=2)  # just above the floor
+        s.log(
+            f"{lane}/support", rr.LineStrips3D.from_fields(colors=[(40, 40, 40)], radii=[-2.0]), static=True
+        )
+        self._columns(
+            f"{lane}/support", result.t, rr.LineStrips3D.columns(strips=ring).partition(has.astype(int))
+        )
+        valid = np.asarray(result.cop_valid, dtype=bool) & np.isfinite(result.cop).all(axis=1)
+        for name, t, positions, present, color, radius in (
+            ("cop", result.t, _on_floor(result.cop[valid]), valid, _RED, -5.0),
+            ("zmp_ref", gait.t, _on_floor(gait.zmp_ref), None, _GREY, -5.0),
+            ("com", result.t, result.com, None, _ORANGE, -6.0),
+        ):
+            s.log(f"{lane}/{name}", rr.Points3D.from_fields(colors=[color], radii=[radius]), static=True)
+            points = rr.Points3D.columns(positions=positions)
+            self._columns(
+                f"{lane}/{name}", t, points if present is None else points.partition(present.astype(int))
+            )
+        for name, path, color in (("com_path", result.com, _ORANGE), ("com_path_planned", gait.com, _PURPLE)):
+            if len(path) > 1:
+                strip = np.asarray(path, dtype=np.float32)[None]
+                s.log(f"{lane}/{name}", rr.LineStrips3D(strip, colors=[color], radii=[-1.5]), static=True)
+
+    def _series(
+        self,
+        path: str,
+        key: str,
+        t: np.ndarray,
+        values: np.ndarray,
+        mask: np.ndarray | None = None,
+        axis: str = "",
+    ) -> None:
+        """One scalar series with its legend name and colour (static styling, bulk values)."""
+        keep = np.isfinite(values) if mask is None else mask & np.isfinite(values)
+        name, color, width = _STYLE[key]
+        self.stream.log(
+            path, rr.SeriesLines(names=f"{name} {axis}".strip(), colors=color, widths=width), static=True
+        )
+        self._columns(path, t[keep], rr.Scalars.columns(scalars=values[keep]))
+
+    def _plots(self, result: SimResult) -> None:
+        gait = result.gait
+        valid = np.asarray(result.cop_valid, dtype=bool)
+        for axis, label in ((0, "zmp_x"), (1, "zmp_y")):
+            root = f"plots/{label}/{self.tag}"
+            self._series(f"{root}/zmp_ref", "zmp_ref", gait.t, gait.zmp_ref[:, axis])
+            self._series(f"{root}/zmp_plan", "zmp_plan", gait.t, gait.zmp_plan[:, axis])
+            self._series(f"{root}/cop", "cop", result.t, result.cop[:, axis], valid)
+            self._series(f"{root}/zmp_multibody", "zmp_multibody", result.t, result.zmp_multibody[:, axis])
+        for axis, label in enumerate("xyz"):
+            root = f"plots/com/{self.tag}/{label}"
+            self._series(f"{root}/com_plan", "com_plan", gait.t, gait.com[:, axis], axis=label)
+            self._series(f"{root}/com", "com", result.t, result.com[:, axis], axis=label)
+
+    def _notes(self, result: SimResult, robustness: dict[str, Any] | None) -> str:
+        """The trial's notes (verdict, robustness, parameters) and its session log line; the notes' text."""
+        verdict = result.verdict
+        text = f"## Trial {self.trial}\n\n### Verdict\n\n```\n{verdict.describe()}\n```\n"
+        if robustness is not None:
+            text += f"\n### Robustness\n\n```json\n{json.dumps(robustness, indent=2)}\n```\n"
+        text += f"\n### Parameters\n\n{_params_markdown(result.gait.params)}\n"
+        _log_notes(self.stream, self.trial, text)
+        headline = "; ".join(line.strip() for line in verdict.describe().splitlines()[:2])
+        level = "INFO" if verdict.walked else "WARN"
+        _log_line(self.stream, "session/log", self.trial, f"trial {self.trial}: {headline}", level)
+        return text
+
+    def _history(self, result: SimResult, robustness: dict[str, Any] | None) -> None:
+        index = [rr.TimeColumn("trial", sequence=[self.trial])]
+        groups = [("params", result.gait.params.to_dict()), ("metrics", result.verdict.to_dict())]
+        if robustness is not None:
+            groups.append(("robustness", robustness))
+        for group, values in groups:
+            for name, value in _numeric_items(values):
+                self.stream.send_columns(
+                    f"history/{group}/{name}", indexes=index, columns=rr.Scalars.columns(scalars=[value])
+                )
+
+
+def _log_deployment(stream: rr.RecordingStream, index: int, trial: int, log: DeployLog) -> None:
+    """A deployment on ``deploy_time``: goals sent, servo read-backs, IMU and voltage, events, outcome.
+
+    Sensor rows whose read failed (NaN) and servos not read on a row (-1) are left out, not plotted.
+    """
+    root = f"deploy/deploy_{index:03d}"
+    t = np.asarray(log.t, dtype=float)
+    series = [
+        ("goal_ticks", np.asarray(log.goal_ticks, dtype=float), list(darwin.JOINT_NAMES)),
+        ("accel", np.asarray(log.accel, dtype=float), ["x (g)", "y (g)", "z (g)"]),
+        ("gyro", np.asarray(log.gyro, dtype=float), ["x (°/s)", "y (°/s)", "z (°/s)"]),
+        ("voltage", np.asarray(log.voltage, dtype=float).reshape(-1, 1), ["voltage (V)"]),
+    ]
+    present = np.asarray(log.present_ticks, dtype=float)
+    present[present < 0] = np.nan  # -1 = not read on that row
+    series += [
+        (f"present_ticks/{name}", present[:, [j]], [name]) for j, name in enumerate(darwin.JOINT_NAMES)
+    ]
+    for name, values, labels in series:
+        keep = np.isfinite(values).all(axis=1)
+        if not keep.any():
+            continue
+        stream.log(f"{root}/{name}", rr.SeriesLines(names=labels), static=True)
+        stream.send_columns(
+            f"{root}/{name}",
+            indexes=[rr.TimeColumn("deploy_time", duration=t[keep])],
+            columns=rr.Scalars.columns(scalars=values[keep]),
+        )
+    events = list(log.events)
+    if 0 <= log.gait_start < len(t):
+        events.append((float(t[log.gait_start]), f"gait {log.gait_name!r} starts (row {log.gait_start})"))
+    if events:
+        times, texts = zip(*sorted(events), strict=True)
+        stream.send_columns(
+            f"{root}/events",
+            indexes=[rr.TimeColumn("deploy_time", duration=list(times))],
+            columns=rr.TextLog.columns(text=list(texts), level=["INFO"] * len(texts)),
+        )
+    summary = f"{log.gait_name!r} on {log.port}: {log.outcome}" + (f" ({log.reason})" if log.reason else "")
+    duration = f"{t[-1]:.2f} s" if len(t) else "no rows"
+    stream.log(
+        f"{root}/outcome",
+        rr.TextDocument(f"## Deployment {index}\n\n{summary}\n\n{len(t)} rows sent, {duration}"),
+        static=True,
+    )
+    _log_line(
+        stream,
+        "session/log",
+        trial,
+        f"deployment {index}: {summary}",
+        "WARN" if log.outcome == "fault" else "INFO",
+    )
+
+
+def _has_display() -> bool:
+    """Whether a native viewer window can open here (X11 or Wayland on Linux; always elsewhere)."""
+    return not sys.platform.startswith("linux") or bool(
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    )
+
+
+def _find_recording(file: Path | None, sessions_dir: Path) -> Path:
+    if file is None:
+        found = sorted(Path(sessions_dir).glob("*.rrd"), key=lambda p: p.stat().st_mtime)
+        if not found:
+            raise RecordingNotFoundError(
+                f"no recordings in {sessions_dir}/ (`gait-tuner serve` records each session there; "
+                "or name a file: gait-tuner review FILE.rrd)"
+            )
+        return found[-1]
+    file = Path(file)
+    if not file.is_file():
+        raise RecordingNotFoundError(f"no recording at {file}")
+    with file.open("rb") as fh:
+        magic = fh.read(len(_RRD_MAGIC))
+    if file.suffix != ".rrd" or magic != _RRD_MAGIC:
+        raise FileFormatError(f"{file} is not a rerun recording (a .rrd file written by the tuner or rerun)")
+    return file
+
+
+def review(file: Path | None, sessions_dir: Path) -> int:
+    """Open the named (or the newest) session recording in the rerun viewer; exit status 0.
+
+    Without a display, print how to view it instead: copy it to a machine with a display and run
+    ``rerun file.rrd``, or serve it to a browser from here with ``rerun --web-viewer file.rrd``.
+    """
+    path = _find_recording(file, sessions_dir)
+    if not _has_display():
+        print(
+            f"{path}: no display here (DISPLAY/WAYLAND_DISPLAY unset). To review it:\n"
+            f"  - copy it to a machine with a display and run:  rerun {path.name}\n"
+            f"    (the viewer comes with `pip install rerun-sdk=={rr.__version__}`), or\n"
+            f"  - serve it to a browser from here:  {sys.executable} -m rerun --web-viewer {path}\n"
+            f"    then open {_WEB_VIEWER_URL}\n"
+            "    (from another machine: ssh -L 9090:localhost:9090 -L 9876:localhost:9876 this-host)."
+        )
+        return 0
+    subprocess.Popen(
+        [sys.executable, "-m", "rerun", str(path)],
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    print(f"opening {path} in the rerun viewer (if no window appears, run: rerun {path})")
+    return 0
