@@ -71,8 +71,8 @@ def test_deploy_and_emulate_parse_without_the_simulation_stack():
                     raise ImportError(f"{name} is not on the robot")
         sys.meta_path.insert(0, Block())
         from tuner.cli import build_parser
-        build_parser(param_flags=False).parse_args(["deploy", "walk.npz", "--port", "/dev/null", "--yes"])
-        build_parser(param_flags=False).parse_args(["emulate"])
+        build_parser("deploy").parse_args(["deploy", "walk.npz", "--port", "/dev/null", "--yes"])
+        build_parser("emulate").parse_args(["emulate", "--fault", "drop:0.01"])
         import tuner.robot.deploy, tuner.robot.emulator
         print("ok")
         """

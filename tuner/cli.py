@@ -135,8 +135,16 @@ def _cmd_review(args: argparse.Namespace) -> int:
     return review(args.file, sessions_dir=args.sessions)
 
 
-def build_parser(param_flags: bool = True) -> argparse.ArgumentParser:
-    """The CLI; ``param_flags=False`` skips the GaitParams flags (and the scipy import they need)."""
+def _emulator_fault_help() -> str:
+    from tuner.robot.emulator import FAULT_HELP
+
+    return FAULT_HELP
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The CLI. Only ``plan`` and ``simulate`` get the GaitParams flags (and the scipy import they
+    need), and only ``emulate`` the emulator's help, so each command imports just what it uses."""
+    param_flags = command in ("plan", "simulate")
     parser = argparse.ArgumentParser(prog="gait-tuner", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command")
 
@@ -172,9 +180,14 @@ def build_parser(param_flags: bool = True) -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="deploy even if the simulated verdict is a fall")
     p.set_defaults(func=_cmd_deploy)
 
-    p = sub.add_parser("emulate", help="a fake CM-730 + 20 MX-28 on a pseudo-terminal")
+    p = sub.add_parser(
+        "emulate",
+        help="a fake CM-730 + 20 MX-28 on a pseudo-terminal",
+        epilog=_emulator_fault_help() if command == "emulate" else None,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("--wire-time", action="store_true", help="delay replies by their 1 Mbps wire time")
-    p.add_argument("--fault", action="append", default=[], help="inject a fault (see --fault help)")
+    p.add_argument("--fault", action="append", default=[], help="inject a fault (grammar below)")
     p.set_defaults(func=_cmd_emulate)
 
     p = sub.add_parser("review", help="open a session recording in the rerun viewer")
@@ -189,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
         argv = ["serve", *argv]
     # deploy / emulate must run on the robot's PC with only numpy + pyserial: no gait import there.
-    parser = build_parser(param_flags=argv[0] in ("plan", "simulate"))
+    parser = build_parser(argv[0])
     args = parser.parse_args(argv)
     try:
         return args.func(args)

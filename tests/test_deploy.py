@@ -1,0 +1,358 @@
+"""Deploying a gait over a real pty to the emulator: what is streamed, what is refused, how it stops."""
+
+import json
+import math
+import os
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
+from tuner.errors import FileFormatError
+from tuner.robot.deploy import (
+    GAIT_FORMAT,
+    DeployConfig,
+    Deployment,
+    DeployRefused,
+    GaitFrames,
+    check_gait,
+    connect,
+    deploy_cli,
+    list_ports,
+    load_gait,
+    ramp,
+    sync_write_packet,
+)
+from tuner.robot.devices import MX28, word, word_bytes
+from tuner.robot.emulator import Emulator
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST = DeployConfig(ramp_min_duration=0.2, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3)
+"""Short ramp, no power wait; patient timeouts (a loaded CI machine may deschedule the emulator)."""
+EMULATOR_PRIORITY = 30
+"""The in-process emulator thread answers under SCHED_RR where allowed, as hardware would."""
+MAX_TICKS_PER_TICK = FAST.speed_fraction * NO_LOAD_SPEED * FAST.period / RAD_PER_TICK + 1
+"""Largest goal change between two rows the checks allow (+1 for rounding); ticks."""
+R_KNEE, L_KNEE = JOINT_INDEX["r_knee"], JOINT_INDEX["l_knee"]
+
+
+def synthetic_gait(duration: float = 0.8, verdict: dict | None = None) -> GaitFrames:
+    """Arms and head in the walking pose, knees flexing 0.6 ± 0.2 rad at 1.25 Hz: smooth and legal."""
+    t = np.arange(0.0, duration, 0.008)
+    q = np.zeros((len(t), 20))
+    for name, angle in WALK_POSE_UPPER_BODY.items():
+        q[:, JOINT_INDEX[name]] = angle
+    q[:, R_KNEE] = 0.6 + 0.2 * np.sin(2 * np.pi * t / 0.8)
+    q[:, L_KNEE] = -q[:, R_KNEE]
+    return GaitFrames(t, q, {"walked": True} if verdict is None else verdict, "synthetic")
+
+
+@pytest.fixture
+def emulator() -> Iterator[Emulator]:
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        yield emu
+
+
+def run(
+    emulator: Emulator, frames: GaitFrames, offsets: np.ndarray | None = None, stop_after: float | None = None
+):
+    robot = connect(emulator.port, FAST)
+    try:
+        deployment = Deployment(robot, frames, offsets=offsets, config=FAST)
+        deployment.start()
+        if stop_after is not None:
+            time.sleep(stop_after)
+            deployment.stop()
+        assert deployment.wait(20.0)
+        return deployment, deployment.log
+    finally:
+        robot.close()
+
+
+def emulator_goals(emulator: Emulator) -> np.ndarray:
+    return np.array([goals for _, goals in emulator.goal_log])
+
+
+def assert_no_jump(log, emulator: Emulator, unreachable: tuple[int, ...] = ()) -> None:
+    """Consecutive streamed goals never differ by more than the speed check allows, and the
+    servos hold exactly the last row that was logged (nothing was sent after the stop).
+    ``unreachable`` columns (a muted servo) never received their goals and are not compared."""
+    assert np.abs(np.diff(log.goal_ticks, axis=0)).max() <= MAX_TICKS_PER_TICK
+    time.sleep(0.05)
+    keep = [c for c in range(20) if c not in unreachable]
+    received = emulator_goals(emulator)[:, keep]
+    np.testing.assert_array_equal(received[-1], log.goal_ticks[-1, keep])
+    np.testing.assert_array_equal(received, log.goal_ticks[: len(received), keep])
+
+
+def test_streamed_goals_are_the_gait_in_ticks_plus_offsets(emulator: Emulator) -> None:
+    frames = synthetic_gait()
+    offsets = np.arange(20) * 3 - 30
+    deployment, log = run(emulator, frames, offsets)
+    assert log.outcome == "completed", log.reason
+    assert deployment.progress == 1.0 and deployment.done
+    expected = angle_to_ticks(frames.q) + offsets
+    np.testing.assert_array_equal(log.goal_ticks[log.gait_start :], expected)
+    # What the servos received, byte for byte, is what the log says was sent.
+    np.testing.assert_array_equal(emulator_goals(emulator), log.goal_ticks)
+    # Row 0 is the present pose (the emulator's servos start at 2048); the ramp ends at frame 0.
+    np.testing.assert_array_equal(log.goal_ticks[0], np.full(20, 2048))
+    assert log.gait_start >= round(FAST.ramp_min_duration / FAST.period)
+    assert np.abs(log.goal_ticks[log.gait_start - 1] - expected[0]).max() <= MAX_TICKS_PER_TICK
+    for i, servo in emulator.servos.items():
+        assert servo.table[MX28.TORQUE_ENABLE] == 1
+        assert servo.table[MX28.P_GAIN] == (8 if i <= 6 else 32)
+        assert word(servo.table, MX28.MOVING_SPEED) == 0
+    np.testing.assert_allclose(np.nanmean(log.accel, axis=0), [0, 0, 1], atol=1e-9)
+    assert np.nanmean(log.voltage) == 12.0
+    assert np.median(np.diff(log.t[1:])) == pytest.approx(0.008, abs=5e-4)
+    assert (log.present_ticks >= 0).sum(axis=1).max() == 1  # one servo's state read per row
+    assert any("torque on" in text for _, text in log.events)
+
+
+def test_real_planned_gait_is_checked_and_deployed(emulator: Emulator) -> None:
+    gait_module = pytest.importorskip("tuner.gait")
+    gait = gait_module.plan(gait_module.GaitParams(num_steps=2))
+    frames = GaitFrames(gait.t, gait.q, {"walked": True}, "planned")
+    fastest = np.abs(np.diff(gait.q, axis=0)).max() / FAST.period
+    if fastest > FAST.speed_fraction * NO_LOAD_SPEED:  # the check must catch it, naming the joint
+        with pytest.raises(DeployRefused, match=r"rad/s\); allowed"):
+            check_gait(frames, config=FAST)
+        return
+    _, log = run(emulator, frames)
+    assert log.outcome == "completed", log.reason
+    np.testing.assert_array_equal(log.goal_ticks[log.gait_start :], angle_to_ticks(gait.q))
+
+
+def test_default_ramp_takes_two_seconds_and_respects_its_speed() -> None:
+    start, target = np.full(20, 2048), np.full(20, 2048)
+    target[12] = 2048 + 1500  # a long move stretches the ramp beyond 2 s
+    rows = ramp(start, target)
+    assert len(rows) * 0.008 >= 2.0
+    np.testing.assert_array_equal(rows[0], start)
+    peak = np.abs(np.diff(np.vstack([rows, target]), axis=0)).max() * RAD_PER_TICK / 0.008
+    rounding = RAD_PER_TICK / 0.008  # goals are whole ticks
+    assert peak <= DeployConfig().ramp_speed_fraction * NO_LOAD_SPEED * 1.01 + rounding
+    assert len(ramp(start, start + 3)) * 0.008 == pytest.approx(2.0)
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    st.lists(st.integers(0, 4095), min_size=20, max_size=20),
+    st.lists(st.integers(0, 4095), min_size=20, max_size=20),
+)
+def test_ramp_is_monotonic_and_lands_on_the_target(start: list[int], target: list[int]) -> None:
+    rows = np.vstack([ramp(np.array(start), np.array(target), FAST), target])
+    steps = np.diff(rows, axis=0) * np.sign(np.array(target) - np.array(start))
+    assert (steps >= 0).all()
+    assert np.abs(np.diff(rows, axis=0)).max() * RAD_PER_TICK / FAST.period <= (
+        FAST.ramp_speed_fraction * NO_LOAD_SPEED * 1.05 + RAD_PER_TICK / FAST.period
+    )
+
+
+def _with(frames: GaitFrames, col: int, row: int, value: float) -> GaitFrames:
+    q = frames.q.copy()
+    q[row, col] = value
+    return replace(frames, q=q)
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (
+            lambda f: _with(f, R_KNEE, 50, 2.5),
+            r"r_knee \(ID 13\) at t=0\.400 s \(frame 50\) is 2\.5000 rad.*above",
+        ),
+        (lambda f: _with(f, L_KNEE, 10, -2.3), r"l_knee \(ID 14\) at t=0\.080 s.*below its limits -2\.269"),
+        (lambda f: _with(f, 0, 7, math.nan), r"r_shoulder_pitch \(ID 1\) at t=0\.056 s \(frame 7\) is nan"),
+        (lambda f: _with(f, 0, 7, math.inf), r"is inf; every angle must be finite"),
+        (lambda f: _with(f, R_KNEE, 30, 1.2), r"r_knee \(ID 13\) moves .* rad/s\); allowed 5\.18 rad/s"),
+        (
+            lambda f: replace(f, verdict={"walked": False, "fall_time": 1.5, "fall_direction": "left"}),
+            "fell left",
+        ),
+        (lambda f: replace(f, verdict=None), "no simulated verdict"),
+        (lambda f: replace(f, q=f.q[:, :19]), r"expected \(n,\) and \(n, 20\)"),
+    ],
+)
+def test_refusals_name_the_problem(change, match: str) -> None:
+    with pytest.raises(DeployRefused, match=match):
+        check_gait(change(synthetic_gait()))
+
+
+def test_offsets_outside_the_tick_range_are_refused() -> None:
+    frames = synthetic_gait()
+    frames.q[:, 0] = math.radians(179.9)  # r_shoulder_pitch near tick 4094
+    offsets = np.zeros(20, dtype=int)
+    offsets[0] = 10
+    with pytest.raises(DeployRefused, match=r"r_shoulder_pitch \(ID 1\).*offset \+10\); allowed 0\.\.4095"):
+        check_gait(frames, offsets)
+
+
+def test_force_waives_only_the_verdict() -> None:
+    fell = replace(synthetic_gait(), verdict={"walked": False, "fall_time": 1.0})
+    assert check_gait(fell, force=True).shape == (100, 20)
+    with pytest.raises(DeployRefused, match="above its limits"):
+        check_gait(_with(fell, R_KNEE, 3, 3.0), force=True)
+
+
+def test_a_missing_servo_refuses_before_anything_moves() -> None:
+    with Emulator(faults=["mute:13"], realtime_priority=EMULATOR_PRIORITY) as emu:
+        robot = connect(emu.port, FAST)
+        try:
+            assert set(robot.missing) == {13}
+            with pytest.raises(DeployRefused, match=r"1 of 20 servos missing.*ID 13 \(r_knee\)"):
+                Deployment(robot, synthetic_gait(), config=FAST)
+        finally:
+            robot.close()
+        assert emu.goal_log == []
+
+
+def test_servo_angle_limits_are_respected(emulator: Emulator) -> None:
+    emulator.servos[13].table[MX28.CW_ANGLE_LIMIT : MX28.CW_ANGLE_LIMIT + 4] = word_bytes(2048) + word_bytes(
+        2400
+    )
+    robot = connect(emulator.port, FAST)
+    try:
+        with pytest.raises(
+            DeployRefused, match=r"r_knee \(ID 13\) needs goals .* CW/CCW limits 2048\.\.2400"
+        ):
+            Deployment(robot, synthetic_gait(), config=FAST)
+    finally:
+        robot.close()
+
+
+@pytest.mark.parametrize(
+    ("fault", "reason"),
+    [
+        ("mute:13@0.4", r"ID 13 failed 2 reads in a row"),
+        ("low-voltage:0.4", r"low voltage: \d\.\d V, minimum 10\.0 V"),
+        ("fall:0.4", r"fall: tilted \d+° forward"),
+        ("close:0.4", r"serial port lost"),
+        ("drop:0.7@0.4", r"failed 2 reads in a row: no reply|no valid CM-730 reading for 0\.3"),
+        ("corrupt:0.7@0.4", r"failed 2 reads in a row|no valid CM-730 reading for 0\.3"),
+    ],
+)
+def test_each_fault_stops_the_stream_without_a_jump(fault: str, reason: str) -> None:
+    with Emulator(faults=[fault], seed=3, realtime_priority=EMULATOR_PRIORITY) as emu:
+        _, log = run(emu, synthetic_gait(1.5))
+        assert log.outcome == "fault"
+        assert re.search(reason, log.reason), log.reason
+        assert 0.4 < log.t[-1] - log.t[0] < 1.4  # stopped soon after the fault, well before the end
+        assert "holding" not in log.reason and log.events[-1][1].startswith("fault")
+        if not fault.startswith("close"):
+            assert_no_jump(log, emu, unreachable=(12,) if fault.startswith("mute") else ())
+
+
+def test_servo_error_bits_stop_the_stream(emulator: Emulator) -> None:
+    robot = connect(emulator.port, FAST)
+    try:
+        deployment = Deployment(robot, synthetic_gait(1.5), config=FAST)
+        deployment.start()
+        time.sleep(0.4)
+        emulator.servos[5].table[MX28.MAX_VOLTAGE] = 100  # 12 V is now "out of limits" for ID 5
+        assert deployment.wait(10.0)
+    finally:
+        robot.close()
+    log = deployment.log
+    assert log.outcome == "fault"
+    assert "servo error: ID 5 reported error 0x01: input voltage out of limits" in log.reason
+    assert_no_jump(log, emulator)
+
+
+def test_list_ports_returns_device_paths() -> None:
+    assert all(isinstance(p, str) for p in list_ports())
+
+
+def test_stop_mid_stream_holds_the_last_pose(emulator: Emulator) -> None:
+    deployment, log = run(emulator, synthetic_gait(2.0), stop_after=0.6)
+    assert log.outcome == "stopped" and "stop requested" in log.reason
+    assert 0.0 < deployment.progress < 0.8
+    assert "holding the last commanded pose" in deployment.status
+    assert_no_jump(log, emulator)
+    rows = len(emulator.goal_log)
+    time.sleep(0.1)
+    assert len(emulator.goal_log) == rows  # nothing more is sent
+
+
+def test_sync_write_packet_is_the_framework_cycle() -> None:
+    packet = sync_write_packet(np.full(20, 2048) + np.arange(20))
+    assert len(packet) == 148 and packet[5:7] == bytes((26, 6))
+    assert packet[7:14] == bytes((1, 0, 0, 8, 0, 0x00, 0x08))  # ID 1: D, I, P=8 (arm), 0, goal 2048
+
+
+def _save(path: Path, frames: GaitFrames, **extra) -> Path:
+    np.savez(path, format=np.array(GAIT_FORMAT), t=frames.t, q=frames.q, params=np.array("{}"), **extra)
+    return path
+
+
+def test_load_gait_reads_t_q_and_verdict(tmp_path: Path) -> None:
+    frames = synthetic_gait()
+    path = _save(
+        tmp_path / "walk.npz", frames, verdict_json=np.array(json.dumps({"walked": True, "speed": 0.1}))
+    )
+    loaded = load_gait(path)
+    np.testing.assert_array_equal(loaded.q, frames.q)
+    assert loaded.verdict == {"walked": True, "speed": 0.1} and loaded.name == "walk"
+    assert load_gait(_save(tmp_path / "plain.npz", frames)).verdict is None
+    with pytest.raises(FileFormatError, match="walked"):
+        load_gait(_save(tmp_path / "bad.npz", frames, verdict_json=np.array("[1]")))
+    np.savez(tmp_path / "foreign.npz", t=frames.t, q=frames.q)
+    with pytest.raises(FileFormatError, match="not a saved gait"):
+        load_gait(tmp_path / "foreign.npz")
+    (tmp_path / "junk.npz").write_bytes(b"not a zip")
+    with pytest.raises(FileFormatError, match="cannot read"):
+        load_gait(tmp_path / "junk.npz")
+
+
+def test_cli_refuses_before_connecting_and_without_a_terminal(tmp_path: Path) -> None:
+    fell = _save(tmp_path / "fell.npz", synthetic_gait(), verdict_json=np.array('{"walked": false}'))
+    with pytest.raises(DeployRefused, match="fell"):
+        deploy_cli(fell, "/dev/no-such-port", None, yes=True, force=False)  # no port is ever opened
+    ok = _save(tmp_path / "ok.npz", synthetic_gait(0.2), verdict_json=np.array('{"walked": true}'))
+    with Emulator() as emu, pytest.raises(DeployRefused, match="stdin is not a terminal"):
+        deploy_cli(ok, emu.port, None, yes=False, force=False)
+
+
+BLOCKER = """
+import sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in {"mujoco", "viser", "rerun", "scipy"}:
+            raise ImportError(f"{name} must not be imported on the deploy path")
+sys.meta_path.insert(0, Block())
+import numpy as np
+import tuner.robot.deploy as deploy
+from tuner.robot import Emulator
+from tuner.robot.deploy import DeployConfig, deploy_cli
+# Defaults except patience: the emulator shares this process (and its GIL) on a loaded CI machine.
+deploy.CLI_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+with Emulator(realtime_priority=30) as emu:
+    code = deploy_cli(sys.argv[1], emu.port, sys.argv[2], yes=True, force=False)
+print("exit", code)
+"""
+
+
+def test_deploy_cli_runs_with_numpy_and_pyserial_only(tmp_path: Path) -> None:
+    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.3), verdict_json=np.array('{"walked": true}'))
+    ini = tmp_path / "config.ini"
+    ini.write_text("[Offset]\nID_13=5\n")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [sys.executable, "-c", BLOCKER, str(gait), str(ini)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "exit 0" in out.stdout and "completed" in out.stdout, out.stdout
