@@ -252,3 +252,19 @@ def test_any_valid_parameters_plan_without_nan(
     assert gait.buildable == (gait.violations == ())
     if gait.reach_margin < -1e-9:
         assert any(v.target in ("stance hip", "swing foot") for v in gait.violations)
+
+
+def test_default_plan_stays_within_the_servo_speed_limit():
+    """The deploy path refuses a plan that moves any servo faster than 0.9 × the MX-28 no-load speed in
+    a tick (tuner.robot.deploy); the defaults obey it on every joint over the whole plan (start, first
+    half step, strides, closing step, stand). The thesis trial does not: its swing knee lifts off at
+    ~9 rad/s, so the check can fail."""
+    limit = 0.9 * darwin.NO_LOAD_SPEED
+
+    def peak(params: GaitParams) -> np.ndarray:
+        return np.abs(np.diff(plan(params).q, axis=0)).max(axis=0) / params.sample_time
+
+    speeds = peak(GaitParams())
+    assert speeds.max() <= limit, dict(zip(darwin.JOINT_NAMES, speeds.round(2), strict=True))
+    assert speeds.argmax() in (darwin.JOINT_INDEX["l_knee"], darwin.JOINT_INDEX["r_knee"])
+    assert peak(thesis_params()).max() > limit

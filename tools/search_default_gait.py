@@ -2,15 +2,21 @@
 
 A small, seeded random search over the parameters the prototype found to matter (DESIGN.md §4:
 double support, ZMP offset δ, body pitch θbp, CoM offset ν, swing height and profile, period,
-stride). Each candidate is first screened on three variants (nominal and the two corners that fail
-first: soft servos with the torso CoM 5 mm back on the slippery floor, stiff servos with it 5 mm
-forward); survivors are judged by :func:`tuner.sim.evaluate_robustness` over the default 9-run set.
-Ranked by runs walked, then by the worst run's torso roll (smaller = more margin), then by the worst
-run's distance. Prints every candidate and the best parameter set as a ``GaitParams`` override dict.
+stride) and those that set the swing leg's joint speed (swing fraction α, knee flexion θkf). A
+candidate whose planned peak joint speed exceeds :data:`MAX_SPEED_FRACTION` of the MX-28 no-load
+speed is rejected before any simulation: the deploy path refuses it. The rest are first screened
+on three variants (nominal and the two corners that fail first: soft servos with the torso CoM 5 mm
+back on the slippery floor, stiff servos with it 5 mm forward); survivors are judged by
+:func:`tuner.sim.evaluate_robustness` over the default 9-run set. Ranked by runs walked, then by the
+worst run's swing drag (the share of a single support with the swing foot loaded; the sim fails a
+run above 25 %, and within the speed limit this is what fails first), then by the worst run's torso
+roll, then by the worst run's distance. Prints every candidate and the best parameter set as a
+``GaitParams`` override dict.
 
 Run: ``PYTHONPATH=. python tools/search_default_gait.py [candidates] [seed]`` (~1–3 s per candidate
-on 2 cores), or ``... verify`` to check :data:`PROPOSAL` on the default set, on a wider set and
-with each of its numbers moved by ±10 %.
+on 2 cores, ~10 s for one that reaches the 9-run set), or ``... verify`` to check :data:`PROPOSAL`:
+planned peak speed per joint, the default set, the nominal run, a wider set, and each of its numbers
+moved by ±10 % (runs walked, worst drag, peak speed against the limit).
 """
 
 from __future__ import annotations
@@ -22,39 +28,63 @@ import time
 
 import numpy as np
 
-from tuner.gait import GaitParams, plan
+from tuner.darwin import JOINT_NAMES, NO_LOAD_SPEED
+from tuner.gait import Gait, GaitParams, plan
+from tuner.sim import simulate
 from tuner.sim.robustness import evaluate_robustness, perturbation_set
 
 DEG = math.pi / 180.0
 SPACE = {
-    "body_pitch": (12 * DEG, 25 * DEG),
-    "double_support_ratio": (0.25, 0.4),
-    "zmp_offset": (0.005, 0.02),
-    "com_offset": (0.0, 0.008),
-    "ground_clearance": (0.02, 0.035),
-    "step_period": (0.5, 0.7),
-    "stride_length": (0.07, 0.104),
+    "body_pitch": (16 * DEG, 25 * DEG),
+    "double_support_ratio": (0.1, 0.2),
+    "zmp_offset": (0.015, 0.026),
+    "com_offset": (-0.002, 0.006),
+    "ground_clearance": (0.019, 0.025),
+    "swing_fraction": (0.22, 0.3),
+    "knee_flexion": (44 * DEG, 56 * DEG),
+    "step_period": (0.8, 0.95),
+    "stride_length": (0.08, 0.104),
 }
-CHOICES = {"swing_profile": ("thesis", "smooth"), "hip_yaw": ("zero", "level")}
+# Within the speed limit the "smooth" profile needs α ≈ 0.5 and then lifts too slowly: the sagging
+# stance leg lets the swing foot scuff through single support and the robot falls sideways (0 of 3
+# screened runs in every trial), so only the thesis profile is searched.
+CHOICES = {"swing_profile": ("thesis",), "hip_yaw": ("zero", "level")}
 FIXED = {"timing": "fixed"}
+MAX_SPEED_FRACTION = 0.9
+"""Planned peak joint speed allowed, as a fraction of the MX-28 no-load speed: the deploy path
+(tuner.robot.deploy, ``speed_fraction``) refuses a gait whose per-tick change is larger."""
 
 
 VARIANTS = perturbation_set()
 SCREEN = (VARIANTS[0], VARIANTS[1], VARIANTS[-1])
 
 
+def joint_speeds(gait: Gait) -> np.ndarray:
+    """Planned peak speed of each joint over the whole plan (finite differences per tick); rad/s."""
+    return np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
+
+
 def evaluate(overrides: dict) -> tuple[tuple[float, ...], str]:
     params = dataclasses.replace(GaitParams(), **FIXED, **overrides)
     gait = plan(params)
     if not gait.buildable:
-        return (-1.0, 0.0, 0.0), "unbuildable"
+        return (-30.0,), "unbuildable"
+    speeds = joint_speeds(gait)
+    if speeds.max() > MAX_SPEED_FRACTION * NO_LOAD_SPEED:
+        worst = int(np.argmax(speeds))
+        return (
+            (-20.0,),
+            f"too fast: {JOINT_NAMES[worst]} {speeds[worst]:.2f} rad/s planned "
+            f"(> {MAX_SPEED_FRACTION:g} × {NO_LOAD_SPEED} rad/s)",
+        )
     report = evaluate_robustness(gait, variants=SCREEN)
     if report.walked == len(SCREEN):
         report = evaluate_robustness(gait, nominal=None, variants=VARIANTS)
     verdicts = report.verdicts
     roll = max(max(v.torso_roll_per_step, default=math.pi) for v in verdicts)
     dist = min(v.distance / max(v.planned_distance, 1e-9) for v in verdicts)
-    score = (float(report.walked) + (0.0 if report.total == len(VARIANTS) else -10.0), -roll, dist)
+    drag = max(v.swing_drag_fraction for v in verdicts)
+    score = (float(report.walked) + (0.0 if report.total == len(VARIANTS) else -10.0), -drag, -roll, dist)
     fails = "; ".join(
         f"{var.name}: {ver.reasons[0]}"
         for var, ver in zip(report.variants, verdicts, strict=True)
@@ -62,8 +92,9 @@ def evaluate(overrides: dict) -> tuple[tuple[float, ...], str]:
     )
     return (
         score,
-        f"walked {report.walked}/{report.total}, worst roll {math.degrees(roll):.1f}°, "
-        f"min dist {dist:.2f} | {fails}",
+        f"walked {report.walked}/{report.total}, worst drag {drag:.0%}, "
+        f"worst roll {math.degrees(roll):.1f}°, min dist {dist:.2f}, peak speed {speeds.max():.2f} rad/s"
+        f" | {fails}",
     )
 
 
@@ -75,34 +106,55 @@ def sample(rng: np.random.Generator) -> dict:
 
 PROPOSAL = {
     "timing": "fixed",
-    "double_support_ratio": 0.3,
-    "body_pitch": round(18 * DEG, 4),
-    "zmp_offset": 0.014,
-    "com_offset": 0.002,
-    "ground_clearance": 0.028,
-    "step_period": 0.62,
+    "double_support_ratio": 0.13,
+    "body_pitch": 19 * DEG,
+    "zmp_offset": 0.023,
+    "com_offset": 0.001,
+    "ground_clearance": 0.022,
+    "swing_fraction": 0.25,
+    "knee_flexion": 50 * DEG,
+    "step_period": 0.9,
     "stride_length": 0.09,
     "swing_profile": "thesis",
     "hip_yaw": "level",
 }
-"""A round-numbered point in the middle of the cluster of candidates that walked 9 of 9."""
+"""A round-numbered 9-of-9 candidate within the speed limit (body pitch 18°–22° all walked 9 of 9 with
+the other numbers held; 23° walked 2 of 9)."""
+
+
+def speed_report(gait: Gait) -> str:
+    """Planned peak speed of every joint that moves faster than 1 rad/s, and the verdict on the limit."""
+    speeds = joint_speeds(gait)
+    limit = MAX_SPEED_FRACTION * NO_LOAD_SPEED
+    worst = ", ".join(f"{JOINT_NAMES[i]} {speeds[i]:.2f}" for i in np.argsort(-speeds) if speeds[i] > 1.0)
+    verdict = "within" if speeds.max() <= limit else "ABOVE"
+    return f"planned peak joint speed (rad/s): {worst}; {verdict} the limit {limit:.2f} rad/s"
 
 
 def verify(overrides: dict) -> None:
     """The proposal on the default set, on a wider set, and with each number moved ±10 %."""
     gait = plan(dataclasses.replace(GaitParams(), **overrides))
     print(gait.summary())
+    print(speed_report(gait))
     print(evaluate_robustness(gait).describe())
+    print(simulate(gait).verdict.describe())
     wide = perturbation_set(stiffness=(0.85, 1.15), friction=(0.6, 1.0), torso_com_mm=(-8.0, 8.0))
     print("wider set (kp ±15 %, μ 0.6, torso CoM ±8 mm):")
     print(evaluate_robustness(gait, variants=wide).describe())
+    limit = MAX_SPEED_FRACTION * NO_LOAD_SPEED
     for key, value in overrides.items():
         if not isinstance(value, float):
             continue
         for factor in (0.9, 1.1):
-            moved = {**overrides, key: value * factor}
-            report = evaluate_robustness(plan(dataclasses.replace(GaitParams(), **moved)))
-            print(f"  {key} × {factor}: walked {report.walked} of {report.total}", flush=True)
+            moved = plan(dataclasses.replace(GaitParams(), **{**overrides, key: value * factor}))
+            report = evaluate_robustness(moved)
+            drag = max(v.swing_drag_fraction for v in report.verdicts)
+            peak = joint_speeds(moved).max()
+            print(
+                f"  {key} × {factor}: walked {report.walked} of {report.total}, worst drag {drag:.0%}, "
+                f"peak speed {peak:.2f} rad/s{'' if peak <= limit else ' (above the limit)'}",
+                flush=True,
+            )
 
 
 def main() -> None:

@@ -282,12 +282,12 @@
     <key name="home"
       qpos="0.005 0 0.3417 1 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0"
       ctrl="0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0 0"/>
-    <!-- The default gait's first pose, tuner.gait.plan(tuner.gait.GaitParams()).q[0] (knee 40 deg,
-         10 deg body pitch, arms and head as tuner.darwin.WALK_POSE_UPPER_BODY); regenerate it when
+    <!-- The default gait's first pose, tuner.gait.plan(tuner.gait.GaitParams()).q[0] (knee 50 deg,
+         19 deg body pitch, arms and head as tuner.darwin.WALK_POSE_UPPER_BODY); regenerate it when
          the default gait changes (README "Keyframes"; tests/test_model.py checks it). -->
     <key name="walk_ready"
-      qpos="0.042517 0.002 0.322945 0.987688 0 0.156434 0 -0.843779 -0.311943 0.511381 0.721048 0.306829 -0.516495 0.003536 0.010883 -0.663244 0.698132 0.349066 0.011443 0.003536 0.010883 0.663244 -0.698132 -0.349066 0.011443 0 0.698132"
-      ctrl="-0.843779 0.721048 -0.311943 0.306829 0.511381 -0.516495 0.003536 0.003536 0.010883 0.010883 -0.663244 0.663244 0.698132 -0.698132 0.349066 -0.349066 0.011443 0.011443 0 0.698132"/>
+      qpos="0.044512 0.001 0.315985 0.986286 0 0.165048 0 -0.843779 -0.311943 0.511381 0.721048 0.306829 -0.516495 0.001931 0.005609 -0.76795 0.872665 0.436332 0.005932 0.001931 0.005609 0.76795 -0.872665 -0.436332 0.005932 0 0.698132"
+      ctrl="-0.843779 0.721048 -0.311943 0.306829 0.511381 -0.516495 0.001931 0.001931 0.005609 0.005609 -0.76795 0.76795 0.872665 -0.872665 0.436332 -0.436332 0.005932 0.005932 0 0.698132"/>
   </keyframe>
 
   <sensor>

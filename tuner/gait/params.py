@@ -63,7 +63,7 @@ class GaitParams:
         -0.04,
         0.04,
     )
-    step_period: float = _num(0.62, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
+    step_period: float = _num(0.9, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
     init_period: float = _num(
         0.8,
         "Initialisation period T0: double support that shifts the ZMP onto the left foot (S0); s",
@@ -85,28 +85,28 @@ class GaitParams:
         1000,
     )
     zmp_offset: float = _num(
-        0.014,
+        0.023,
         "ZMP reference offset δ towards the outer side of the stance foot (Eq. 3.5); m",
         "m",
         -0.02,
         0.03,
     )
     body_pitch: float = _num(
-        18.0 * _DEG,
+        19.0 * _DEG,
         "Desired body pitch θbp_d, positive leans forward (Eq. 3.42); rad",
         "rad",
         -20 * _DEG,
         30 * _DEG,
     )
     com_offset: float = _num(
-        0.002,
+        0.001,
         "CoM offset ν added to the CoM trajectory in y, positive = left (Eq. 3.45); m",
         "m",
         -0.03,
         0.03,
     )
     knee_flexion: float = _num(
-        40.0 * _DEG, "Desired stance knee flexion θkf (Eq. 3.44); rad", "rad", 5 * _DEG, 80 * _DEG
+        50.0 * _DEG, "Desired stance knee flexion θkf (Eq. 3.44); rad", "rad", 5 * _DEG, 80 * _DEG
     )
     knee_gain: float = _num(
         0.10, "Knee flexion gain K_kf, per 8 ms tick (Eq. 3.44; 0.1 ≈ 76 ms time constant); 1", "1", 0.0, 1.0
@@ -115,7 +115,7 @@ class GaitParams:
         0.05, "Body pitch gain K_bp, per tick (Eq. 3.43; 0.05 ≈ 156 ms time constant); 1", "1", 0.0, 1.0
     )
     ground_clearance: float = _num(
-        0.028,
+        0.022,
         "Ground clearance c_g: swing ankle height in midswing (§2.3; not given in the thesis); m",
         "m",
         0.0,
@@ -151,7 +151,7 @@ class GaitParams:
         ("zmp", "fixed"),
     )
     double_support_ratio: float = _num(
-        0.3,
+        0.13,
         "Share of each step in double support when timing='fixed' (half before, half after); 1",
         "1",
         0.0,
@@ -241,6 +241,7 @@ THESIS_BEST_TRIAL: dict[str, Any] = {
     "zmp_offset": 0.011,
     "body_pitch": 10.0 * _DEG,
     "com_offset": 0.005,
+    "knee_flexion": 40.0 * _DEG,
     "ground_clearance": 0.025,
     "timing": "zmp",
     "double_support_ratio": 0.25,
@@ -248,4 +249,7 @@ THESIS_BEST_TRIAL: dict[str, Any] = {
 }
 """Where the defaults differ from the thesis' best trial. On our MuJoCo model that trial walks 0 of
 9 perturbed runs (the swing foot drags; soft servos fall backward), so the defaults are the set that
-walks 9 of 9 (tools/search_default_gait.py; the sim issue's closing note has the evidence)."""
+walks 9 of 9 with every planned joint speed within 0.9 × the MX-28 no-load speed, the limit of the
+deploy path (tools/search_default_gait.py): slower steps (T = 0.9 s), a more bent knee (θkf = 50°)
+and a lower swing (c_g = 0.022 m) keep the swing knee at ≤ 4.8 rad/s (the thesis trial plans 9.1 rad/s
+at lift-off)."""

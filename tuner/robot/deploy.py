@@ -662,7 +662,7 @@ class Deployment:
             cm, state = self.robot.bus.bulk_read(entries, budget=budget)
         except BusTimeout as exc:
             cm = exc.received[0] if exc.received else None
-            error: BusError = exc
+            error: BusTimeout | ChecksumError = exc
         except ChecksumError as exc:
             error = exc
         now = time.perf_counter()
