@@ -1,0 +1,165 @@
+"""Browser tuner speed, measured in a real headless Chromium (playwright + Debian's chromium).
+
+1. Slider release -> new verdict in the browser, for the 20-step default walk: a key press moves the
+   stride slider one step; the time runs from the page's keydown event (page clock) until a
+   MutationObserver sees the new "Trial #n" in the DOM (plan + simulate + transfer + React render).
+   Also printed: from just before playwright's press, which adds the time a renderer busy with
+   software WebGL takes to even receive the key.
+   Measured with the app idle (the previous trial's perturbation set finished) and while the
+   perturbation set of the previous trial is still running. Target: median <= 0.5 s.
+2. Playback cadence: pose frames the presenter sent per second while replaying at 1x real time, the
+   jitter of their intervals (viser then coalesces updates to <= 60 messages/s per client).
+   Target: >= 30 pose updates/s without stutter.
+
+Run: PYTHONPATH=. /work/venv/bin/python benchmarks/bench_ui.py [--presses 9]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import viser
+
+from tuner.ui.app import TunerApp
+
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+]
+OBSERVER = """() => {
+  window.__verdicts = [];
+  const seen = new Set();
+  const note = (text) => {
+    const m = (text || "").match(/Trial #(\\d+)/);
+    if (m && !seen.has(m[1])) { seen.add(m[1]); window.__verdicts.push([+m[1], performance.now()]); }
+  };
+  note(document.body.innerText);
+  document.addEventListener("keydown", () => { window.__keydown = performance.now(); }, true);
+  new MutationObserver((records) => {
+    for (const r of records) {
+      note(r.target.textContent);
+      for (const n of r.addedNodes) note(n.textContent);
+    }
+  }).observe(document.body, {subtree: true, childList: true, characterData: true});
+}"""
+
+
+def chromium() -> str:
+    for path in ("/usr/lib/chromium/chromium", "/usr/bin/chromium"):
+        if Path(path).exists():
+            return path
+    raise SystemExit("no Chromium: apt-get install chromium")
+
+
+def stride_thumb(page):
+    target = page.locator("label", has_text="Stride length").first.get_attribute("for")
+    return page.locator(f'[id="{target}"] [role=slider]')
+
+
+def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool) -> tuple[list, list, list]:
+    """Latencies from the press (playwright) and from the page's keydown event to the verdict, and the
+    part of the latter that is not planning + simulation (event to server, transfer, render); s."""
+    from_press, from_event, overhead = [], [], []
+    thumb = stride_thumb(page)
+    for k in range(presses):
+        if wait_robustness:
+            app.wait_idle(120)
+        else:
+            app.worker.wait_idle(60)
+            time.sleep(0.3)  # the previous trial's perturbation set is now running
+        expected = app.history.snapshot()[-1].index + 1
+        thumb.focus()
+        t0 = page.evaluate("performance.now()")
+        thumb.press("ArrowRight" if k % 2 == 0 else "ArrowLeft")
+        page.wait_for_function(f"window.__verdicts.some(v => v[0] >= {expected})", timeout=30000, polling=20)
+        t1 = page.evaluate(f"window.__verdicts.find(v => v[0] >= {expected})[1]")
+        keydown = page.evaluate("window.__keydown")
+        from_press.append((t1 - t0) / 1000.0)
+        from_event.append((t1 - keydown) / 1000.0)
+        trial = app.history.get(expected)
+        overhead.append(from_event[-1] - trial.plan_seconds - trial.sim_seconds)
+    return from_press, from_event, overhead
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presses", type=int, default=9)
+    parser.add_argument("--playback-seconds", type=float, default=8.0)
+    args = parser.parse_args()
+
+    from playwright.sync_api import sync_playwright
+
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    app = TunerApp(server, Path(tempfile.mkdtemp()), None)
+    try:
+        app.wait_idle(120)
+        first = app.history.snapshot()[0]
+        print(
+            f"default walk: {len(first.gait.t)} samples, {first.gait.duration:.2f} s; "
+            f"plan {first.plan_seconds * 1000:.0f} ms, simulate+playback {first.sim_seconds * 1000:.0f} ms "
+            f"(no browser attached)"
+        )
+        with sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=chromium(), args=ARGS)
+            page = browser.new_page(viewport={"width": 1440, "height": 900})
+            page.goto(f"http://127.0.0.1:{server.get_port()}/")
+            page.wait_for_selector("[role=slider]", timeout=30000)
+            page.evaluate(OBSERVER)
+            time.sleep(2.0)
+
+            for label, wait in (("app idle", True), ("perturbation set running", False)):
+                lat_press, lat, overhead = release_to_verdict(page, app, args.presses, wait)
+                trials = app.history.snapshot()[-args.presses :]
+                sim = statistics.median(t.plan_seconds + t.sim_seconds for t in trials)
+                print(
+                    f"keydown -> verdict shown ({label}): median {statistics.median(lat):.3f} s, "
+                    f"min {min(lat):.3f}, max {max(lat):.3f} (n={len(lat)}); "
+                    f"plan+simulate median {sim:.3f} s; "
+                    f"target 0.5 s -> ratio {statistics.median(lat) / 0.5:.2f}"
+                )
+                print(
+                    f"  of which not plan+simulate (key to server, transfer, render): median "
+                    f"{statistics.median(overhead):.3f} s, max {max(overhead):.3f} s"
+                )
+                print(
+                    f"  from the playwright key press (adds the busy renderer's input delay): median "
+                    f"{statistics.median(lat_press):.3f} s, max {max(lat_press):.3f} s"
+                )
+
+            app.wait_idle(120)
+            app.set_playing(True)
+            with app.presenter.lock:
+                app.clock.speed = 1.0
+            start = time.perf_counter()
+            time.sleep(args.playback_seconds)
+            end = time.perf_counter()
+            sent = np.array([s for s in app.presenter.sent if start <= s <= end])
+            dt = np.diff(sent) * 1000.0
+            print(
+                f"playback at 1x: {len(sent) / (end - start):.1f} pose frames/s sent (target 30 -> ratio "
+                f"{len(sent) / (end - start) / 30:.2f}); interval median {np.median(dt):.1f} ms, "
+                f"std {dt.std():.2f} ms, p95 {np.percentile(dt, 95):.1f} ms, max {dt.max():.1f} ms, "
+                f"intervals > 2x period: {(dt > 2000 / 50).sum()}"
+            )
+            browser.close()
+    finally:
+        app.close()
+        server.stop()
+    load = ", ".join(f"{x:.1f}" for x in os.getloadavg())
+    print(f"({os.cpu_count()} cores, SwiftShader WebGL; load average {load})")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,203 @@
+"""The tuner in a real headless Chromium (playwright): what a person sees and clicks.
+
+One server (a short walk, so each trial takes a fraction of a second) and one browser for the whole
+module. The README screenshot ``web_assets/screenshot.png`` is refreshed here, after the page has
+rendered a trial; a copy goes to the test artifacts folder ($TUNER_TEST_ARTIFACTS or pytest's tmp).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import os
+import re
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import viser
+
+from tuner.gait import GaitParams
+from tuner.ui import app as ui_app
+from tuner.ui.panels import WEB_ASSETS
+
+pytestmark = pytest.mark.browser
+
+ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+]
+SLIDER_LABELS = (
+    "Stride length",
+    "Stride width",
+    "Step period",
+    "ZMP offset",
+    "Body pitch",
+    "CoM offset",
+    "Knee-flexion gain",
+)
+
+
+@pytest.fixture(scope="module")
+def tuner(tmp_path_factory):
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    params = dataclasses.replace(GaitParams(), num_steps=8)
+    app = ui_app.TunerApp(server, tmp_path_factory.mktemp("gaits"), None, initial_params=params)
+    assert app.wait_idle(120)
+    yield app
+    app.close()
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def browser(chromium_executable):
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=chromium_executable, args=ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def page(browser, tuner):
+    pg = browser.new_page(viewport={"width": 1600, "height": 1000})
+    pg.goto(f"http://127.0.0.1:{tuner.server.get_port()}/")
+    pg.wait_for_selector("[role=slider]", timeout=30000)
+    pg.get_by_text(re.compile(r"Trial #\d+")).first.wait_for(timeout=30000)
+    yield pg
+    pg.close()
+
+
+def slider(pg, label: str):
+    """The slider thumb of the control whose label starts with ``label``."""
+    target = pg.locator("label", has_text=re.compile("^" + re.escape(label))).first.get_attribute("for")
+    return pg.locator(f'[id="{target}"] [role=slider]')
+
+
+def verdict_trial(pg) -> int:
+    return int(
+        re.search(r"Trial #(\d+)", pg.get_by_text(re.compile(r"Trial #\d+")).first.inner_text()).group(1)
+    )
+
+
+def test_page_loads_with_the_named_sliders_and_units(page):
+    for label in SLIDER_LABELS:
+        thumb = slider(page, label)
+        assert thumb.count() == 1, label
+    assert page.locator("label", has_text="Body pitch").first.inner_text().endswith("[deg]")
+    assert page.locator("label", has_text="Stride length").first.inner_text().endswith("[mm]")
+    default_mm = round(GaitParams().stride_length * 1000)
+    assert slider(page, "Stride length").get_attribute("aria-valuenow") == str(default_mm)
+    assert page.get_by_text("Advanced").count() >= 1
+
+
+def test_moving_a_slider_runs_a_new_trial_and_changes_the_verdict(page, tuner):
+    before = verdict_trial(page)
+    thumb = slider(page, "Stride length")
+    thumb.focus()
+    thumb.press("ArrowRight")
+    page.wait_for_function(
+        "n => [...document.querySelectorAll('*')].some(e => e.childElementCount === 0 && "
+        "/Trial #(\\d+)/.test(e.textContent) && +e.textContent.match(/Trial #(\\d+)/)[1] > n)",
+        arg=before,
+        timeout=20000,
+    )
+    assert verdict_trial(page) > before
+    assert tuner.current.params.stride_length == pytest.approx(GaitParams().stride_length + 0.001)
+
+
+def test_the_3d_canvas_renders_the_robot(page):
+    from PIL import Image
+
+    canvases = page.locator("canvas")
+    sizes = [(canvases.nth(i).bounding_box() or {"width": 0, "height": 0}) for i in range(canvases.count())]
+    biggest = max(range(len(sizes)), key=lambda i: sizes[i]["width"] * sizes[i]["height"])
+    assert sizes[biggest]["width"] > 400
+    time.sleep(1.0)
+    image = np.asarray(Image.open(io.BytesIO(canvases.nth(biggest).screenshot())).convert("RGB"))
+    colours = len(np.unique(image.reshape(-1, 3) // 8, axis=0))
+    assert image.std() > 5 and colours > 20, "the WebGL canvas looks blank"
+
+
+def test_play_pause_stops_and_resumes_the_replay(page, tuner):
+    page.get_by_role("button", name="Pause").click()
+    assert _wait(lambda: not tuner.clock.playing)
+    page.get_by_role("button", name="Play").wait_for(timeout=5000)
+    t = tuner.clock.t
+    time.sleep(0.5)
+    assert tuner.clock.t == t
+    page.get_by_role("button", name="Play").click()
+    assert _wait(lambda: tuner.clock.playing and tuner.clock.t != t)
+    page.get_by_role("button", name="Pause").wait_for(timeout=5000)
+
+
+def test_a_second_tab_shows_the_same_state(browser, page, tuner):
+    other = browser.new_page(viewport={"width": 1280, "height": 800})
+    try:
+        other.goto(f"http://127.0.0.1:{tuner.server.get_port()}/")
+        other.wait_for_selector("[role=slider]", timeout=30000)
+        assert _wait(
+            lambda: (
+                slider(other, "Stride length").get_attribute("aria-valuenow")
+                == slider(page, "Stride length").get_attribute("aria-valuenow")
+            )
+        )
+        thumb = slider(other, "ZMP offset")
+        shown = GaitParams().zmp_offset * 1000 + 0.5
+        thumb.focus()
+        thumb.press("ArrowRight")
+        page.wait_for_function(
+            "() => [...document.querySelectorAll('[role=slider]')]"
+            f".some(e => e.getAttribute('aria-valuenow') === '{shown:g}')",
+            timeout=10000,
+        )
+        assert _wait(
+            lambda: tuner.current.params.zmp_offset == pytest.approx(shown / 1000) and not tuner.worker.busy,
+            30,
+        )
+        assert _wait(lambda: verdict_trial(page) == verdict_trial(other) == tuner.current.index)
+    finally:
+        other.close()
+
+
+def test_an_infeasible_value_shows_a_message_not_a_traceback(page, tuner):
+    tuner._on_controls({**tuner.controls.values(), "num_steps": 0})
+    page.get_by_text(re.compile("Not evaluated")).wait_for(timeout=10000)
+    page.get_by_text(re.compile(r"num_steps=0 is not allowed")).wait_for(timeout=10000)
+    assert "Traceback" not in page.content()
+    tuner.controls.show(tuner.current.params)
+    tuner.submit(ui_app.Request(tuner.current.params))
+    page.get_by_text(re.compile("Not evaluated")).wait_for(state="hidden", timeout=20000)
+
+
+def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
+    assert tuner.wait_idle(60)
+    close = page.locator("button.mantine-Notification-closeButton, .mantine-Notification-root button")
+    for i in range(close.count()):
+        close.nth(i).click()
+    page.get_by_text(re.compile(r"Trial #\d+")).first.scroll_into_view_if_needed()
+    time.sleep(1.5)
+    out = Path(os.environ.get("TUNER_TEST_ARTIFACTS") or tmp_path_factory.mktemp("artifacts"))
+    out.mkdir(parents=True, exist_ok=True)
+    shot = out / "tuner.png"
+    page.screenshot(path=str(shot))
+    assert shot.stat().st_size > 50_000
+    shutil.copyfile(shot, WEB_ASSETS / "screenshot.png")
+
+
+def _wait(predicate, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.05)
+    return predicate()

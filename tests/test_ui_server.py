@@ -1,0 +1,846 @@
+"""Server-side tests of the browser tuner (no browser): worker semantics, app state, errors, save/load.
+
+The worker and app tests use a *fake pipeline* — deterministic, millisecond-fast functions with the
+shapes of tuner.gait.plan / tuner.sim.simulate — so debounce, cancellation and newest-wins can be
+asserted exactly; one test runs the real pipeline end to end on a short walk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import resource
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+import viser
+
+from tuner import darwin
+from tuner.errors import TunerError
+from tuner.gait import GaitParams
+from tuner.sim import body_geometry, load_model
+from tuner.sim.metrics import Verdict
+from tuner.ui import app as ui_app
+from tuner.ui import panels, playback, scene, trials
+from tuner.ui.worker import LatestWorker
+
+# -- a fake pipeline -------------------------------------------------------------------------------
+GEOMETRY = body_geometry(load_model())
+DEFAULT = GaitParams()
+NBODY = len(GEOMETRY)
+
+
+@dataclasses.dataclass(frozen=True)
+class FakeGait:
+    params: GaitParams
+    t: np.ndarray
+    q: np.ndarray
+    com: np.ndarray
+    zmp_ref: np.ndarray
+    zmp_plan: np.ndarray
+    left_ankle: np.ndarray
+    right_ankle: np.ndarray
+    stance: np.ndarray
+    double_support: np.ndarray
+    footprints: np.ndarray
+    violations: tuple = ()
+    reach_margin: float = 0.01
+
+    @property
+    def buildable(self) -> bool:
+        return True
+
+    def save(self, path: Path) -> None:
+        np.savez(path, t=self.t, q=self.q, params_json=np.array(json.dumps(self.params.to_dict())))
+
+
+def fake_plan(params: GaitParams, delay: float = 0.0) -> FakeGait:
+    if delay:
+        time.sleep(delay)
+    n = 100
+    t = np.arange(n) * 0.008
+    x = params.stride_length * t
+    y = 0.03 * np.sin(2 * np.pi * t / (2 * params.step_period))
+    com = np.column_stack((x, y, np.full(n, 0.2)))
+    zmp = com[:, :2] * 1.1
+    left = np.column_stack((x, np.full(n, 0.037), np.full(n, 0.0335)))
+    right = np.column_stack((x, np.full(n, -0.037), np.full(n, 0.0335)))
+    stance = np.where((t // params.step_period) % 2 == 0, 1, -1).astype(np.int8)
+    ds = (t % params.step_period) < 0.1 * params.step_period
+    feet = np.array([[0.0, 0.037, 1, 0.0], [0.05, -0.037, -1, 0.4], [0.1, 0.037, 1, 0.8]])
+    q = np.tile(np.linspace(-0.1, 0.1, 20), (n, 1)) + params.body_pitch
+    return FakeGait(params, t, q, com, zmp, zmp * 0.99, left, right, stance, ds, feet)
+
+
+@dataclasses.dataclass(frozen=True)
+class FakeResult:
+    gait: FakeGait
+    t: np.ndarray
+    com: np.ndarray
+    cop: np.ndarray
+    cop_valid: np.ndarray
+    support_polygon: np.ndarray
+    support_count: np.ndarray
+    q: np.ndarray
+    body_pos: np.ndarray
+    body_quat: np.ndarray
+    verdict: Verdict
+
+
+def make_verdict(speed: float, walked: bool = True) -> Verdict:
+    return Verdict(
+        walked=walked,
+        fell=not walked,
+        fall_time=None if walked else 0.5,
+        fall_direction=None if walked else "left",
+        unbuildable=None,
+        distance=speed * 10,
+        planned_distance=speed * 10,
+        speed=speed,
+        lateral_drift=0.001,
+        yaw_drift=0.01,
+        zmp_margin_min=0.004,
+        zmp_margin_p5=0.006,
+        cop_error_rms=0.003,
+        peak_torque_frac_planned=0.5,
+        peak_torque_frac=0.6,
+        peak_speed_frac_planned=0.3,
+        peak_speed_frac=0.4,
+        foot_slip=0.001,
+        swing_load_max=0.05,
+        swing_drag_fraction=0.0,
+        foot_foot_contact=0,
+        torso_roll_per_step=(0.01,),
+        steps_completed=3,
+        standing_at_end=walked,
+        reach_margin=0.01,
+    )
+
+
+def fake_simulate(gait: FakeGait, delay: float = 0.0) -> FakeResult:
+    if delay:
+        time.sleep(delay)
+    n = len(gait.t)
+    poly = np.zeros((n, 8, 2))
+    poly[:, :4] = scene.foot_outline(0.0, 0.037, 1)
+    pos = np.repeat(gait.com[:, None, :], NBODY, axis=1)
+    quat = np.tile([1.0, 0, 0, 0], (n, NBODY, 1))
+    speed = gait.params.stride_length / (2 * gait.params.step_period)
+    return FakeResult(
+        gait,
+        gait.t,
+        gait.com,
+        gait.zmp_plan,
+        np.ones(n, bool),
+        poly,
+        np.full(n, 4),
+        gait.q,
+        pos,
+        quat,
+        make_verdict(speed),
+    )
+
+
+def fake_playback(gait: FakeGait):
+    n = len(gait.t)
+    return playback_poses(
+        np.repeat(gait.com[:, None, :], NBODY, axis=1), np.tile([1.0, 0, 0, 0], (n, NBODY, 1))
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class playback_poses:
+    pos: np.ndarray
+    quat: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True)
+class FakeReport:
+    walked: int
+    total: int
+
+    def to_dict(self) -> dict:
+        return {"walked": self.walked, "total": self.total}
+
+    def describe(self) -> str:
+        return f"robustness: walked {self.walked} of {self.total}"
+
+
+class Counting:
+    """Wraps the fake pipeline and counts (and optionally slows or breaks) its calls."""
+
+    def __init__(self, plan_delay: float = 0.0, sim_delay: float = 0.0) -> None:
+        self.plans = 0
+        self.sims = 0
+        self.robust = 0
+        self.fail_sim_when = None
+        self.plan_delay, self.sim_delay = plan_delay, sim_delay
+
+    def pipeline(self) -> trials.Pipeline:
+        def plan(p):
+            self.plans += 1
+            return fake_plan(p, self.plan_delay)
+
+        def run_variants(g, variants, stale, on_progress=None):
+            verdicts = []
+            for k, _variant in enumerate(variants):
+                if stale():
+                    return None
+                self.robust += 1
+                if on_progress is not None:
+                    on_progress(k, len(variants))
+                verdicts.append(fake_simulate(g, self.sim_delay).verdict)
+            return verdicts
+
+        def simulate(g):
+            self.sims += 1
+            if self.fail_sim_when is not None and self.fail_sim_when(g.params):
+                raise RuntimeError("solver diverged (injected)")
+            return fake_simulate(g, self.sim_delay)
+
+        return trials.Pipeline(
+            plan=plan,
+            simulate=simulate,
+            kinematic_playback=fake_playback,
+            perturbation_set=lambda: ("nominal", *[f"v{i}" for i in range(8)]),
+            run_variants=run_variants,
+            robustness_report=lambda variants, verdicts: FakeReport(
+                sum(v.walked for v in verdicts), len(verdicts)
+            ),
+            geometry=lambda: GEOMETRY,
+        )
+
+
+@pytest.fixture
+def server():
+    srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    yield srv
+    srv.stop()
+
+
+def wait_for(predicate, timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.01)
+    return predicate()
+
+
+def make_app(server, tmp_path, counting: Counting, **kwargs) -> ui_app.TunerApp:
+    app = ui_app.TunerApp(server, tmp_path / "gaits", None, pipeline=counting.pipeline(), **kwargs)
+    assert app.wait_idle(20)
+    return app
+
+
+# -- worker -----------------------------------------------------------------------------------------
+def test_worker_debounces_a_burst_and_delivers_only_the_newest():
+    delivered = []
+    worker = LatestWorker(
+        lambda v, tok: v * 10,
+        lambda g, v, r: delivered.append((v, r)),
+        lambda g, v, e: pytest.fail(str(e)),
+        debounce=0.1,
+    )
+    try:
+        for v in range(50):
+            worker.submit(v)
+            time.sleep(0.002)
+        assert worker.wait_idle(5)
+        # the first (isolated) value may start at once; the burst collapses into the last one
+        assert delivered[-1] == (49, 490)
+        assert worker.stats.started <= 2
+        assert worker.stats.submitted == 50
+    finally:
+        worker.close()
+
+
+def test_worker_shows_results_during_a_long_drag_after_max_wait():
+    delivered = []
+    worker = LatestWorker(
+        lambda v, tok: v,
+        lambda g, v, r: delivered.append((time.monotonic(), r)),
+        lambda g, v, e: None,
+        debounce=0.1,
+        max_wait=0.4,
+    )
+    try:
+        t0 = time.monotonic()
+        v = 0
+        while time.monotonic() - t0 < 1.5:
+            v += 1
+            worker.submit(v)
+            time.sleep(0.01)
+        during = [r for t, r in delivered if t - t0 < 1.5]
+        assert 3 <= len(during) <= 6, during  # first one at once, then about every max_wait
+        assert worker.wait_idle(5) and delivered[-1][1] == v
+    finally:
+        worker.close()
+
+
+def test_worker_isolated_change_starts_without_waiting_for_the_debounce():
+    done = threading.Event()
+    worker = LatestWorker(lambda v, tok: v, lambda g, v, r: done.set(), lambda g, v, e: None, debounce=1.0)
+    try:
+        t0 = time.monotonic()
+        worker.submit(1)
+        assert done.wait(2)
+        assert time.monotonic() - t0 < 0.5
+    finally:
+        worker.close()
+
+
+def test_worker_discards_superseded_results_and_stale_jobs_can_stop_early():
+    started = threading.Event()
+    release = threading.Event()
+    seen_stale = []
+    delivered = []
+
+    def job(v, token):
+        if v == "slow":
+            started.set()
+            release.wait(5)
+            seen_stale.append(token.stale())
+        return v
+
+    worker = LatestWorker(job, lambda g, v, r: delivered.append(r), lambda g, v, e: None, debounce=0.0)
+    try:
+        worker.submit("slow")
+        assert started.wait(2)
+        worker.submit("fast")
+        release.set()
+        assert worker.wait_idle(5)
+        assert delivered == ["fast"]
+        assert seen_stale == [True]
+        assert worker.stats.discarded == 1
+    finally:
+        worker.close()
+
+
+def test_worker_survives_a_failing_job_and_reports_it():
+    errors, results = [], []
+
+    def job(v, token):
+        if v < 0:
+            raise RuntimeError("boom")
+        return v
+
+    worker = LatestWorker(
+        job, lambda g, v, r: results.append(r), lambda g, v, e: errors.append(str(e)), debounce=0.0
+    )
+    try:
+        worker.submit(-1)
+        assert worker.wait_idle(5)
+        worker.submit(3)
+        assert worker.wait_idle(5)
+        assert errors == ["boom"] and results == [3]
+    finally:
+        worker.close()
+
+
+def test_worker_cancel_drops_pending_and_running_work():
+    gate = threading.Event()
+    results = []
+    worker = LatestWorker(
+        lambda v, tok: gate.wait(5) and v,
+        lambda g, v, r: results.append(r),
+        lambda g, v, e: None,
+        debounce=0.0,
+    )
+    try:
+        worker.submit(1)
+        time.sleep(0.05)
+        worker.cancel()
+        gate.set()
+        assert worker.wait_idle(5)
+        assert results == []
+    finally:
+        worker.close()
+
+
+# -- controls ---------------------------------------------------------------------------------------
+def test_every_parameter_has_a_control_with_help_and_a_unit():
+    help_text = panels.load_help()
+    specs = {s.name: s for s in panels.control_specs(GaitParams, help_text)}
+    assert set(specs) == {f.name for f in dataclasses.fields(GaitParams)}
+    assert set(help_text) == set(specs), "web_assets/help.toml must document exactly the GaitParams fields"
+    for name, info in help_text.items():
+        assert info["text"] and info["equation"] and info["label"], name
+    assert [s.name for s in specs.values() if not s.advanced] == list(panels.MAIN_FIELDS)
+    assert specs["body_pitch"].unit.label == "deg"
+    assert "[deg]" in specs["body_pitch"].label and "[mm]" in specs["stride_length"].label
+    default = GaitParams()
+    for spec in specs.values():
+        if spec.kind == "slider":
+            shown = spec.to_display(getattr(default, spec.name))
+            assert spec.lo <= shown <= spec.hi, spec.name
+            back = spec.to_si(shown, isinstance(getattr(default, spec.name), int))
+            assert back == pytest.approx(getattr(default, spec.name), rel=1e-9), spec.name
+    assert specs["timing"].choices == ("zmp", "fixed")
+
+
+def test_sliders_show_degrees_and_millimetres_but_hand_back_si(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        h = app.controls.handles
+        assert h["body_pitch"].value == pytest.approx(np.degrees(DEFAULT.body_pitch))
+        assert h["stride_length"].value == pytest.approx(DEFAULT.stride_length * 1000)
+        h["body_pitch"].value = 12.0
+        assert wait_for(
+            lambda: (
+                app.current is not None and app.current.params.body_pitch == pytest.approx(np.radians(12.0))
+            )
+        )
+        assert app.wait_idle(10)
+    finally:
+        app.close()
+
+
+# -- app state --------------------------------------------------------------------------------------
+def test_app_opens_with_the_default_gait_evaluated_and_serves_the_page(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        assert app.current is not None and app.current.params == GaitParams()
+        assert "Trial #1" in app.verdict.content and "WALKED" in app.verdict.content
+        assert wait_for(
+            lambda: "9/9" in app.history.snapshot()[0].label() and "9 of 9" in app.verdict.content
+        )
+        assert wait_for(lambda: app.status.content == "Up to date." and not app.progress.visible)
+        html = urllib.request.urlopen(f"http://127.0.0.1:{server.get_port()}/", timeout=5).read()
+        assert b"<html" in html.lower()
+    finally:
+        app.close()
+
+
+def test_out_of_range_values_show_a_message_and_the_ui_keeps_working(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        before = counting.plans
+        app._on_controls({**app.controls.values(), "step_period": 5.0})
+        assert app.message.visible and "step_period" in app.message.content
+        assert "Traceback" not in app.message.content
+        assert counting.plans == before
+        app.controls.handles["stride_length"].value = 80.0
+        assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.08))
+        assert app.wait_idle(10)
+        assert not app.message.visible
+    finally:
+        app.close()
+
+
+def test_a_failed_simulation_shows_its_error_and_the_next_change_works(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        counting.fail_sim_when = lambda p: p.stride_length > 0.15
+        app.controls.handles["stride_length"].value = 160.0
+        assert wait_for(lambda: app.message.visible and "solver diverged" in app.message.content)
+        assert app.wait_idle(10)
+        app.controls.handles["stride_length"].value = 90.0
+        assert wait_for(
+            lambda: app.current.params.stride_length == pytest.approx(0.09) and not app.message.visible
+        )
+    finally:
+        app.close()
+
+
+def test_hammering_sliders_from_threads_runs_few_evaluations_and_the_last_value_wins(server, tmp_path):
+    counting = Counting(plan_delay=0.02, sim_delay=0.15)
+    app = make_app(server, tmp_path, counting)
+    rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    try:
+        base = counting.sims
+        stop = time.monotonic() + 5.0
+        last = {}
+        lock = threading.Lock()
+
+        def drag(name: str, lo: float, hi: float, seed: int) -> None:
+            rng = np.random.default_rng(seed)
+            while time.monotonic() < stop:
+                value = float(np.round(rng.uniform(lo, hi)))
+                with lock:
+                    app.controls.handles[name].value = value
+                    last[name] = value
+                time.sleep(0.005)
+
+        threads = [
+            threading.Thread(target=drag, args=("stride_length", 40, 140, 1)),
+            threading.Thread(target=drag, args=("zmp_offset", 0, 20, 2)),
+        ]
+        for th in threads:
+            th.start()
+        while any(th.is_alive() for th in threads):
+            # the server keeps answering while the worker churns
+            t0 = time.monotonic()
+            urllib.request.urlopen(f"http://127.0.0.1:{server.get_port()}/", timeout=5).read(64)
+            assert time.monotonic() - t0 < 1.0
+            time.sleep(0.3)
+        assert app.wait_idle(20)
+        runs = counting.sims - base
+        assert app.worker.stats.submitted > 500
+        # back to back it would be ~29 runs; debounce + max_wait (1 s) leave about one per second
+        assert runs <= 5.0 / app.worker.max_wait + 4, f"{runs} simulations for a 5 s drag: no coalescing"
+        shown = app.current.params
+        assert shown.stride_length == pytest.approx(last["stride_length"] / 1000)
+        assert shown.zmp_offset == pytest.approx(last["zmp_offset"] / 1000)
+        assert f"Trial #{app.current.index}" in app.verdict.content
+        full = [t for t in app.history.snapshot() if t.result is not None]
+        assert len(full) <= trials.KEEP_FULL
+        rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        assert (rss_after - rss_before) / 1024 < 200, "memory grew by more than 200 MB"
+    finally:
+        app.close()
+
+
+def test_history_restore_brings_back_parameters_and_replay(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        app.controls.handles["stride_length"].value = 60.0
+        assert wait_for(lambda: app.current.index == 2) and app.wait_idle(10)
+        sims = counting.sims
+        app.restore(1)
+        assert app.controls.handles["stride_length"].value == pytest.approx(DEFAULT.stride_length * 1000)
+        assert app.current.index == 1 and "Trial #1" in app.verdict.content
+        assert counting.sims == sims, "a kept trial is restored without re-simulating"
+        assert [b.label.split()[0] for b in app._history_buttons] == ["#1", "#2"]
+        assert [b.color for b in app._history_buttons] == ["teal", None], "the trial on screen is marked"
+    finally:
+        app.close()
+
+
+# -- playback ---------------------------------------------------------------------------------------
+def test_clock_plays_loops_and_stops():
+    clock = playback.PlaybackClock(duration=2.0)
+    clock.advance(0.5)
+    assert clock.t == pytest.approx(0.5)
+    clock.speed = 2.0
+    clock.advance(1.0)
+    assert clock.t == pytest.approx(0.5)  # 0.5 + 2.0 wraps at 2.0
+    clock.loop = False
+    clock.advance(1.0)
+    assert clock.t == 2.0 and not clock.playing
+    clock.seek(-1)
+    assert clock.t == 0.0
+
+
+def test_play_pause_and_the_presenter_cadence(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        time.sleep(0.6)
+        sent = np.diff(np.array(app.presenter.sent)[-20:])
+        assert np.median(sent) == pytest.approx(1 / playback.FRAME_RATE, rel=0.3)
+        app.set_playing(False)
+        assert app.play_button.label == "Play"
+        n = len(app.presenter.sent)
+        t = app.clock.t
+        time.sleep(0.4)
+        assert len(app.presenter.sent) <= n + 1 and app.clock.t == t
+        app.seek(0.3)
+        assert wait_for(lambda: abs(app.scrubber.value - 0.3) < 0.01)
+        app.set_playing(True)
+        assert app.play_button.label == "Pause"
+        assert wait_for(lambda: app.clock.t != pytest.approx(0.3))
+        assert not app.presenter.errors
+    finally:
+        app.close()
+
+
+def test_planned_support_polygon_and_bounds_agree():
+    gait = fake_plan(GaitParams())
+    bounds = playback.planned_support_bounds(gait)
+    for i in (0, 10, 50, 99):
+        poly = playback.planned_support(gait, i)
+        assert poly[:, 0].min() == pytest.approx(bounds[i, 0])
+        assert poly[:, 0].max() == pytest.approx(bounds[i, 1])
+        assert poly[:, 1].min() == pytest.approx(bounds[i, 2])
+        assert poly[:, 1].max() == pytest.approx(bounds[i, 3])
+    hull = playback.convex_hull(np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0.5, 0.5]], float))
+    assert len(hull) == 4
+
+
+def test_robot_mirror_matches_forward_kinematics_of_the_model():
+    import mujoco
+
+    model = load_model()
+    data = mujoco.MjData(model)
+    data.qpos[7:] = np.random.default_rng(0).uniform(-0.3, 0.3, model.nq - 7)
+    mujoco.mj_forward(model, data)
+    geometry = body_geometry(model)
+    srv = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        mirror = scene.RobotMirror(srv, geometry)
+        assert mirror.num_handles <= 6, "geoms must be batched by primitive kind"
+        pos, quat = mirror.geom_poses(data.xpos[1:], data.xquat[1:])
+        visual = [g for g in range(model.ngeom) if model.geom_group[g] == 2]
+        np.testing.assert_allclose(pos, data.geom_xpos[visual], atol=1e-9)
+        mats = np.array([_mat(q) for q in quat])
+        np.testing.assert_allclose(mats, data.geom_xmat[visual].reshape(-1, 3, 3), atol=1e-9)
+    finally:
+        srv.stop()
+
+
+def _mat(q: np.ndarray) -> np.ndarray:
+    w, x, y, z = q
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+# -- accept / load ----------------------------------------------------------------------------------
+def test_save_is_atomic_and_keeps_the_verdict(tmp_path, monkeypatch):
+    gait = fake_plan(GaitParams())
+    trial = trials.Trial(
+        index=1,
+        params=gait.params,
+        gait=gait,
+        result=fake_simulate(gait),
+        verdict=make_verdict(0.1),
+        robustness=FakeReport(9, 9),
+    )
+    path = trials.save_gait(tmp_path, "good", trial)
+    with np.load(path) as data:
+        verdict = json.loads(str(data[trials.VERDICT_KEY]))
+        assert verdict["walked"] is True and verdict["speed"] == pytest.approx(
+            DEFAULT.stride_length / (2 * DEFAULT.step_period)
+        )
+        assert json.loads(str(data[trials.ROBUSTNESS_KEY]))["walked"] == 9
+        assert "t" in data.files
+    original = path.read_bytes()
+
+    def broken_savez(*args, **kwargs):
+        raise OSError("disk full (injected)")
+
+    monkeypatch.setattr(trials.np, "savez", broken_savez)
+    with pytest.raises(OSError):
+        trials.save_gait(tmp_path, "good", trial)
+    assert path.read_bytes() == original, "a failed save must leave the previous file intact"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["good.npz"], "no temporary files left behind"
+    with pytest.raises(trials.TrialError):
+        trials.check_name("../etc/passwd")
+    with pytest.raises(trials.TrialError):
+        trials.save_gait(tmp_path, "x", dataclasses.replace(trial, result=None))
+
+
+def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        assert app.saved.disabled and app.load_button.disabled
+        path = app.accept("first-gait")
+        assert path is not None and path.exists()
+        assert not app.load_button.disabled and app.saved.value == "first-gait"
+        assert app.accept("bad/name") is None and "Not saved" in app.message.content
+
+        loaded = trials.SavedGait(
+            path=path,
+            gait=fake_plan(dataclasses.replace(GaitParams(), stride_length=0.07)),
+            verdict={"walked": True},
+            robustness=None,
+        )
+        monkeypatch.setattr(trials, "load_gait", lambda p: loaded)
+        plans = counting.plans
+        app.load("first-gait")
+        assert wait_for(lambda: app.current.source == "loaded first-gait.npz")
+        assert app.wait_idle(10)
+        assert counting.plans == plans, "a loaded gait is simulated as saved, not re-planned"
+        assert app.controls.handles["stride_length"].value == pytest.approx(70.0)
+    finally:
+        app.close()
+
+
+def test_real_pipeline_end_to_end_on_a_short_walk(server, tmp_path):
+    params = dataclasses.replace(GaitParams(), num_steps=4)
+    app = ui_app.TunerApp(server, tmp_path / "gaits", None, initial_params=params)
+    try:
+        assert wait_for(lambda: app.current is not None, timeout=60)
+        trial = app.current
+        assert trial.error is None, trial.error
+        assert trial.result is not None and trial.planned is not None
+        assert "Trial #1" in app.verdict.content
+        assert wait_for(lambda: app.replay is not None and app.clock.duration > 1.0, timeout=10)
+        assert wait_for(lambda: app.current.robustness is not None, timeout=90), app.message.content
+        assert app.current.robustness.total == 9 and " of 9" in app.verdict.content
+        path = app.accept("short-walk")
+        saved = trials.load_gait(path)
+        assert saved.verdict["walked"] == trial.result.verdict.walked
+        assert saved.robustness["total"] == 9
+        np.testing.assert_allclose(saved.gait.q, trial.gait.q)
+        assert darwin.NUM_JOINTS == saved.gait.q.shape[1]
+    except TunerError as exc:
+        pytest.fail(f"the real pipeline raised {exc}")
+    finally:
+        app.close()
+
+
+def test_gaits_dir_listing_skips_temporaries(tmp_path):
+    (tmp_path / ".x.tmp.npz").write_bytes(b"")
+    (tmp_path / "a.npz").write_bytes(b"")
+    os.utime(tmp_path / "a.npz", (1, 1))
+    (tmp_path / "b.npz").write_bytes(b"")
+    assert trials.list_saved(tmp_path) == ["b", "a"]
+
+
+class FakeRecording:
+    enabled = True
+    path = Path("session.rrd")
+
+    def __init__(self) -> None:
+        self.logged: list[tuple[float, dict | None]] = []
+        self.accepted: list[tuple[int, str]] = []
+
+    def log_trial(self, result, robustness=None) -> int:
+        self.logged.append((result.gait.params.stride_length, robustness))
+        return len(self.logged)
+
+    def mark_accepted(self, trial: int, name: str) -> None:
+        self.accepted.append((trial, name))
+
+
+def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_path):
+    counting = Counting(sim_delay=0.01)
+    rec = FakeRecording()
+    app = ui_app.TunerApp(server, tmp_path / "gaits", rec, pipeline=counting.pipeline())
+    try:
+        assert app.wait_idle(20)
+        assert rec.logged == [(DEFAULT.stride_length, {"walked": 9, "total": 9})]
+        for value in (60.0, 61.0, 62.0):  # quick changes: robustness of the earlier ones is superseded
+            app.controls.handles["stride_length"].value = value
+            time.sleep(0.03)
+        assert app.wait_idle(20)
+        simulated = [t.params.stride_length for t in app.history.snapshot() if t.verdict is not None]
+        assert [length for length, _ in rec.logged] == simulated, "each simulated trial once, in order"
+        assert simulated[-1] == pytest.approx(0.062) and rec.logged[-1][1] == {"walked": 9, "total": 9}
+        assert [t.recording_index for t in app.history.snapshot()] == list(range(1, len(simulated) + 1))
+        path = app.accept("recorded")
+        assert path is not None and rec.accepted == [(len(rec.logged), "recorded")]
+    finally:
+        app.close()
+
+
+def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    code = (
+        "from tuner.ui.app import serve; from pathlib import Path; "
+        f"serve('127.0.0.1', 0, Path({str(tmp_path / 'gaits')!r}), {str(tmp_path / 'sessions')!r})"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env
+    )
+    try:
+        url = None
+        deadline = time.monotonic() + 60
+        while url is None and time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if "gait tuner: http://" in line:
+                url = line.split("gait tuner: ")[1].strip()
+        assert url is not None and url.startswith("http://localhost:")
+        port = int(url.rsplit(":", 1)[1].strip("/"))
+        assert b"<html" in urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5).read().lower()
+        assert "recording this session to" in proc.stdout.readline()
+        proc.send_signal(signal.SIGINT)
+        assert proc.wait(30) == 0
+        assert list((tmp_path / "sessions").glob("*.rrd"))
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+
+def test_variant_runner_child_matches_in_process_simulation_and_stops_when_superseded():
+    from tuner.gait import plan
+    from tuner.sim import perturbation_set, simulate
+    from tuner.ui.robust import VariantRunner
+
+    gait = plan(dataclasses.replace(GaitParams(), num_steps=2))
+    variant = perturbation_set()[1]
+    runner = VariantRunner()
+    try:
+        verdicts = runner(gait, [variant], lambda: False)
+        assert verdicts == [simulate(gait, variant).verdict]
+        t0 = time.monotonic()
+        assert runner(gait, [variant] * 4, lambda: time.monotonic() - t0 > 0.05) is None
+        assert runner.restarts == 1
+        assert runner(gait, [variant], lambda: False) == verdicts, "a fresh child takes over"
+    finally:
+        runner.close()
+    assert runner._proc is None
+
+
+def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        assert wait_for(lambda: app.replay is not None and app.replay.source == "simulated")
+        app.source.value = "planned (kinematic)"
+        assert wait_for(lambda: app.replay.source == "planned")
+        app.speed.value = "2×"
+        assert app.clock.speed == 2.0
+        app.loop.value = False
+        assert app.clock.loop is False
+        app.plots.joint_dropdown.value = "l_knee"
+        j = darwin.JOINT_INDEX["l_knee"]
+        commanded = app.plots.joint.data[1]
+        np.testing.assert_allclose(commanded, np.degrees(app.current.gait.q[:: app.plots._trial[2], j]))
+        assert app.plots.joint.title == "l_knee [deg]"
+        app.controls.handles["step_period"].value = 0.6
+        assert wait_for(lambda: app.current.params.step_period == pytest.approx(0.6)) and app.wait_idle(10)
+        app._reset()
+        assert app.controls.handles["step_period"].value == pytest.approx(GaitParams().step_period)
+        assert wait_for(lambda: app.current.params == GaitParams()) and app.wait_idle(10)
+    finally:
+        app.close()
+
+
+def test_plot_cursor_marks_the_replay_time(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        assert wait_for(lambda: app.clock.duration > 0.5)
+        app.set_playing(False)
+        app.seek(0.4)
+        t = app.plots.zmp["x"].data[0]
+        assert wait_for(
+            lambda: int(np.argmax(app.plots.zmp["x"].data[-1])) == int(np.searchsorted(t, t[0] + 0.4))
+        )
+        now = app.plots.zmp["x"].data[-1]
+        assert (now > 1).sum() == 1 and (now < 0).sum() == len(now) - 1
+    finally:
+        app.close()
+
+
+def test_an_unbuildable_gait_is_a_clear_verdict_and_replays_without_errors(server, tmp_path):
+    from tuner.gait import plan
+
+    # a long stride on nearly straight knees is beyond the legs' reach
+    params = dataclasses.replace(GaitParams(), stride_length=0.2, knee_flexion=np.radians(5.0), num_steps=4)
+    assert not plan(params).buildable
+    app = ui_app.TunerApp(server, tmp_path / "gaits", None, initial_params=params)
+    try:
+        assert wait_for(lambda: app.current is not None, timeout=60)
+        assert "NOT BUILDABLE" in app.verdict.content and "short by" in app.verdict.content
+        assert wait_for(lambda: app.replay is not None, timeout=10)
+        app.seek(0.5)
+        app.source.value = "planned (kinematic)"
+        assert wait_for(lambda: app.replay.source == "planned")
+        time.sleep(0.3)
+        assert not app.presenter.errors, list(app.presenter.errors)
+        assert "Trial #1 failed" not in app.message.content
+    finally:
+        app.close()

@@ -1,0 +1,543 @@
+"""The browser gait tuner: ``serve()`` and the wiring of panels, worker, scene, plots and playback.
+
+Threads and who owns what (viser runs GUI callbacks on its thread pool):
+
+* GUI callbacks only read controls and hand a :class:`~tuner.ui.trials.Request` to the worker.
+* The nominal worker (:class:`~tuner.ui.worker.LatestWorker`, debounced, newest wins) plans and
+  simulates, shows the verdict, publishes the trial to the presenter and hands it to the robustness
+  worker, which runs the perturbation set in a low-priority child process (:mod:`tuner.ui.robust`;
+  stopped when superseded) and then logs the trial to the session recording, with its report if it
+  finished — so every trial is recorded once, in order.
+* The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scene and
+  the charts, paced at 50 Hz while playing.
+
+All state is server-global (``server.gui`` / ``server.scene``): every tab shows the same trial; only the
+camera is per client.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import threading
+import time
+import tomllib
+from pathlib import Path
+
+import viser
+
+from tuner.errors import TunerError
+from tuner.ui import panels, scene, trials
+from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
+from tuner.ui.plots import Plots
+from tuner.ui.trials import Pipeline, Request, Trial, TrialHistory
+from tuner.ui.worker import CancelToken, LatestWorker
+
+SOURCES = {"simulated (physics)": "simulated", "planned (kinematic)": "planned"}
+QUALITIES = {"fast": False, "full (shadows, reflections)": True}
+HISTORY_BUTTONS = 10
+"""Newest trials listed with a restore button; count."""
+VERDICT_FIRST = 0.06
+"""Delay between showing a trial's verdict and sending its replay and chart data; s."""
+SCRUBBER_PERIOD = 0.2
+"""Minimum wall time between two updates of the time scrubber while playing; s."""
+
+
+def _theme() -> dict:
+    with open(panels.WEB_ASSETS / "theme.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+def _logo_data_url() -> str:
+    svg = (panels.WEB_ASSETS / "logo.svg").read_bytes()
+    return "data:image/svg+xml;base64," + base64.b64encode(svg).decode()
+
+
+class TunerApp:
+    """One tuning session on one viser server."""
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        gaits_dir: Path,
+        recording=None,
+        *,
+        pipeline: Pipeline | None = None,
+        initial_params=None,
+        debounce: float = 0.15,
+    ) -> None:
+        from tuner.gait import GaitParams
+
+        self.server = server
+        self.gaits_dir = Path(gaits_dir)
+        self.recording = recording
+        self.pipeline = pipeline or Pipeline.default()
+        self.params_cls = GaitParams
+        self.defaults = initial_params if initial_params is not None else GaitParams()
+        self.history = TrialHistory()
+        self._recording_on = bool(getattr(recording, "enabled", False))
+        self._log_lock = threading.Lock()
+        self._unlogged: dict[int, Trial] = {}
+        self._recorded: dict[int, int] = {}
+        self.current: Trial | None = None
+        self._lock = threading.Lock()
+        self._help = panels.load_help()
+        self._configure_theme()
+        self._build_status()
+        self.controls = panels.Controls(server, GaitParams, self._help, self._on_controls, self._reset)
+        self.controls.show(self.defaults)
+        self._build_playback()
+        self._build_trials()
+        self._build_help()
+        self.scene = scene.WalkScene(server, self.pipeline.geometry())
+        self._build_plots()
+        self.quality.on_update(lambda _e: self.scene.set_quality(QUALITIES[self.quality.value]))
+        self.clock = PlaybackClock()
+        self._replays: dict[str, Replay] = {}
+        self._last_scrub = 0.0
+        self.worker: LatestWorker[Request, Trial] = LatestWorker(
+            self._evaluate,
+            self._show_trial,
+            self._show_failure,
+            debounce=debounce,
+            on_busy=self._busy_changed,
+            name="trial-worker",
+        )
+        self.robust_worker: LatestWorker[Trial, object] = LatestWorker(
+            self._robustness,
+            self._show_robustness,
+            self._robustness_failed,
+            debounce=0.0,
+            on_busy=self._busy_changed,
+            name="robustness-worker",
+        )
+        self.presenter = Presenter(self.clock, self._draw, self._apply, self._on_tick)
+        self.submit(Request(self.defaults))
+        self.pipeline.start()
+
+    # -- layout ------------------------------------------------------------------------------------
+    def _configure_theme(self) -> None:
+        theme = _theme()
+        self.server.gui.configure_theme(
+            titlebar_content=viser.theme.TitlebarConfig(
+                buttons=(),
+                image=viser.theme.TitlebarImage(
+                    image_url_light=_logo_data_url(), image_url_dark=None, image_alt=theme["title"], href=None
+                ),
+            ),
+            control_width=theme["control_width"],
+            dark_mode=theme["dark_mode"],
+            brand_color=tuple(theme["brand_color"]),
+            show_share_button=False,
+        )
+        self.server.gui.set_panel_label(theme["title"])
+        self.server.initial_camera.position = tuple(theme["camera_position"])
+        self.server.initial_camera.look_at = tuple(theme["camera_look_at"])
+
+    def _build_status(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Verdict", order=0):
+            self.progress = gui.add_progress_bar(100.0, animated=True, visible=True)
+            self.status = gui.add_markdown("Planning and simulating the default gait…")
+            self.verdict = gui.add_html("<i>no trial yet</i>")
+            self.message = gui.add_markdown("", visible=False)
+
+    def _build_playback(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Playback", order=20):
+            self.play_button = gui.add_button(
+                "Pause", icon=viser.Icon.PLAYER_PAUSE, hint="Play or pause the replay of the current trial."
+            )
+            self.source = gui.add_dropdown(
+                "Replay",
+                tuple(SOURCES),
+                initial_value=next(iter(SOURCES)),
+                hint="Simulated = MuJoCo physics with servo models; planned = the "
+                "joint targets played kinematically, stance foot pinned.",
+            )
+            self.speed = gui.add_dropdown("Speed", tuple(f"{s:g}×" for s in SPEEDS), initial_value="1×")
+            self.scrubber = gui.add_slider(
+                "Time [s]",
+                min=0.0,
+                max=1.0,
+                step=0.008,
+                initial_value=0.0,
+                hint="Drag to scrub through the walk.",
+            )
+            self.loop = gui.add_checkbox("Loop", initial_value=True)
+            self.quality = gui.add_dropdown(
+                "Rendering",
+                tuple(QUALITIES),
+                initial_value=next(iter(QUALITIES)),
+                hint="Full lighting and shadows need a GPU; fast keeps software WebGL responsive.",
+            )
+        self.play_button.on_click(lambda _e: self.set_playing(not self.clock.playing))
+        self.source.on_update(lambda _e: self._source_changed())
+        self.speed.on_update(lambda _e: self._speed_changed())
+        self.loop.on_update(lambda _e: self._loop_changed())
+        self.scrubber.on_update(self._scrubbed)
+
+    def _build_trials(self) -> None:
+        gui = self.server.gui
+        with gui.add_folder("Trials", order=30):
+            self.gait_name = gui.add_text("Gait name", "my-gait", hint="File name in the gaits folder.")
+            self.accept_button = gui.add_button(
+                "Accept and save",
+                icon=viser.Icon.DEVICE_FLOPPY,
+                hint="Save the current gait (parameters, trajectory, verdict).",
+            )
+            saved = trials.list_saved(self.gaits_dir)
+            self.saved = gui.add_dropdown(
+                "Saved gaits", tuple(saved) or ("(none saved)",), disabled=not saved
+            )
+            self.load_button = gui.add_button(
+                "Load saved gait",
+                icon=viser.Icon.FOLDER_OPEN,
+                disabled=not saved,
+                hint="Simulate the saved gait exactly as it was saved.",
+            )
+            self.gaits_info = gui.add_markdown(f"Gaits folder: `{self.gaits_dir}`")
+            rec_path = getattr(self.recording, "path", None)
+            gui.add_markdown(f"Recording: `{rec_path}`" if rec_path else "Recording: off")
+            self.history_folder = gui.add_folder("History")
+        self._history_buttons: list[viser.GuiButtonHandle] = []
+        self.accept_button.on_click(lambda _e: self.accept(self.gait_name.value))
+        self.load_button.on_click(lambda _e: self.load(self.saved.value))
+
+    def _build_help(self) -> None:
+        rows = []
+        for spec in self.controls.specs.values():
+            info = self._help.get(spec.name, {})
+            rows.append(f"**{spec.label}** — {info.get('text', '')} *{info.get('equation', '')}*")
+        with self.server.gui.add_folder("Help", order=40, expand_by_default=False):
+            self.server.gui.add_markdown("\n\n".join(rows))
+
+    def _build_plots(self) -> None:
+        panel = self.server.gui.add_panel()
+        with panel.add_tab("Plots", viser.Icon.CHART_LINE):
+            self.plots = Plots(self.server)
+        panel.dock_left()
+        panel.set_width(460)
+        self.plots_panel = panel
+
+    # -- parameters -> worker ----------------------------------------------------------------------
+    def _on_controls(self, values: dict) -> None:
+        try:
+            params = self.params_cls.from_dict(values)
+        except TunerError as exc:
+            self.worker.cancel()
+            self.robust_worker.cancel()
+            self._message(f"**Not evaluated:** {exc}")
+            return
+        self.submit(Request(params))
+
+    def submit(self, request: Request) -> int:
+        """Evaluate a request in the background (the newest one wins)."""
+        self.robust_worker.cancel()
+        return self.worker.submit(request)
+
+    def _reset(self) -> None:
+        self.controls.show(self.defaults)
+        self.submit(Request(self.defaults))
+
+    def _evaluate(self, request: Request, token: CancelToken) -> Trial:
+        return trials.evaluate(self.pipeline, self.history.next_index(), request, token.stale)
+
+    def _show_trial(self, _generation: int, _request: Request, trial: Trial) -> None:
+        self.history.add(trial)
+        with self._lock:
+            self.current = trial
+        self.verdict.content = panels.verdict_html(trial)
+        if trial.error:
+            self._message(f"**Trial #{trial.index} failed:** {trial.error}")
+        else:
+            self._message(None)
+        # the verdict goes out on its own first; the heavier scene and chart data follow a moment later,
+        # so the browser renders the verdict without waiting for them (benchmarks/bench_ui.py)
+        self.server.flush()
+        if trial.gait is not None:
+            self.presenter.publish(trial, delay=VERDICT_FIRST)
+        self._add_history_button(trial)
+        if trial.result is not None:
+            if self._recording_on:
+                with self._log_lock:
+                    self._unlogged[trial.index] = trial
+            self.robust_worker.submit(trial)
+
+    def _show_failure(self, _generation: int, request: Request, exc: BaseException) -> None:
+        self._message(f"**Simulation failed:** {type(exc).__name__}: {exc}")
+
+    # -- robustness --------------------------------------------------------------------------------
+    def _robustness(self, trial: Trial, token: CancelToken):
+        """Walked k of N over the perturbation set; None if a newer trial superseded it meanwhile.
+
+        The trial is logged to the recording here, with its robustness report when the set finished
+        (without it when superseded), so every trial is recorded once and in order.
+        """
+        report = None
+        try:
+            variants = tuple(self.pipeline.perturbation_set())
+
+            def progress(k: int, n: int) -> None:
+                self.status.content = f"Running the perturbation set… {k}/{n}"
+
+            verdicts = self.pipeline.run_variants(trial.gait, variants[1:], token.stale, progress)
+            if verdicts is None or token.stale():
+                return None
+            report = self.pipeline.robustness_report(variants, [trial.result.verdict, *verdicts])
+            return report
+        finally:
+            self._log(trial.index, None if report is None else report.to_dict())
+
+    def _log(self, index: int, robustness: dict | None = None) -> int | None:
+        """Log every not yet logged trial up to ``index`` (older ones without robustness), in order;
+        the recording's index of trial ``index`` (None when not recording or not simulated)."""
+        if not self._recording_on:
+            return None
+        with self._log_lock:
+            for k in sorted(k for k in self._unlogged if k <= index):
+                trial = self._unlogged.pop(k)
+                self._recorded[k] = self.recording.log_trial(
+                    trial.result, robustness=robustness if k == index else None
+                )
+                self.history.update(k, recording_index=self._recorded[k])
+            return self._recorded.get(index)
+
+    def _show_robustness(self, _generation: int, trial: Trial, report) -> None:
+        if report is None:
+            return
+        updated = self.history.update(trial.index, robustness=report)
+        with self._lock:
+            if self.current is None or self.current.index != trial.index:
+                return
+            self.current = dataclasses.replace(self.current, robustness=report)
+            current = self.current
+        self.verdict.content = panels.verdict_html(current)
+        if updated is not None:
+            self._relabel_history(updated)
+
+    def _robustness_failed(self, _generation: int, trial: Trial, exc: BaseException) -> None:
+        self._message(f"**Robustness run of trial #{trial.index} failed:** {type(exc).__name__}: {exc}")
+
+    def _busy_changed(self, _busy: bool) -> None:
+        nominal, robust = self.worker.busy, self.robust_worker.busy
+        self.presenter.hold = nominal
+        self.progress.visible = nominal or robust
+        self.progress.color = "blue" if nominal else "gray"
+        if nominal:
+            self.status.content = "Planning and simulating…"
+        elif robust:
+            self.status.content = "Running the perturbation set…"
+        else:
+            self.status.content = "Up to date."
+
+    def _message(self, text: str | None) -> None:
+        self.message.content = text or ""
+        self.message.visible = bool(text)
+
+    # -- history, accept, load ---------------------------------------------------------------------
+    def _add_history_button(self, trial: Trial) -> None:
+        with self.history_folder:
+            button = self.server.gui.add_button(
+                trial.label(), order=-trial.index, hint="Restore this trial's parameters and replay it."
+            )
+        button.on_click(lambda _e, index=trial.index: self.restore(index))
+        self._history_buttons.append(button)
+        while len(self._history_buttons) > HISTORY_BUTTONS:
+            self._history_buttons.pop(0).remove()
+        self._mark_current(trial.index)
+
+    def _mark_current(self, index: int) -> None:
+        """Colour the history button of the trial on screen."""
+        for button in self._history_buttons:
+            button.color = "teal" if button.label.startswith(f"#{index} ") else None
+
+    def _relabel_history(self, trial: Trial) -> None:
+        for button in self._history_buttons:
+            if button.label.startswith(f"#{trial.index} "):
+                button.label = trial.label()
+
+    def restore(self, index: int) -> None:
+        """Show trial ``index`` again: its parameters, and its replay (re-simulated if dropped)."""
+        trial = self.history.get(index)
+        if trial is None:
+            self._message(f"Trial #{index} is not in this session's history.")
+            return
+        self.controls.show(trial.params)
+        if trial.complete:
+            self.worker.cancel()
+            self.robust_worker.cancel()
+            with self._lock:
+                self.current = trial
+            self.verdict.content = panels.verdict_html(trial)
+            self._message(None)
+            self.presenter.publish(trial)
+            self._mark_current(trial.index)
+            if trial.robustness is None:
+                self.robust_worker.submit(trial)
+        else:
+            self.submit(Request(trial.params))
+
+    def accept(self, name: str) -> Path | None:
+        """Save the current trial under ``name`` (atomically) and mark it in the recording."""
+        with self._lock:
+            trial = self.current
+        if trial is None:
+            self._message("Nothing to accept yet: wait for the first trial.")
+            return None
+        try:
+            path = trials.save_gait(self.gaits_dir, name, trial)
+        except Exception as exc:  # the panel shows every failure to save; the session goes on
+            kind = "" if isinstance(exc, TunerError) else f"{type(exc).__name__}: "
+            self._message(f"**Not saved:** {kind}{exc}")
+            return None
+        recorded = self._log(trial.index)
+        if recorded is not None:
+            self.recording.mark_accepted(recorded, path.stem)
+        self.history.update(trial.index, accepted_as=path.stem)
+        self._refresh_saved(path.stem)
+        self._message(f"Saved trial #{trial.index} to `{path}`.")
+        return path
+
+    def _refresh_saved(self, select: str | None = None) -> None:
+        names = trials.list_saved(self.gaits_dir)
+        if not names:
+            return
+        self.saved.options = tuple(names)
+        self.saved.value = select if select in names else names[0]
+        self.saved.disabled = False
+        self.load_button.disabled = False
+
+    def load(self, name: str) -> None:
+        """Load a saved gait, show its parameters and simulate it exactly as saved."""
+        try:
+            saved = trials.load_gait(self.gaits_dir / f"{trials.check_name(name)}.npz")
+        except (TunerError, OSError) as exc:
+            self._message(f"**Not loaded:** {exc}")
+            return
+        self.controls.show(saved.gait.params)
+        verdict = saved.verdict or {}
+        outcome = "walked" if verdict.get("walked") else "did not walk" if verdict else "no saved verdict"
+        self._message(f"Loaded `{saved.path.name}` (saved verdict: {outcome}); simulating it again…")
+        self.submit(Request(saved.gait.params, gait=saved.gait, source=f"loaded {saved.path.name}"))
+
+    # -- playback ----------------------------------------------------------------------------------
+    def set_playing(self, playing: bool) -> None:
+        with self.presenter.lock:
+            if playing and self.clock.t >= self.clock.duration and not self.clock.loop:
+                self.clock.t = 0.0
+            self.clock.playing = playing
+        self.play_button.label = "Pause" if playing else "Play"
+        self.play_button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
+        self.presenter.redraw()
+
+    def seek(self, t: float) -> None:
+        with self.presenter.lock:
+            self.clock.seek(t)
+        self.presenter.redraw()
+
+    def _scrubbed(self, event) -> None:
+        if event.client_id is not None:  # a person dragged it (the presenter's own updates have no client)
+            self.seek(float(self.scrubber.value))
+
+    def _speed_changed(self) -> None:
+        with self.presenter.lock:
+            self.clock.speed = float(self.speed.value.rstrip("×"))
+
+    def _loop_changed(self) -> None:
+        with self.presenter.lock:
+            self.clock.loop = bool(self.loop.value)
+
+    def _source_changed(self) -> None:
+        self.presenter.publish(None)
+        self.presenter.redraw()
+
+    @property
+    def replay(self) -> Replay | None:
+        return self._replays.get(SOURCES[self.source.value]) or self._replays.get("planned")
+
+    def _apply(self, trial: Trial | None) -> None:
+        """Presenter thread: install a trial's replays, static overlays and chart data."""
+        if trial is not None:
+            replays = {}
+            if trial.result is not None:
+                replays["simulated"] = Replay(trial.gait, "simulated", result=trial.result)
+            if trial.planned is not None:
+                replays["planned"] = Replay(trial.gait, "planned", planned=trial.planned)
+            self._replays = replays
+            self.scene.set_walk(trial.gait.footprints, trial.gait.com)
+            self.plots.set_trial(trial.gait, trial.result)
+        replay = self.replay
+        if replay is None:
+            return
+        with self.presenter.lock:
+            self.clock.duration = replay.duration
+            self.clock.seek(self.clock.t)
+        self.scrubber.max = max(replay.duration, 0.008)
+
+    def _draw(self, t: float) -> None:
+        replay = self.replay
+        if replay is not None:
+            self.scene.show(replay.frame(t))
+
+    def _on_tick(self, t: float, playing: bool) -> None:
+        self.plots.set_cursor(t, force=not playing)
+        now = time.perf_counter()
+        if not playing or now - self._last_scrub >= SCRUBBER_PERIOD:
+            self._last_scrub = now
+            self.scrubber.value = round(t / 0.008) * 0.008
+
+    # -- lifecycle ---------------------------------------------------------------------------------
+    def wait_idle(self, timeout: float = 60.0) -> bool:
+        """Block until both workers are idle (tests and benchmarks)."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if (
+                self.worker.wait_idle(deadline - time.monotonic())
+                and self.robust_worker.wait_idle(deadline - time.monotonic())
+                and not self.worker.busy
+            ):
+                return True
+        return False
+
+    def close(self) -> None:
+        self.worker.close()
+        self.robust_worker.close()
+        self.presenter.close()
+        self.pipeline.close()
+        if self._unlogged:
+            self._log(max(self._unlogged))
+
+
+def _recording_path(recording) -> Path | None:
+    if recording is None:
+        return None
+    path = Path(recording)
+    if path.suffix == ".rrd":
+        return path
+    from tuner.recording import session_path
+
+    return session_path(path)
+
+
+def serve(host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gaits"), recording=None) -> None:
+    """Run the tuner until Ctrl-C; ``recording`` is a .rrd path, a sessions folder, or None."""
+    from tuner.recording import Recording
+
+    server = viser.ViserServer(host=host, port=port, verbose=False)
+    try:
+        with Recording(_recording_path(recording)) as rec:
+            app = TunerApp(server, gaits_dir, rec)
+            shown = "localhost" if host in ("127.0.0.1", "::1") else host
+            print(f"DARwIn-OP gait tuner: http://{shown}:{server.get_port()}/", flush=True)
+            if rec.path is not None:
+                print(f"recording this session to {rec.path}", flush=True)
+            try:
+                while True:
+                    time.sleep(1.0)
+            except KeyboardInterrupt:
+                print("stopping", flush=True)
+            finally:
+                app.close()
+    finally:
+        server.stop()

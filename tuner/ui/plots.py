@@ -1,0 +1,250 @@
+"""uPlot charts of a trial: ZMP x and y, the CoM, and one joint's commanded vs simulated angle.
+
+The ZMP charts put the three ZMPs the thesis distinguishes side by side — the reference p_ref the
+footsteps define (Eq. 3.9), the cart-table ZMP the preview controller plans (Eq. 2.11) and the centre
+of pressure measured from the simulated contact forces (Eq. 1.1) — inside the band of the support
+polygon's bounds, so a CoP leaving the band is a fall in the making. Double support is shaded.
+
+viser exposes no uPlot cursor API, so the playback time is drawn as a "now" series: a spike on a
+hidden 0..1 scale at the sample nearest the replay time, re-sent a few times a second while playing.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import viser
+import viser.uplot as uplot
+
+from tuner import darwin
+from tuner.ui.playback import measured_support_bounds, planned_support_bounds
+
+MAX_POINTS = 500
+"""Samples per chart (the walk is decimated to at most this many); count."""
+CURSOR_PERIOD = 0.3
+"""Minimum wall time between two cursor updates; s."""
+DEFAULT_JOINT = "r_hip_roll"
+
+_PHASE = "phase"
+_HIDDEN_SCALE = {"auto": False, "range": (0.0, 1.0)}
+_X_SCALE = {"time": False, "auto": True}
+
+
+def _series(
+    label: str, stroke: str, width: float = 1.5, dash: tuple[float, ...] | None = None, **extra
+) -> uplot.Series:
+    s = uplot.Series(label=label, stroke=stroke, width=width, **extra)
+    if dash is not None:
+        s["dash"] = dash
+    return s
+
+
+def _phase_series() -> tuple[uplot.Series, uplot.Series]:
+    ds = uplot.Series(
+        label="double support",
+        scale=_PHASE,
+        stroke="rgba(0,0,0,0)",
+        width=0,
+        fill="rgba(90,90,120,0.10)",
+        fillTo=0.0,
+        auto=False,
+    )
+    now = uplot.Series(label="now", scale=_PHASE, stroke="rgba(200,0,0,0.85)", width=2, auto=False)
+    return ds, now
+
+
+def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
+    """Linear resampling onto ``t_dst``; NaN outside ``t_src`` (e.g. after a fall ended the sim)."""
+    out = np.interp(t_dst, t_src, values)
+    out[(t_dst < t_src[0]) | (t_dst > t_src[-1] + 1e-9)] = np.nan
+    return out
+
+
+class Plots:
+    """The charts in the plots panel; ``set_trial`` replaces their data, ``set_cursor`` moves 'now'."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
+        self._server = server
+        ds, now = _phase_series()
+        legend = uplot.Legend(live=False)
+        common = dict(
+            scales={"x": _X_SCALE, "y": {"auto": True}, _PHASE: _HIDDEN_SCALE}, height=190, legend=legend
+        )
+        empty1 = np.zeros(2)
+        self.zmp = {}
+        for axis in ("x", "y"):
+            series = (
+                uplot.Series(label="t [s]"),
+                _series(f"support {axis} min", "rgba(0,0,0,0.35)", 1.0),
+                _series(f"support {axis} max", "rgba(0,0,0,0.35)", 1.0),
+                _series("ZMP ref", "#6e6e6e", 1.5, (6, 4)),
+                _series("ZMP planned", "#28aa5a", 2.0),
+                _series("CoP measured", "#dc283c", 1.5),
+                ds,
+                now,
+            )
+            self.zmp[axis] = server.gui.add_uplot(
+                tuple(empty1 for _ in series),
+                series,
+                title=f"ZMP {axis} [mm]",
+                bands=(uplot.Band(series=(2, 1), fill="rgba(52,120,246,0.08)"),),
+                **common,
+            )
+        com_series = (
+            uplot.Series(label="t [s]"),
+            _series("CoM y planned", "#9b3cc8", 2.0),
+            _series("CoM y simulated", "#dc283c", 1.5),
+            _series("CoM height simulated", "#444", 1.0, (4, 3), scale="z"),
+            ds,
+            now,
+        )
+        self.com = server.gui.add_uplot(
+            tuple(empty1 for _ in com_series),
+            com_series,
+            title="CoM lateral y / height z [mm]",
+            scales={"x": _X_SCALE, "y": {"auto": True}, "z": {"auto": True}, _PHASE: _HIDDEN_SCALE},
+            axes=(uplot.Axis(), uplot.Axis(scale="y"), uplot.Axis(scale="z", side=1)),
+            height=190,
+            legend=legend,
+        )
+        self.joint_dropdown = server.gui.add_dropdown(
+            "Joint",
+            darwin.JOINT_NAMES,
+            initial_value=DEFAULT_JOINT,
+            hint="Joint shown in the chart below (servo angle).",
+        )
+        joint_series = (
+            uplot.Series(label="t [s]"),
+            _series("commanded", "#28aa5a", 2.0),
+            _series("simulated", "#dc283c", 1.5),
+            ds,
+            now,
+        )
+        self.joint = server.gui.add_uplot(
+            tuple(empty1 for _ in joint_series),
+            joint_series,
+            title=f"{DEFAULT_JOINT} [deg]",
+            **common,
+        )
+        self.joint_dropdown.on_update(lambda _event: self._refresh_joint())
+        self._lock = threading.RLock()
+        """The presenter thread and the joint dropdown's callback both write the charts."""
+        self._t = np.zeros(0)
+        self._base: dict[str, tuple[np.ndarray, ...]] = {}
+        self._trial = None
+        self._last_cursor = 0.0
+        self._cursor_index = -1
+
+    # -- data --------------------------------------------------------------------------------------
+    def set_trial(self, gait, result) -> None:
+        """Replace every chart's data with one trial (``result`` may be None: plan only)."""
+        with self._lock:
+            self._set_trial(gait, result)
+
+    def _set_trial(self, gait, result) -> None:
+        stride = max(1, int(np.ceil(len(gait.t) / MAX_POINTS)))
+        t_gait = np.asarray(gait.t, float)
+        t = t_gait[::stride]
+        ds = (np.asarray(gait.double_support, bool) | (np.asarray(gait.stance) == 0))[::stride].astype(float)
+        mm = 1000.0
+        plan_bounds = planned_support_bounds(gait)[::stride]
+        if result is not None:
+            t_sim = np.asarray(result.t, float)
+            bounds = np.column_stack([_resample(t_sim, b, t) for b in measured_support_bounds(result).T])
+            cop = np.asarray(result.cop, float)
+            valid = np.asarray(result.cop_valid, bool)
+            cop = np.where(valid[:, None], cop, np.nan)
+            cop_xy = [_resample(t_sim, cop[:, k], t) for k in (0, 1)]
+            # a missing contact (NaN) must not smear the resampled CoP: mask where no sample is valid
+            near = np.clip(np.searchsorted(t_sim, t), 0, len(t_sim) - 1)
+            for k in (0, 1):
+                cop_xy[k][~valid[near]] = np.nan
+            com_sim = np.asarray(result.com, float)
+            com_y_sim = _resample(t_sim, com_sim[:, 1], t)
+            com_z_sim = _resample(t_sim, com_sim[:, 2], t)
+        else:
+            bounds = plan_bounds
+            cop_xy = [np.full(len(t), np.nan)] * 2
+            com_y_sim = com_z_sim = np.full(len(t), np.nan)
+        zmp_ref = np.asarray(gait.zmp_ref, float)[::stride]
+        zmp_plan = np.asarray(gait.zmp_plan, float)[::stride]
+        for k, axis in enumerate(("x", "y")):
+            lo, hi = bounds[:, 2 * k], bounds[:, 2 * k + 1]
+            self._base[f"zmp_{axis}"] = (
+                t,
+                lo * mm,
+                hi * mm,
+                zmp_ref[:, k] * mm,
+                zmp_plan[:, k] * mm,
+                cop_xy[k] * mm,
+                ds,
+            )
+        com_plan = np.asarray(gait.com, float)[::stride]
+        self._base["com"] = (t, com_plan[:, 1] * mm, com_y_sim * mm, com_z_sim * mm, ds)
+        self._t = t
+        self._trial = (gait, result, stride)
+        self._cursor_index = -1
+        self._joint_base()
+        self._send(force_index=0)
+
+    def _joint_base(self) -> None:
+        if self._trial is None:
+            return
+        gait, result, stride = self._trial
+        j = darwin.JOINT_INDEX[self.joint_dropdown.value]
+        t = self._t
+        commanded = np.degrees(np.asarray(gait.q, float)[::stride, j])
+        if result is not None:
+            simulated = np.degrees(
+                _resample(np.asarray(result.t, float), np.asarray(result.q, float)[:, j], t)
+            )
+        else:
+            simulated = np.full(len(t), np.nan)
+        ds = self._base["com"][-1]
+        self._base["joint"] = (t, commanded, simulated, ds)
+
+    def _refresh_joint(self) -> None:
+        with self._lock:
+            self._refresh_joint_locked()
+
+    def _refresh_joint_locked(self) -> None:
+        self._joint_base()
+        self.joint.title = f"{self.joint_dropdown.value} [deg]"
+        if "joint" in self._base:
+            self.joint.data = (*self._base["joint"], self._cursor_series(self._cursor_index))
+
+    # -- cursor ------------------------------------------------------------------------------------
+    def _cursor_series(self, index: int) -> np.ndarray:
+        now = np.full(len(self._t), -1.0)
+        if 0 <= index < len(now):
+            now[index] = 2.0
+        return now
+
+    def set_cursor(self, t: float, force: bool = False) -> bool:
+        """Move the 'now' spike to replay time ``t``; throttled to one update per CURSOR_PERIOD."""
+        with self._lock:
+            return self._set_cursor(t, force)
+
+    def _set_cursor(self, t: float, force: bool) -> bool:
+        if not len(self._t):
+            return False
+        wall = time.perf_counter()
+        if not force and wall - self._last_cursor < CURSOR_PERIOD:
+            return False
+        index = int(np.clip(np.searchsorted(self._t, self._t[0] + t), 0, len(self._t) - 1))
+        if index == self._cursor_index:
+            return False
+        self._last_cursor = wall
+        self._send(force_index=index)
+        return True
+
+    def _send(self, force_index: int) -> None:
+        self._cursor_index = force_index
+        now = self._cursor_series(force_index)
+        with self._server.atomic():
+            self.zmp["x"].data = (*self._base["zmp_x"], now)
+            self.zmp["y"].data = (*self._base["zmp_y"], now)
+            self.com.data = (*self._base["com"], now)
+            self.joint.data = (*self._base["joint"], now)

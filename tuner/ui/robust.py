@@ -1,0 +1,165 @@
+"""The perturbation set of a trial, simulated in one low-priority child process.
+
+Why a child process: the nominal trial must come back within half a second of a slider release,
+while the perturbation set (8 more simulations of the same walk, DESIGN.md §5) takes several seconds.
+In a thread of the server process the two would share one interpreter lock and one core; in a child
+process niced to the lowest priority the robustness runs only on CPU time nothing else wants.
+
+The child is a fresh ``python -m tuner.ui.robust`` (not a fork: forking a process that runs a web
+server's threads can deadlock; not multiprocessing's spawn either, which re-imports the parent's
+``__main__`` script). It is kept for the session so its imports and model compile are paid once.
+Variants are sent one at a time as pickled ``(gait, variant)`` frames and answered with the verdict;
+when a newer trial supersedes the set, the child is killed at once — freeing the CPU for the new
+nominal trial — and a new one is started with the next set.
+"""
+
+from __future__ import annotations
+
+import os
+import pickle
+import select
+import signal
+import struct
+import subprocess
+import sys
+import threading
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import BinaryIO
+
+POLL = 0.05
+"""How often a waiting run checks whether it was superseded; s."""
+_HEADER = struct.Struct("!I")
+
+
+class RobustnessChildError(RuntimeError):
+    """The robustness child process failed (its message is shown in the panel)."""
+
+
+def _write(stream: BinaryIO, obj: object) -> None:
+    data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    stream.write(_HEADER.pack(len(data)) + data)
+    stream.flush()
+
+
+def _read_exact(stream: BinaryIO, n: int) -> bytes:
+    chunks = []
+    while n:
+        chunk = stream.read(n)
+        if not chunk:
+            raise EOFError("the robustness child closed its pipe")
+        chunks.append(chunk)
+        n -= len(chunk)
+    return b"".join(chunks)
+
+
+def _read(stream: BinaryIO) -> object:
+    (size,) = _HEADER.unpack(_read_exact(stream, _HEADER.size))
+    return pickle.loads(_read_exact(stream, size))
+
+
+class VariantRunner:
+    """``runner(gait, variants, stale, on_progress)`` -> the variants' verdicts, or None once ``stale()``."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._proc: subprocess.Popen | None = None
+        self.restarts = 0
+        """Children killed because their work was superseded; count."""
+
+    def start(self) -> None:
+        """Start the child now (imports and model compile take about a second, at the lowest priority)."""
+        with self._lock:
+            if self._proc is None or self._proc.poll() is not None:
+                root = str(Path(__file__).resolve().parents[2])
+                path = os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))
+                env = {**os.environ, "PYTHONPATH": path}
+                self._proc = subprocess.Popen(
+                    [sys.executable, "-m", "tuner.ui.robust"],
+                    stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE,
+                    env=env,
+                    bufsize=0,
+                )
+
+    def __call__(
+        self,
+        gait,
+        variants: Sequence,
+        stale: Callable[[], bool],
+        on_progress: Callable[[int, int], None] | None = None,
+    ) -> list | None:
+        verdicts = []
+        for k, variant in enumerate(variants):
+            if stale():
+                return None
+            if on_progress is not None:
+                on_progress(k, len(variants))
+            self.start()
+            proc = self._proc
+            try:
+                _write(proc.stdin, (gait, variant))
+                while not select.select([proc.stdout], [], [], POLL)[0]:
+                    if stale():
+                        self._kill(proc)
+                        return None
+                    if proc.poll() is not None:
+                        break
+                status, value = _read(proc.stdout)
+            except (OSError, EOFError, pickle.UnpicklingError) as exc:
+                self._kill(proc)
+                raise RobustnessChildError(f"the robustness process died ({exc})") from exc
+            if status != "ok":
+                raise RobustnessChildError(value)
+            verdicts.append(value)
+        return verdicts
+
+    def _kill(self, proc: subprocess.Popen) -> None:
+        """Kill a child whose work was superseded; the next run starts a fresh one (not now: the new
+        nominal trial is being computed and should have the CPU)."""
+        proc.kill()
+        proc.wait()
+        self.restarts += 1
+
+    def close(self) -> None:
+        """Stop the child (a running simulation is abandoned)."""
+        with self._lock:
+            proc, self._proc = self._proc, None
+        if proc is not None and proc.poll() is None:
+            proc.stdin.close()
+            try:
+                proc.wait(2.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+
+def _child() -> None:
+    """The child: read (gait, variant) frames from stdin, answer ("ok", verdict) or ("error", text).
+
+    It ignores Ctrl-C (the terminal sends it to the whole process group) and exits when the parent
+    closes the pipe — or dies, which closes it too.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    os.nice(19)
+    from tuner.sim import load_model, simulate
+    from tuner.sim.model import ModelVariant
+
+    stdin = sys.stdin.buffer
+    stdout = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # anything printed in here goes to stderr, never into the reply pipe
+    load_model(ModelVariant())
+    while True:
+        try:
+            gait, variant = _read(stdin)
+        except EOFError:
+            return
+        try:
+            reply = ("ok", simulate(gait, variant).verdict)
+        except Exception as exc:  # reported to the panel by the parent
+            reply = ("error", f"{variant.name}: {type(exc).__name__}: {exc}")
+        _write(stdout, reply)
+
+
+if __name__ == "__main__":
+    _child()
