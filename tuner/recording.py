@@ -61,7 +61,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from tuner import darwin
+from tuner import darwin, quaternion
 from tuner.errors import FileFormatError, TunerError
 
 if TYPE_CHECKING:
@@ -146,20 +146,9 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
-def _xyzw(quat_wxyz: np.ndarray) -> np.ndarray:
-    """MuJoCo/viser wxyz quaternions -> rerun's xyzw (DESIGN.md §2), any leading shape."""
-    return np.concatenate([quat_wxyz[..., 1:], quat_wxyz[..., :1]], axis=-1)
-
-
 def _on_floor(xy: np.ndarray, height: float = 0.003) -> np.ndarray:
     """Floor points (n, 2) -> (n, 3) just above the floor, so they are not hidden in it; m."""
     return np.column_stack([xy, np.full(len(xy), height)])
-
-
-def _z_axis(quat_wxyz: np.ndarray) -> np.ndarray:
-    """The rotated +z axis of each quaternion (n, 4) wxyz -> (n, 3)."""
-    w, x, y, z = quat_wxyz.T
-    return np.stack([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)], axis=1)
 
 
 def _geometry_archetypes(
@@ -170,7 +159,7 @@ def _geometry_archetypes(
     rerun capsules run from their translation along +z for ``length``; MuJoCo's are centred on ``pos``.
     """
     colors = np.clip(np.rint(rgba * 255), 0, 255).astype(np.uint8)
-    q = _xyzw(quat)
+    q = quaternion.to_xyzw(quat)
     if kind == "box":
         return rr.Boxes3D(half_sizes=size, centers=pos, quaternions=q, colors=colors, fill_mode=_SOLID)
     if kind == "sphere":
@@ -185,7 +174,7 @@ def _geometry_archetypes(
         return rr.Capsules3D(
             lengths=2 * size[:, 1],
             radii=size[:, 0],
-            translations=pos - _z_axis(quat) * size[:, 1:2],
+            translations=pos - quaternion.rotate(quat, np.array([0.0, 0.0, 1.0])) * size[:, 1:2],
             quaternions=q,
             colors=colors,
             fill_mode=_SOLID,
@@ -443,7 +432,7 @@ class _TrialWriter:
         s, lane, gait = self.stream, f"world/{self.tag}", result.gait
         s.log(lane, rr.Transform3D(translation=[0.0, -LANE_SPACING * (self.trial - 1), 0.0]), static=True)
         ticks = slice(None, None, REPLAY_EVERY)
-        quat = _xyzw(np.asarray(result.body_quat[ticks]))
+        quat = quaternion.to_xyzw(np.asarray(result.body_quat[ticks]))
         for b, body in enumerate(BODY_NAMES):
             self._columns(
                 f"{lane}/robot/{body}",

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 import mujoco
 import numpy as np
 
-from tuner import darwin
+from tuner import darwin, quaternion
 from tuner.sim import contact
 from tuner.sim.metrics import (
     AFTER_FALL,
@@ -166,34 +166,6 @@ def _initial_qpos(robot: LoadedRobot, gait: Gait) -> np.ndarray:
     return qpos
 
 
-def _quat_to_mat(quat: np.ndarray) -> np.ndarray:
-    """(..., 4) wxyz unit quaternions -> (..., 3, 3) rotation matrices."""
-    w, x, y, z = np.moveaxis(quat, -1, 0)
-    return np.stack(
-        [
-            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], axis=-1),
-            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], axis=-1),
-            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1),
-        ],
-        axis=-2,
-    )
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions, broadcasting over leading axes."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
 def _unbuildable_result(gait: Gait, variant: ModelVariant, robot: LoadedRobot) -> SimResult:
     data = mujoco.MjData(robot.model)
     data.qpos[:] = _initial_qpos(robot, gait)
@@ -305,7 +277,7 @@ def simulate(
     cop[~cop_valid] = com[~cop_valid, :2]
     foot_load = foot_load[:k]
     feet = robot.foot_body - 1
-    foot_rot = _quat_to_mat(body_quat[:, feet])
+    foot_rot = quaternion.to_matrix(body_quat[:, feet])
     corners = contact.sole_corners_in_world(body_pos[:, feet], foot_rot, fcm)
     poly, count = contact.support_polygons(corners[..., :2], foot_load > SUPPORT_LOAD_FRACTION * fcm.weight)
     zmp_mb, _ = contact.multibody_zmp(t, com, linvel[:k], angmom[:k], fcm.mass, fcm.gravity)
@@ -315,7 +287,7 @@ def simulate(
         t=t,
         n_gait=n_gait,
         base_pos=base_pos,
-        base_rot=_quat_to_mat(base_quat),
+        base_rot=quaternion.to_matrix(base_quat),
         com=com,
         cop=cop,
         cop_valid=cop_valid,
@@ -389,10 +361,10 @@ def kinematic_playback(gait: Gait, variant: ModelVariant | None = None) -> BodyP
     rows = np.arange(n)
     foot_quat = quat[rows, foot_idx]
     base_quat = foot_quat * np.array([1.0, -1.0, -1.0, -1.0])  # inverse of the foot's rotation
-    base_rot = _quat_to_mat(base_quat)
+    base_rot = quaternion.to_matrix(base_quat)
     base_pos = ankle_planned - np.einsum("nij,nj->ni", base_rot, pos[rows, foot_idx])
     world_pos = base_pos[:, None, :] + np.einsum("nij,nbj->nbi", base_rot, pos)
-    world_quat = _quat_mul(base_quat[:, None, :], quat)
+    world_quat = quaternion.multiply(base_quat[:, None, :], quat)
     return BodyPoses(t=np.asarray(gait.t, dtype=float), pos=world_pos, quat=world_quat)
 
 

@@ -21,7 +21,7 @@ import numpy as np
 import trimesh
 import viser
 
-from tuner import darwin
+from tuner import darwin, quaternion
 
 TRAIL_SAMPLES = 40
 """Samples in each point trail (≈ 0.3 s at the 8 ms control tick); count."""
@@ -37,29 +37,6 @@ COLOR_ZMP_PLAN = (40, 170, 90)
 COLOR_COP = (220, 40, 60)
 COLOR_COM = (150, 60, 200)
 COLOR_SUPPORT = (20, 20, 20)
-
-
-def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of wxyz quaternions, broadcasting over leading axes."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        (
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ),
-        axis=-1,
-    )
-
-
-def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors ``v`` (…, 3) by unit wxyz quaternions ``q`` (…, 4)."""
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
 
 
 @dataclass(frozen=True)
@@ -127,8 +104,8 @@ class RobotMirror:
     def geom_poses(self, body_pos: np.ndarray, body_quat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """World positions (G,3) and wxyz (G,4) of every geom from body poses (B,3), (B,4)."""
         bq = body_quat[self._body_index]
-        pos = body_pos[self._body_index] + quat_rotate(bq, self._local_pos)
-        return pos, quat_multiply(bq, self._local_quat)
+        pos = body_pos[self._body_index] + quaternion.rotate(bq, self._local_pos)
+        return pos, quaternion.multiply(bq, self._local_quat)
 
     def set_pose(self, body_pos: np.ndarray, body_quat: np.ndarray) -> None:
         """Move every batch to the bodies' world poses (call inside ``server.atomic()``)."""
