@@ -201,3 +201,32 @@ def _wait(predicate, timeout: float = 10.0) -> bool:
             return True
         time.sleep(0.05)
     return predicate()
+
+
+def test_deploy_panel_connect_confirm_and_stop(page, tuner):
+    """Last (after the screenshot): connect to the emulator, Deploy → confirm → STOP → "stopped"."""
+    from tuner.robot.emulator import Emulator
+
+    assert tuner.current.verdict.walked, "the module's walk must walk to be deployable"
+    assert tuner.accept("browser-walk") is not None
+    with Emulator(realtime_priority=30) as emu:
+        assert not page.get_by_role("button", name="STOP ROBOT").is_visible(), "no STOP before connecting"
+        page.get_by_text("Deploy to robot").click()
+        page.locator("label", has_text=re.compile("^Port$")).first.locator(
+            "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input"
+        ).fill(emu.port)
+        page.get_by_role("button", name="Connect").click()
+        page.get_by_text(re.compile("20 of 20 servos")).wait_for(timeout=20000)
+        stop = page.get_by_role("button", name="STOP ROBOT")
+        assert stop.is_visible() and stop.is_disabled()
+        page.get_by_role("button", name="Deploy", exact=True).click()
+        page.get_by_text("This moves the robot.").wait_for(timeout=10000)
+        assert tuner.deploy.deployment is None, "nothing starts before the confirmation"
+        page.get_by_role("button", name="Move the robot").click()
+        assert _wait(lambda: stop.is_enabled(), 10)
+        stop.click()
+        page.get_by_text(re.compile("STOPPED")).wait_for(timeout=10000)
+        assert tuner.deploy.deployment.log.outcome == "stopped"
+        assert "Traceback" not in page.content()
+        page.get_by_role("button", name="Disconnect").click()
+        assert _wait(lambda: tuner.deploy.robot is None)

@@ -643,6 +643,8 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
         path = app.accept("first-gait")
         assert path is not None and path.exists()
         assert not app.load_button.disabled and app.saved.value == "first-gait"
+        assert app.deploy.gait.value == "first-gait", "the Deploy panel offers the gait just accepted"
+        assert app.deploy.deploy_button.disabled, "not connected: nothing to deploy to"
         assert app.accept("bad/name") is None and "Not saved" in app.message.content
 
         loaded = trials.SavedGait(

@@ -477,6 +477,7 @@ class Deployment:
         self._lock = threading.Lock()
         self._rec = _Recorder()
         self._outcome, self._reason = "running", ""
+        self._port_lost = False
         self._status = (
             f"ready: {len(self.goals)} frames ({len(self.goals) * config.period:.1f} s) on {robot.port}"
         )
@@ -511,6 +512,11 @@ class Deployment:
     @property
     def done(self) -> bool:
         return self._finished.is_set()
+
+    @property
+    def port_lost(self) -> bool:
+        """The deployment ended because the serial port vanished (the connection is gone too)."""
+        return self._port_lost
 
     @property
     def status(self) -> str:
@@ -578,6 +584,7 @@ class Deployment:
         try:
             outcome, reason = self._stream()
         except PortGone as exc:
+            self._port_lost = True
             outcome, reason = "fault", f"serial port lost: {exc}"
         except ServoError as exc:
             outcome, reason = "fault", f"servo error: {exc}"

@@ -10,6 +10,8 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
   finished — so every trial is recorded once, in order.
 * The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scene and
   the charts, paced at 50 Hz while playing.
+* The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
+  deployment from another; the stream itself runs in the Deployment's thread.
 
 All state is server-global (``server.gui`` / ``server.scene``): every tab shows the same trial; only the
 camera is per client.
@@ -28,6 +30,7 @@ import viser
 
 from tuner.errors import TunerError
 from tuner.ui import panels, scene, trials
+from tuner.ui.deploy_panel import DeployPanel
 from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
 from tuner.ui.trials import Pipeline, Request, Trial, TrialHistory
@@ -88,6 +91,7 @@ class TunerApp:
         self.controls.show(self.defaults)
         self._build_playback()
         self._build_trials()
+        self.deploy = DeployPanel(server, self.gaits_dir, recording)
         self._build_help()
         self.scene = scene.WalkScene(server, self.pipeline.geometry())
         self._build_plots()
@@ -407,6 +411,7 @@ class TunerApp:
         self.saved.value = select if select in names else names[0]
         self.saved.disabled = False
         self.load_button.disabled = False
+        self.deploy.refresh_gaits(select)
 
     def load(self, name: str) -> None:
         """Load a saved gait, show its parameters and simulate it exactly as saved."""
@@ -501,6 +506,7 @@ class TunerApp:
         return False
 
     def close(self) -> None:
+        self.deploy.close()
         self.worker.close()
         self.robust_worker.close()
         self.presenter.close()
