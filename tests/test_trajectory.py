@@ -10,7 +10,7 @@ import pytest
 
 from tuner.errors import FileFormatError
 from tuner.gait import Gait, GaitParams, ReachViolation, plan
-from tuner.gait.trajectory import FORMAT, VERSION
+from tuner.gait.trajectory import FORMAT, ROBUSTNESS_KEY, VERDICT_KEY, VERSION
 
 
 @pytest.fixture(scope="module")
@@ -88,3 +88,31 @@ def test_summary_names_steps_duration_speed_margin_and_violations(gait):
     )
     text = bad.summary()
     assert "7 violation(s)" in text and "l_knee" in text and "2 more" in text and not bad.buildable
+
+
+def test_verdict_and_robustness_ride_along_and_loading_ignores_them(gait, tmp_path):
+    path = tmp_path / "accepted.npz"
+    gait.save(path, verdict={"walked": True, "distance": 0.9}, robustness={"walked": 9, "total": 9})
+    with np.load(path) as data:
+        assert json.loads(str(data[VERDICT_KEY])) == {"walked": True, "distance": 0.9}
+        assert json.loads(str(data[ROBUSTNESS_KEY]))["walked"] == 9
+    np.testing.assert_array_equal(Gait.load(path).q, gait.q)
+    gait.save(path)
+    with np.load(path) as data:
+        assert VERDICT_KEY not in data.files, "a bare save carries no stale verdict"
+
+
+def test_a_failed_save_keeps_the_previous_file_and_leaves_no_temporary(gait, tmp_path, monkeypatch):
+    path = tmp_path / "walk.npz"
+    gait.save(path)
+    original = path.read_bytes()
+
+    def disk_full(fh, **arrays):
+        fh.write(b"half a gait")
+        raise OSError("disk full (injected)")
+
+    monkeypatch.setattr(np, "savez_compressed", disk_full)
+    with pytest.raises(OSError, match="disk full"):
+        gait.save(path)
+    assert path.read_bytes() == original
+    assert [p.name for p in tmp_path.iterdir()] == ["walk.npz"]

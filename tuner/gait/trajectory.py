@@ -9,6 +9,7 @@ a version, so a file is self-describing and a foreign or damaged one is refused 
 from __future__ import annotations
 
 import json
+import os
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -23,6 +24,10 @@ FORMAT = "darwin-op-gait"
 """Value of the ``format`` key of a saved gait."""
 VERSION = 1
 """Value of the ``version`` key; bumped when the layout changes."""
+VERDICT_KEY = "verdict_json"
+"""Optional key: the simulated verdict (JSON object with at least ``"walked"``)."""
+ROBUSTNESS_KEY = "robustness_json"
+"""Optional key: the perturbation-set report (JSON object)."""
 
 _ARRAYS = (
     "t",
@@ -124,18 +129,35 @@ class Gait:
             lines.append(f"  … and {len(self.violations) - 5} more")
         return "\n".join(lines)
 
-    def save(self, path: str | Path) -> None:
-        """Write the gait as ``.npz`` (arrays + params JSON + format/version keys)."""
+    def save(self, path: str | Path, *, verdict: dict | None = None, robustness: dict | None = None) -> None:
+        """Write the gait as ``.npz`` (arrays + params JSON + format/version keys), atomically.
+
+        ``verdict`` / ``robustness`` (``Verdict.to_dict()``, ``RobustnessReport.to_dict()``) are
+        stored as JSON under :data:`VERDICT_KEY` / :data:`ROBUSTNESS_KEY`: the deploy path refuses a
+        gait without a walking verdict. The file is written to a temporary name, synced and renamed,
+        so a crash never leaves a half-written gait behind.
+        """
+        path = Path(path)
         arrays = {name: getattr(self, name) for name in _ARRAYS}
-        np.savez_compressed(
-            path,
-            format=np.array(FORMAT),
-            version=np.array(VERSION),
-            params=np.array(json.dumps(self.params.to_dict())),
-            violations=np.array(json.dumps([asdict(v) for v in self.violations])),
-            reach_margin=np.array(self.reach_margin),
-            **arrays,
-        )
+        notes = {VERDICT_KEY: verdict, ROBUSTNESS_KEY: robustness}
+        arrays |= {key: np.array(json.dumps(value)) for key, value in notes.items() if value is not None}
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(
+                    fh,
+                    format=np.array(FORMAT),
+                    version=np.array(VERSION),
+                    params=np.array(json.dumps(self.params.to_dict())),
+                    violations=np.array(json.dumps([asdict(v) for v in self.violations])),
+                    reach_margin=np.array(self.reach_margin),
+                    **arrays,
+                )
+                fh.flush()
+                os.fsync(fh.fileno())
+            os.replace(tmp, path)
+        finally:
+            tmp.unlink(missing_ok=True)
 
     @classmethod
     def load(cls, path: str | Path) -> Gait:

@@ -5,21 +5,17 @@ A *trial* is one parameter set carried as far as it goes: planned (tuner.gait), 
 exceptions: a ParameterError or a gait that cannot be built becomes a trial whose ``error`` says why,
 so the panel can show it and the session goes on.
 
-Accepted gaits are written atomically (temporary file in the same folder, fsync, ``os.replace``) so a
-crash or a full disk never leaves a half-written gait that the robot deploy path could pick up. The
-file is ``Gait.save``'s .npz plus the simulated verdict as JSON under the key ``verdict_json`` (and the
-robustness report, when there is one, under ``robustness_json``) — the deploy path reads
-``verdict_json`` to refuse gaits that fell in simulation.
+Accepted gaits are ``Gait.save`` files (written atomically, so a crash never leaves a half-written
+gait the deploy path could pick up) with the simulated verdict and, when there is one, the
+robustness report: the deploy path reads the verdict to refuse gaits that fell in simulation.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import re
 import threading
 import time
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -27,9 +23,8 @@ from pathlib import Path
 import numpy as np
 
 from tuner.errors import FileFormatError, TunerError
+from tuner.gait.trajectory import ROBUSTNESS_KEY, VERDICT_KEY
 
-VERDICT_KEY = "verdict_json"
-ROBUSTNESS_KEY = "robustness_json"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
 
@@ -281,24 +276,8 @@ def save_gait(folder: Path, name: str, trial: Trial, overwrite: bool = True) -> 
     final = folder / f"{name}.npz"
     if final.exists() and not overwrite:
         raise TrialError(f"{final} exists; choose another name")
-    tag = uuid.uuid4().hex[:8]
-    raw = folder / f".{name}.{tag}.gait.npz"
-    tmp = folder / f".{name}.{tag}.tmp.npz"
-    try:
-        trial.gait.save(raw)
-        with np.load(raw, allow_pickle=False) as data:
-            arrays = {k: data[k] for k in data.files}
-        arrays[VERDICT_KEY] = np.array(json.dumps(trial.result.verdict.to_dict()))
-        if trial.robustness is not None:
-            arrays[ROBUSTNESS_KEY] = np.array(json.dumps(trial.robustness.to_dict()))
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **arrays)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, final)
-    finally:
-        for leftover in (raw, tmp):
-            leftover.unlink(missing_ok=True)
+    robustness = None if trial.robustness is None else trial.robustness.to_dict()
+    trial.gait.save(final, verdict=trial.result.verdict.to_dict(), robustness=robustness)
     return final
 
 
