@@ -2,12 +2,14 @@
 
 Prints, for the 20-step default walk: simulated seconds per wall second of ``simulate`` with every
 per-tick measurement and the verdict, beside the bare ``mj_step`` rate of the same model replaying
-the same targets (no measurements) — both on one core; then the wall time of the 9-run
-perturbation set (``evaluate_robustness``) using both cores. The machine is shared: the one-core
-figures use this process's CPU time (``time.process_time``), so other processes do not distort the
-ratio; the two-core figure is wall time (printed with the load average). Each is the best of a few
-repeats. Run: ``PYTHONPATH=. python benchmarks/bench_sim.py ['{"stride_length": 0.09, ...}']`` (an
-optional JSON dict of GaitParams overrides; a gait that falls early makes short, flattering runs).
+the same targets (no measurements) — both on one core; the median CPU time of ``simulate`` against
+the browser tuner's budget (:data:`SIMULATE_BUDGET`), with the part of it spent inside ``mj_step``
+(interleaved runs); then the wall time of the 9-run perturbation set (``evaluate_robustness``) using
+both cores. The machine is shared: the one-core figures use this process's CPU time
+(``time.process_time``), so other processes distort the ratio less; the two-core figure is wall time
+(printed with the load average). Each is the best of a few repeats, except the budget line (median).
+Run: ``PYTHONPATH=. python benchmarks/bench_sim.py ['{"stride_length": 0.09, ...}']`` (an optional
+JSON dict of GaitParams overrides; a gait that falls early makes short, flattering runs).
 """
 
 from __future__ import annotations
@@ -26,6 +28,10 @@ from tuner.sim.model import ModelVariant
 from tuner.sim.robustness import evaluate_robustness, perturbation_set
 
 REPEATS = 3
+MEDIAN_RUNS = 5
+SIMULATE_BUDGET = 0.33
+"""CPU seconds simulate() of the default walk may take: with planning, transfer and rendering the
+browser shows a new verdict within 0.5 s of a slider release (about 60x real time)."""
 
 
 def _best(fn, clock=time.process_time) -> float:
@@ -35,6 +41,33 @@ def _best(fn, clock=time.process_time) -> float:
         fn()
         times.append(clock() - start)
     return min(times)
+
+
+def _median_with_physics(fn) -> tuple[float, float]:
+    """Median CPU time of ``fn()`` over :data:`MEDIAN_RUNS` runs, and the median CPU time spent inside
+    ``mujoco.mj_step`` in as many runs interleaved with them (``mj_step`` wrapped by a timer, which
+    is left out of the first figure)."""
+    step = mujoco.mj_step
+    inside = [0.0]
+
+    def timed_step(*args, **kwargs) -> None:
+        start = time.process_time()
+        step(*args, **kwargs)
+        inside[0] += time.process_time() - start
+
+    totals, physics = [], []
+    for _ in range(MEDIAN_RUNS):
+        start = time.process_time()
+        fn()
+        totals.append(time.process_time() - start)
+        inside[0] = 0.0
+        mujoco.mj_step = timed_step
+        try:
+            fn()
+        finally:
+            mujoco.mj_step = step
+        physics.append(inside[0])
+    return float(np.median(totals)), float(np.median(physics))
 
 
 def _bare_replay(gait, robot) -> float:
@@ -85,6 +118,11 @@ def main() -> None:
         f"({wall_full:.3f} s CPU; inverse dynamics alone {wall_inverse:.3f} s)"
     )
     print(f"  measurement overhead: {100 * (wall_plan_free / wall_bare - 1):.0f} % over bare physics")
+    cpu, physics = _median_with_physics(lambda: run.simulate(gait))
+    print(
+        f"  simulate CPU, median of {MEDIAN_RUNS}: {cpu:.3f} s (budget {SIMULATE_BUDGET:.2f} s: "
+        f"{'within' if cpu <= SIMULATE_BUDGET else 'OVER'}); of it inside mj_step {physics:.3f} s"
+    )
 
     variants = perturbation_set()
     nominal = run.simulate(gait)

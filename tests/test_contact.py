@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+
+import mujoco
 import numpy as np
 import pytest
 import sim_gaits
@@ -10,8 +13,8 @@ from hypothesis import strategies as st
 
 from tuner import darwin
 from tuner.sim import contact
-from tuner.sim.model import BODY_NAMES, load_model
-from tuner.sim.run import simulate
+from tuner.sim.model import BODY_NAMES, ModelVariant, load_model
+from tuner.sim.run import _initial_qpos, robot_for, simulate
 
 SQUARE = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], dtype=float)
 
@@ -66,6 +69,39 @@ def test_signed_distance_matches_a_rectangle(cx, cy, hx, hy, px, py) -> None:
     assert d == pytest.approx(expected, abs=1e-9)
 
 
+def _sole(cx: float, cy: float, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return (SQUARE * (0.052, 0.033)) @ np.array([[c, s], [-s, c]]) + (cx, cy)
+
+
+_FOOT = (st.floats(-0.05, 0.05), st.floats(-0.01, 0.01), st.floats(-0.3, 0.3))
+
+
+@settings(max_examples=100, deadline=None)
+@given(st.lists(st.tuples(*_FOOT, *_FOOT, st.sampled_from([(1, 1), (1, 0), (0, 1)])), min_size=1, max_size=6))
+def test_support_polygons_match_scipy_convex_hulls(feet) -> None:
+    # side by side, never overlapping; a corner on a hull edge (collinear) counts as a vertex too
+    from scipy.spatial import ConvexHull
+
+    corners = np.array(
+        [[_sole(x1, 0.06 + y1, a1), _sole(x2, -0.06 + y2, a2)] for x1, y1, a1, x2, y2, a2, _ in feet]
+    )
+    in_contact = np.array([f[6] for f in feet], dtype=bool)
+    poly, count = contact.support_polygons(corners, in_contact)
+    for tick in range(len(feet)):
+        pts = corners[tick][in_contact[tick]].reshape(-1, 2)
+        hull = ConvexHull(pts)
+        got = poly[tick, : count[tick]]
+        for v in pts[hull.vertices]:
+            assert np.linalg.norm(got - v, axis=1).min() < 1e-12
+        on_boundary = (got @ hull.equations[:, :2].T + hull.equations[:, 2]).max(axis=1)
+        np.testing.assert_allclose(on_boundary, 0.0, atol=1e-9)
+        edges = np.roll(got, -1, axis=0) - got
+        turn = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
+        assert turn.min() > -1e-12  # counter-clockwise, convex
+        np.testing.assert_array_equal(poly[tick, count[tick] :], np.repeat(got[:1], 8 - count[tick], axis=0))
+
+
 def test_signed_distance_is_nan_without_area() -> None:
     poly = np.zeros((1, 8, 2))
     assert np.isnan(contact.signed_distance_to_polygon(np.zeros((1, 2)), poly, np.array([0]))[0])
@@ -113,3 +149,57 @@ def test_cop_and_multibody_zmp_agree_in_a_slow_sway() -> None:
     err = np.linalg.norm(r.cop - r.zmp_multibody, axis=1)[5:-5]
     assert np.sqrt(np.mean(err**2)) < 1e-3
     assert err.max() < 3e-3
+
+
+def _readout_with_mj_contact_force(model, data, fcm) -> tuple[np.ndarray | None, np.ndarray]:
+    """CoP and (left, right) foot loads of one state, contact by contact with MuJoCo's mj_contactForce."""
+    f6 = np.zeros(6)
+    load = np.zeros(2)
+    moment = np.zeros(2)
+    total = 0.0
+    for i in range(data.ncon):
+        con = data.contact[i]
+        if fcm.floor_geom not in con.geom:
+            continue
+        mujoco.mj_contactForce(model, data, i, f6)
+        fz = f6[0] * abs(con.frame[2])
+        other = model.geom_bodyid[con.geom[1] if con.geom[0] == fcm.floor_geom else con.geom[0]]
+        total += fz
+        moment += fz * con.pos[:2]
+        for side in (0, 1):
+            load[side] += fz if other == fcm.foot_body[side] else 0.0
+    return (moment / total if total > 0.01 * fcm.weight else None), load
+
+
+@pytest.mark.parametrize("cone", ["pyramidal", "elliptic"])
+def test_contact_log_reads_what_mj_contact_force_reads(cone, monkeypatch) -> None:
+    # a slow sway moves the CoP across both feet; one contact per tick of room forces the buffers to grow
+    monkeypatch.setattr(contact, "_CONTACTS_PER_TICK", 1)
+    gait = sim_gaits.sway(0.6, amplitude=np.radians(6.0), period=0.6)
+    robot = robot_for(ModelVariant())
+    model = copy.copy(robot.model)
+    if cone == "elliptic":
+        model.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    fcm = contact.foot_contact_model(model)
+    assert (fcm.cone_rows == 0) == (cone == "elliptic")
+    data = mujoco.MjData(model)
+    data.qpos[:] = _initial_qpos(robot, gait)
+    mujoco.mj_forward(model, data)
+    log = contact.ContactLog(model, fcm, len(gait.t))
+    expected_cop, expected_load = [], []
+    for q in gait.q:
+        data.ctrl[:] = q
+        mujoco.mj_step(model, data, 4)
+        log.record(data)
+        cop, load = _readout_with_mj_contact_force(model, data, fcm)
+        expected_cop.append(cop)
+        expected_load.append(load)
+    got = log.readings()
+    valid = np.array([c is not None for c in expected_cop])
+    assert valid.sum() > 0.9 * len(valid)
+    np.testing.assert_array_equal(got.cop_valid, valid)
+    np.testing.assert_allclose(
+        got.cop[valid], np.array([c for c in expected_cop if c is not None]), atol=1e-12
+    )
+    np.testing.assert_allclose(got.foot_load, np.array(expected_load), rtol=1e-12, atol=1e-9)
+    assert not got.foot_foot.any()

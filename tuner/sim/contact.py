@@ -15,14 +15,14 @@ Two independent measurements of the same point are taken every control tick:
   ``p_y = (M g y + p_z Ṗ_y + L̇_x) / (M g + Ṗ_z)``. We use the equivalent wrench form: with ``N`` the moment
   of the ground reaction ``R`` about the world origin, ``p_x = −N_y / R_z`` and ``p_y = N_x / R_z``.
 
-Per tick only the contact readout runs (:func:`read_contacts`, a handful of array operations); the
-multibody ZMP, the support polygons (convex hull of the sole corners of the loaded feet) and the
-signed distances are computed after the run, vectorised over all ticks.
+Per tick the run only copies MuJoCo's contact arrays (:meth:`ContactLog.record`); the contact
+readout, the multibody ZMP, the support polygons (convex hull of the sole corners of the loaded
+feet) and the signed distances are computed after the run, vectorised over all ticks.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -32,6 +32,8 @@ from tuner.errors import TunerError
 
 MAX_POLYGON_VERTICES = 8
 """Vertices of a padded support polygon: all sole corners of both feet."""
+_CONTACTS_PER_TICK = 8
+"""Contacts per tick the :class:`ContactLog` makes room for at first (both soles flat: 8); count."""
 
 
 class ContactModelError(TunerError):
@@ -87,6 +89,7 @@ def _id(model: mujoco.MjModel, kind: mujoco.mjtObj, name: str) -> int:
 
 # Pair categories of the contact lookup table.
 _NONE, _FLOOR_LEFT, _FLOOR_RIGHT, _FLOOR_OTHER, _LEG_LEG = range(5)
+_CATEGORIES = 5
 _ON_FLOOR = np.array([0.0, 1.0, 1.0, 1.0, 0.0])
 """1 for the categories whose contact presses on the floor (they make the CoP)."""
 
@@ -139,64 +142,125 @@ def foot_contact_model(model: mujoco.MjModel) -> FootContactModel:
     )
 
 
-@dataclass
-class ContactReading:
-    """One tick's contact readout (mutable scratch, reused by the run loop)."""
+@dataclass(frozen=True, eq=False)
+class ContactReadings:
+    """The contact readout of every tick of a run (k ticks)."""
 
     cop: np.ndarray
-    """(2,) centre of pressure on the floor, world; m (meaningful only if ``cop_valid``)."""
-    cop_valid: bool = False
-    """True if the floor carries a vertical load (> 1 % of the weight)."""
-    foot_load: np.ndarray = field(default_factory=lambda: np.zeros(2))
-    """(2,) vertical floor force on the (left, right) foot; N."""
-    foot_foot: bool = False
-    """True if any left-leg geom touches any right-leg geom."""
+    """(k, 2) centre of pressure on the floor, world; m (zeros where not ``cop_valid``)."""
+    cop_valid: np.ndarray
+    """(k,) bool: the floor carries a vertical load (> 1 % of the weight)."""
+    foot_load: np.ndarray
+    """(k, 2) vertical floor force on the (left, right) foot; N."""
+    foot_foot: np.ndarray
+    """(k,) bool: some left-leg geom touches some right-leg geom."""
 
 
-def _normal_forces(model: mujoco.MjModel, data: mujoco.MjData, fcm: FootContactModel) -> np.ndarray:
-    """Normal force of every contact, what ``mj_contactForce`` returns in its first element.
+class ContactLog:
+    """The contacts of every control tick, copied out of MjData during a run and read out afterwards.
 
-    Pyramidal cones (MuJoCo's default) store 2·(dim−1) edge forces whose sum is the normal force;
-    with one condim for the whole model this is one fancy-indexed sum. Otherwise ask MuJoCo per contact.
+    Per tick :meth:`record` only copies MuJoCo's contact arrays (geom pairs, normals, points, the
+    solver's contact forces) into preallocated buffers: the per-tick Python work is what bounds the
+    run's speed (``benchmarks/bench_sim.py``). :meth:`readings` then computes the CoP (thesis
+    Eq. 1.1), the foot loads and the foot–foot flag of all ticks at once, with the same arithmetic, in
+    the same order, as a per-tick readout would.
     """
-    if fcm.cone_rows:
-        adr = data.contact.efc_address
-        n, rows = len(adr), fcm.cone_rows
-        if adr[-1] - adr[0] == rows * (n - 1):  # MuJoCo stores contact rows in contact order
-            return data.efc_force[adr[0] : adr[0] + rows * n].reshape(n, rows).sum(axis=1)
-        return data.efc_force[adr[:, None] + np.arange(rows)].sum(axis=1)
-    f6 = np.zeros(6)
-    out = np.zeros(data.ncon)
-    for i in range(data.ncon):
-        mujoco.mj_contactForce(model, data, i, f6)
-        out[i] = f6[0]
-    return out
 
+    def __init__(self, model: mujoco.MjModel, fcm: FootContactModel, ticks: int) -> None:
+        """Buffers for ``ticks`` ticks (contact buffers grow when a tick brings more than planned)."""
+        self._model = model
+        self._fcm = fcm
+        # Force values stored per contact: the pyramid's edge forces, or (other cones) the normal force.
+        self._rows = max(fcm.cone_rows, 1)
+        self._row_offsets = np.arange(self._rows)
+        self._f6 = np.zeros(6)
+        self._count = np.zeros(ticks, dtype=np.int64)
+        self._ticks = 0  # ticks recorded so far
+        self._used = 0  # contacts recorded so far (the used length of the buffers below)
+        self._geom = np.zeros((0, 2), dtype=np.int32)
+        self._normal_z = np.zeros(0)
+        self._pos = np.zeros((0, 3))
+        self._force = np.zeros(0)
+        self._grow(_CONTACTS_PER_TICK * ticks)
 
-def read_contacts(
-    model: mujoco.MjModel, data: mujoco.MjData, fcm: FootContactModel, out: ContactReading
-) -> ContactReading:
-    """Fill ``out`` with the CoP (thesis Eq. 1.1), each foot's vertical load and the foot–foot flag.
+    def _grow(self, capacity: int) -> None:
+        """Reallocate the contact buffers for ``capacity`` contacts, keeping the recorded ones."""
+        n, rows = self._used, self._rows
+        geom = np.zeros((capacity, 2), dtype=np.int32)
+        normal_z = np.zeros(capacity)
+        pos = np.zeros((capacity, 3))
+        force = np.zeros(capacity * rows)
+        geom[:n], normal_z[:n], pos[:n] = self._geom[:n], self._normal_z[:n], self._pos[:n]
+        force[: n * rows] = self._force[: n * rows]
+        self._geom, self._normal_z, self._pos, self._force = geom, normal_z, pos, force
 
-    ``p = Σ p_i f_iz / Σ f_iz`` over the floor contacts; ``f_iz`` is the normal force times the normal's
-    vertical component (the floor is flat, so the friction forces are horizontal and add nothing).
-    """
-    out.foot_load[:] = 0.0
-    out.cop_valid = False
-    out.foot_foot = False
-    if data.ncon == 0:
-        return out
-    con = data.contact
-    category = fcm.pair_category[con.geom @ fcm.pair_key]
-    fz = _normal_forces(model, data, fcm) * np.abs(con.frame[:, 2])
-    by_category = np.bincount(category, weights=fz, minlength=5)
-    out.foot_load[:] = by_category[_FLOOR_LEFT : _FLOOR_RIGHT + 1]
-    out.foot_foot = bool((category == _LEG_LEG).any())
-    total = by_category[_FLOOR_LEFT] + by_category[_FLOOR_RIGHT] + by_category[_FLOOR_OTHER]
-    if total > 0.01 * fcm.weight:
-        out.cop[:] = (fz * _ON_FLOOR[category]) @ con.pos[:, :2] / total
-        out.cop_valid = True
-    return out
+    def record(self, data: mujoco.MjData) -> None:
+        """Append this tick's contacts (call once per control tick, after the tick's physics steps)."""
+        k = self._ticks
+        self._ticks = k + 1
+        n = data.ncon
+        if n == 0:
+            return
+        a = self._used
+        b = a + n
+        if b > len(self._normal_z):
+            self._grow(2 * b)
+        self._count[k] = n
+        self._used = b
+        con = data.contact
+        self._geom[a:b] = con.geom
+        self._normal_z[a:b] = con.frame[:, 2]
+        self._pos[a:b] = con.pos
+        rows = self._rows
+        force = self._force
+        if self._fcm.cone_rows:
+            # Pyramidal cones: 2·(dim−1) edge forces per contact, whose sum is the normal force.
+            adr = con.efc_address
+            first = adr[0]
+            if adr[-1] - first == rows * (n - 1):  # MuJoCo stores contact rows in contact order
+                force[rows * a : rows * b] = data.efc_force[first : first + rows * n]
+            else:
+                force[rows * a : rows * b] = data.efc_force[adr[:, None] + self._row_offsets].ravel()
+        else:
+            f6 = self._f6
+            for i in range(n):
+                mujoco.mj_contactForce(self._model, data, i, f6)
+                force[a + i] = f6[0]
+
+    def readings(self) -> ContactReadings:
+        """CoP, foot loads and foot–foot flag of every recorded tick.
+
+        ``p = Σ p_i f_iz / Σ f_iz`` over the floor contacts; ``f_iz`` is the normal force times the
+        normal's vertical component (the floor is flat, so the friction forces are horizontal and add
+        nothing).
+        """
+        k, n, fcm = self._ticks, self._used, self._fcm
+        count = self._count[:k]
+        category = fcm.pair_category[self._geom[:n] @ fcm.pair_key]
+        normal = self._force[: n * self._rows].reshape(n, self._rows).sum(axis=1)
+        fz = normal * np.abs(self._normal_z[:n])
+        tick = np.repeat(np.arange(k), count)
+        by_category = np.bincount(tick * _CATEGORIES + category, weights=fz, minlength=_CATEGORIES * k)
+        by_category = by_category.reshape(k, _CATEGORIES)
+        foot_foot = np.bincount(tick, weights=category == _LEG_LEG, minlength=k) > 0
+        total = by_category[:, _FLOOR_LEFT] + by_category[:, _FLOOR_RIGHT] + by_category[:, _FLOOR_OTHER]
+        cop_valid = total > 0.01 * fcm.weight
+        cop = np.zeros((k, 2))
+        on_floor = fz * _ON_FLOOR[category]
+        end = np.cumsum(count)
+        start = end - count
+        # Per tick, the dot product of its floor loads with its contact points; ticks with the same
+        # number of contacts go in one stacked product (the same sums, in the same order).
+        for n_tick in np.unique(count[cop_valid]).tolist():
+            ticks = np.flatnonzero(cop_valid & (count == n_tick))
+            idx = start[ticks, None] + np.arange(n_tick)
+            cop[ticks] = (on_floor[idx][:, None, :] @ self._pos[idx][..., :2])[:, 0] / total[ticks, None]
+        return ContactReadings(
+            cop=cop,
+            cop_valid=cop_valid,
+            foot_load=by_category[:, _FLOOR_LEFT : _FLOOR_RIGHT + 1].copy(),
+            foot_foot=foot_foot,
+        )
 
 
 def multibody_zmp(
@@ -242,30 +306,55 @@ def support_polygons(corners_xy: np.ndarray, in_contact: np.ndarray) -> tuple[np
 
     ``corners_xy`` (k, 2, 4, 2), ``in_contact`` (k, 2) bool. Returns vertices (k, 8, 2) counter-clockwise
     and padded with the first vertex (so the ring closes on itself), and the vertex count (k,) (0 when
-    neither foot carries load; the vertices are then zeros). A point is a hull vertex when some edge
-    from it to another point leaves every point on its left (or on the edge): 8 points, 64 candidate
-    edges, all ticks in one array expression.
+    neither foot carries load; the vertices are then zeros). The ticks on both feet take the hull of
+    eight points, those on one foot the hull of that foot's four (eight times less work than eight
+    points of which four are ignored, with the same vertices in the same order).
     """
     k = corners_xy.shape[0]
-    pts = corners_xy.reshape(k, 8, 2)
-    valid = np.repeat(in_contact, 4, axis=1)  # (k, 8)
-    edge = pts[:, None, :, :] - pts[:, :, None, :]  # (k, i, j, 2): p_j - p_i
-    # cross[k, i, j, l] = (p_j - p_i) × (p_l - p_i)
-    cross = edge[:, :, :, None, 0] * edge[:, :, None, :, 1] - edge[:, :, :, None, 1] * edge[:, :, None, :, 0]
+    poly = np.zeros((k, MAX_POLYGON_VERTICES, 2))
+    count = np.zeros(k, dtype=np.int64)
+    both = in_contact[:, 0] & in_contact[:, 1]
+    one = in_contact[:, 0] ^ in_contact[:, 1]
+    for rows, pts in (
+        (both, corners_xy[both].reshape(-1, 8, 2)),
+        (one, corners_xy[one, in_contact[one, 1].astype(np.int64)]),
+    ):
+        hull, n = _convex_hulls(pts)
+        m = hull.shape[1]
+        poly[rows, :m] = hull
+        poly[rows, m:] = hull[:, :1]
+        count[rows] = n
+    poly[count == 0] = 0.0  # no foot loaded, or degenerate soles (all corners in one point)
+    return poly, count
+
+
+def _convex_hulls(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Convex hulls of ``pts`` (k, m, 2): vertices (k, m, 2) counter-clockwise, padded with the first.
+
+    A point is a hull vertex when some edge from it to another point leaves every point on its left
+    (or on the edge): m² candidate edges against m points, all ticks in one array expression.
+    """
+    m = pts.shape[1]
+    # Ticks on the last axis: every operation below then runs over long contiguous rows.
+    x, y = np.ascontiguousarray(pts[..., 0].T), np.ascontiguousarray(pts[..., 1].T)  # (m, k)
+    ex, ey = x[None, :, :] - x[:, None, :], y[None, :, :] - y[:, None, :]  # (i, j, k): p_j - p_i
     eps = 1e-9
-    left_ok = (cross >= -eps) | ~valid[:, None, None, :]  # (k, i, j, l)
-    length_ok = np.hypot(edge[..., 0], edge[..., 1]) > 1e-6
-    edge_ok = left_ok.all(axis=3) & length_ok & valid[:, None, :] & valid[:, :, None]
-    vertex = edge_ok.any(axis=2)  # (k, i)
+    # cross[j, l, k] = (p_j - p_i) × (p_l - p_i) for one i at a time (small temporaries stay in cache)
+    left_of = np.stack(
+        [
+            (ex[i, :, None] * ey[i, None, :] - ey[i, :, None] * ex[i, None, :] >= -eps).all(axis=1)
+            for i in range(m)
+        ]
+    )  # (i, j, k): every point is left of (or on) the edge i -> j
+    edge_ok = left_of & (ex * ex + ey * ey > 1e-12)  # and the edge is longer than 1 µm
+    vertex = edge_ok.any(axis=1).T  # (k, i)
     count = vertex.sum(axis=1)
     centre = (pts * vertex[..., None]).sum(axis=1) / np.maximum(count, 1)[:, None]
     angle = np.arctan2(pts[..., 1] - centre[:, None, 1], pts[..., 0] - centre[:, None, 0])
     order = np.argsort(np.where(vertex, angle, np.inf), axis=1)
-    poly = np.take_along_axis(pts, order[..., None], axis=1)
-    slot = np.arange(MAX_POLYGON_VERTICES)[None, :]
-    poly = np.where((slot < count[:, None])[..., None], poly, poly[:, :1, :])
-    poly[count == 0] = 0.0
-    return poly, count
+    hull = np.take_along_axis(pts, order[..., None], axis=1)
+    hull = np.where((np.arange(m)[None, :] < count[:, None])[..., None], hull, hull[:, :1, :])
+    return hull, count
 
 
 def signed_distance_to_polygon(point: np.ndarray, poly: np.ndarray, count: np.ndarray) -> np.ndarray:

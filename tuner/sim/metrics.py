@@ -7,7 +7,6 @@ constants, each with the reason for its value.
 
 from __future__ import annotations
 
-import itertools
 import math
 from dataclasses import asdict, dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -375,11 +374,10 @@ def judge(gait: Gait, m: Measurements) -> Verdict:
     landings = landings[landings > t0 + 1e-9]
     t_stop = float(m.t[last])
     bounds = np.concatenate([[t0], landings[landings <= t_stop]])
-    rolls = []
-    for a, b in itertools.pairwise(bounds):
-        sel = (m.t[window] >= a) & (m.t[window] <= b)
-        if sel.any():
-            rolls.append(float(roll[sel].max()))
+    # ticks with a <= t <= b for each step [a, b] (t ascending): one slice per step
+    first = np.searchsorted(m.t[window], bounds, side="left")
+    past = np.searchsorted(m.t[window], bounds, side="right")
+    rolls = [float(roll[lo:hi].max()) for lo, hi in zip(first[:-1], past[1:], strict=True) if hi > lo]
     steps = (
         int(np.count_nonzero(landings <= t_stop))
         if not fell

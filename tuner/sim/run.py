@@ -8,11 +8,14 @@ the physics ``nstep`` times (2 ms steps: the targets are a zero-order hold, DESI
 gait, the last pose is held for :data:`HOLD_TIME` so "stops and stands" can be judged; a run stops
 :data:`AFTER_FALL` after a fall.
 
-Measured once per control tick, not per physics step: the servos only see a new target per tick,
-and the per-tick Python work (a few array copies and :func:`~tuner.sim.contact.read_contacts`) then
-costs about a third of the physics (``benchmarks/bench_sim.py``). Quantities derived from the state
-(body poses, CoM, contacts, torques) are those MuJoCo computed at the last physics step of the tick,
-i.e. one physics step (2 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
+Measured once per control tick, not per physics step: the servos only see a new target per tick.
+The per-tick Python work is only copies into preallocated arrays (the contacts too, read out after
+the run by :class:`~tuner.sim.contact.ContactLog`); everything derived (CoP, support polygons,
+ZMP, the verdict) is computed afterwards over all ticks at once, so the measurements cost about a
+tenth of the physics and the planned motion's inverse dynamics as much again
+(``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM, contacts,
+torques) are those MuJoCo computed at the last physics step of the tick, i.e. one physics step
+(2 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
 """
 
 from __future__ import annotations
@@ -124,6 +127,8 @@ class LoadedRobot:
 
     model: mujoco.MjModel
     """The compiled model with the variant applied (shared read-only; each run makes its MjData)."""
+    inverse_model: mujoco.MjModel
+    """``model`` with constraints and sensors disabled, for the planned motion's inverse dynamics."""
     fcm: contact.FootContactModel
     """Contact index tables."""
     qpos_adr: np.ndarray
@@ -144,8 +149,14 @@ def robot_for(variant: ModelVariant) -> LoadedRobot:
     if names != BODY_NAMES:
         raise contact.ContactModelError(f"model bodies {names} differ from tuner.sim.model.BODY_NAMES")
     fcm = contact.foot_contact_model(model)
+    inverse_model = copy.copy(model)
+    # No contacts (the feet's wrench is solved for separately) and no sensors (unused; they cost time).
+    inverse_model.opt.disableflags |= (
+        mujoco.mjtDisableBit.mjDSBL_CONSTRAINT | mujoco.mjtDisableBit.mjDSBL_SENSOR
+    )
     return LoadedRobot(
         model=model,
+        inverse_model=inverse_model,
         fcm=fcm,
         qpos_adr=joint_qpos_adr(model),
         dof_adr=joint_dof_adr(model),
@@ -233,49 +244,49 @@ def simulate(
     com = np.zeros((k_max, 3))
     linvel = np.zeros((k_max, 3))
     angmom = np.zeros((k_max, 3))
-    cop = np.zeros((k_max, 2))
-    cop_valid = np.zeros(k_max, dtype=bool)
-    foot_load = np.zeros((k_max, 2))
-    foot_foot = np.zeros(k_max, dtype=bool)
-    q = np.zeros((k_max, darwin.NUM_JOINTS))
-    qd = np.zeros((k_max, darwin.NUM_JOINTS))
+    qpos_log = np.zeros((k_max, model.nq))
+    qvel_log = np.zeros((k_max, model.nv))
     tau = np.zeros((k_max, darwin.NUM_JOINTS))
-    reading = contact.ContactReading(cop=np.zeros(2))
+    contacts = contact.ContactLog(model, fcm, k_max)
     torso = robot.torso
     settled_height = float(data.xpos[torso, 2])
     low = settled_height * FALL_HEIGHT_FRACTION
     cos_tilt = math.cos(FALL_TILT)
-    qpos_adr, dof_adr = robot.qpos_adr, robot.dof_adr
+    # Views into MjData (they follow the simulation) and bound functions, looked up once: the loop
+    # below runs ~2500 times per walk and its Python overhead adds directly to the run time.
+    xpos, xmat, xpos_bodies, xquat_bodies = data.xpos, data.xmat, data.xpos[1:], data.xquat[1:]
+    subtree_com, subtree_linvel = data.subtree_com[torso], data.subtree_linvel[torso]
+    subtree_angmom = data.subtree_angmom[torso]
+    qpos, qvel, actuator_force, ctrl = data.qpos, data.qvel, data.actuator_force, data.ctrl
+    step, subtree_vel, record_contacts = mujoco.mj_step, mujoco.mj_subtreeVel, contacts.record
+    tick_targets = targets[np.minimum(np.arange(k_max), n_gait - 1)]
     stop_at = k_max
     fell_at = None
     k = 0
     while k < stop_at:
-        body_pos[k] = data.xpos[1:]
-        body_quat[k] = data.xquat[1:]
-        com[k] = data.subtree_com[torso]
-        mujoco.mj_subtreeVel(model, data)
-        linvel[k] = data.subtree_linvel[torso]
-        angmom[k] = data.subtree_angmom[torso]
-        contact.read_contacts(model, data, fcm, reading)
-        cop[k] = reading.cop
-        cop_valid[k] = reading.cop_valid
-        foot_load[k] = reading.foot_load
-        foot_foot[k] = reading.foot_foot
-        q[k] = data.qpos[qpos_adr]
-        qd[k] = data.qvel[dof_adr]
-        tau[k] = data.actuator_force
-        if fell_at is None and (data.xpos[torso, 2] < low or data.xmat[torso, 8] < cos_tilt):
+        body_pos[k] = xpos_bodies
+        body_quat[k] = xquat_bodies
+        com[k] = subtree_com
+        subtree_vel(model, data)
+        linvel[k] = subtree_linvel
+        angmom[k] = subtree_angmom
+        record_contacts(data)
+        qpos_log[k] = qpos
+        qvel_log[k] = qvel
+        tau[k] = actuator_force
+        if fell_at is None and (xpos[torso, 2] < low or xmat[torso, 8] < cos_tilt):
             fell_at = k
             stop_at = min(k_max, k + 1 + round(AFTER_FALL / ts))
-        data.ctrl[:] = targets[min(k, n_gait - 1)]
-        mujoco.mj_step(model, data, nstep=nstep)
+        ctrl[:] = tick_targets[k]
+        step(model, data, nstep)
         k += 1
 
     t = t_gait[0] + ts * np.arange(k)
-    body_pos, body_quat = body_pos[:k], body_quat[:k]
-    com, cop, cop_valid = com[:k], cop[:k], cop_valid[:k]
+    body_pos, body_quat, com = body_pos[:k], body_quat[:k], com[:k]
+    readings = contacts.readings()
+    cop, cop_valid, foot_load = readings.cop, readings.cop_valid, readings.foot_load
     cop[~cop_valid] = com[~cop_valid, :2]
-    foot_load = foot_load[:k]
+    q, qd = qpos_log[:k, robot.qpos_adr], qvel_log[:k, robot.dof_adr]
     feet = robot.foot_body - 1
     foot_rot = quaternion.to_matrix(body_quat[:, feet])
     corners = contact.sole_corners_in_world(body_pos[:, feet], foot_rot, fcm)
@@ -296,8 +307,8 @@ def simulate(
         foot_load=foot_load,
         sole_centre=corners.mean(axis=2),
         ankle=body_pos[:, feet],
-        foot_foot=foot_foot[:k],
-        qd=qd[:k],
+        foot_foot=readings.foot_foot,
+        qd=qd,
         tau=tau[:k],
         weight=fcm.weight,
         settled_height=settled_height,
@@ -322,8 +333,8 @@ def simulate(
         support_polygon=poly,
         support_count=count,
         foot_load=foot_load,
-        q=q[:k],
-        qd=qd[:k],
+        q=q,
+        qd=qd,
         tau=tau[:k],
         body_pos=body_pos,
         body_quat=body_quat,
@@ -339,33 +350,57 @@ def kinematic_playback(gait: Gait, variant: ModelVariant | None = None) -> BodyP
     the model's own forward kinematics.
     """
     robot = robot_for(ModelVariant() if variant is None else variant)
+    pos, quat = _bodies_on_unmoved_torso(robot, np.asarray(gait.q, dtype=float))
+    base_pos, base_quat = _pinned_base(robot, gait, pos, quat)
+    world_pos, world_quat = _in_world(base_pos, base_quat, pos, quat)
+    return BodyPoses(t=np.asarray(gait.t, dtype=float), pos=world_pos, quat=world_quat)
+
+
+def _bodies_on_unmoved_torso(robot: LoadedRobot, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(n, nbody, 3) positions and (n, nbody, 4) wxyz orientations of every body for joint angles
+    ``q`` (n, 20), the torso where ``qpos0`` puts it and unrotated (forward kinematics per tick)."""
     model = robot.model
     data = mujoco.MjData(model)
+    n = len(q)
+    rows = np.tile(model.qpos0, (n, 1))
+    rows[:, 3:7] = (1.0, 0.0, 0.0, 0.0)
+    rows[:, robot.qpos_adr] = q
+    nb = model.nbody - 1
+    pos = np.zeros((n, nb, 3))
+    quat = np.zeros((n, nb, 4))
+    qpos, xpos, xquat, kinematics = data.qpos, data.xpos[1:], data.xquat[1:], mujoco.mj_kinematics
+    for i in range(n):
+        qpos[:] = rows[i]
+        kinematics(model, data)
+        pos[i] = xpos
+        quat[i] = xquat
+    return pos, quat
+
+
+def _pinned_base(
+    robot: LoadedRobot, gait: Gait, pos: np.ndarray, quat: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) position and (n, 4) wxyz orientation of the torso frame (world) that puts the pinned
+    stance foot flat at its planned ankle, from the bodies' poses on the unmoved torso."""
     n = len(gait.t)
     stance = _pinned_foot(np.asarray(gait.stance))
     ankle_planned = np.where(
         (stance > 0)[:, None], np.asarray(gait.left_ankle, float), np.asarray(gait.right_ankle, float)
     )
-    nb = model.nbody - 1
-    pos = np.zeros((n, nb, 3))
-    quat = np.zeros((n, nb, 4))
-    data.qpos[:] = model.qpos0
-    data.qpos[3:7] = (1.0, 0.0, 0.0, 0.0)
-    for i in range(n):
-        data.qpos[robot.qpos_adr] = gait.q[i]
-        mujoco.mj_kinematics(model, data)
-        pos[i] = data.xpos[1:]
-        quat[i] = data.xquat[1:]
-    # Bodies relative to the torso (placed at the origin, unrotated): pin the stance foot.
     foot_idx = np.where(stance > 0, robot.foot_body[0], robot.foot_body[1]) - 1
     rows = np.arange(n)
-    foot_quat = quat[rows, foot_idx]
-    base_quat = foot_quat * np.array([1.0, -1.0, -1.0, -1.0])  # inverse of the foot's rotation
+    base_quat = quat[rows, foot_idx] * np.array([1.0, -1.0, -1.0, -1.0])  # inverse of the foot's rotation
     base_rot = quaternion.to_matrix(base_quat)
     base_pos = ankle_planned - np.einsum("nij,nj->ni", base_rot, pos[rows, foot_idx])
-    world_pos = base_pos[:, None, :] + np.einsum("nij,nbj->nbi", base_rot, pos)
-    world_quat = quaternion.multiply(base_quat[:, None, :], quat)
-    return BodyPoses(t=np.asarray(gait.t, dtype=float), pos=world_pos, quat=world_quat)
+    return base_pos, base_quat
+
+
+def _in_world(
+    base_pos: np.ndarray, base_quat: np.ndarray, pos: np.ndarray, quat: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Body poses (n, b, 3) / (n, b, 4) given in the torso frame moved to (n, 3) / (n, 4) in the world."""
+    world_pos = base_pos[:, None, :] + np.einsum("nij,nbj->nbi", quaternion.to_matrix(base_quat), pos)
+    return world_pos, quaternion.multiply(base_quat[:, None, :], quat)
 
 
 def planned_torque(gait: Gait, variant: ModelVariant | None = None) -> np.ndarray:
@@ -380,45 +415,49 @@ def planned_torque(gait: Gait, variant: ModelVariant | None = None) -> np.ndarra
     variant = ModelVariant() if variant is None else variant
     robot = robot_for(variant)
     model = robot.model
-    poses = kinematic_playback(gait, variant)
     n = len(gait.t)
     if n < 3:
         return np.zeros((n, darwin.NUM_JOINTS))
-    torso = robot.torso - 1
+    pos, quat = _bodies_on_unmoved_torso(robot, np.asarray(gait.q, dtype=float))
+    base_pos, base_quat = _pinned_base(robot, gait, pos, quat)
+    torso = slice(robot.torso - 1, robot.torso)  # only the torso's pose: the free joint's qpos
+    torso_pos, torso_quat = _in_world(base_pos, base_quat, pos[:, torso], quat[:, torso])
     qpos = np.zeros((n, model.nq))
-    qpos[:, :3] = poses.pos[:, torso]
-    qpos[:, 3:7] = poses.quat[:, torso]
+    qpos[:, :3] = torso_pos[:, 0]
+    qpos[:, 3:7] = torso_quat[:, 0]
     qpos[:, robot.qpos_adr] = gait.q
     dt = float(gait.t[1] - gait.t[0])
     qvel = np.zeros((n, model.nv))
+    differentiate = mujoco.mj_differentiatePos
     for i in range(1, n):
-        mujoco.mj_differentiatePos(model, qvel[i], dt, qpos[i - 1], qpos[i])
+        differentiate(model, qvel[i], dt, qpos[i - 1], qpos[i])
     qvel[0] = qvel[1]
     qacc = np.gradient(qvel, dt, axis=0)
-    inverse_model = copy.copy(model)
-    inverse_model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONSTRAINT
+    inverse_model = robot.inverse_model
     data = mujoco.MjData(inverse_model)
     stance = np.asarray(gait.stance)
     double = np.asarray(gait.double_support, dtype=bool) | (stance == 0)
-    jacp = np.zeros((3, model.nv))
-    jacr = np.zeros((3, model.nv))
     dof = robot.dof_adr
-    f_base = np.zeros((n, 6))
-    f_joint = np.zeros((n, darwin.NUM_JOINTS))
+    forces = np.zeros((n, model.nv))
     jac = np.zeros((n, 12, model.nv))  # rows: left foot (force, torque), right foot; zero if unloaded
-    loaded = np.stack([double | (stance > 0), double | (stance < 0)], axis=1)
+    left_loaded = (double | (stance > 0)).tolist()
+    right_loaded = (double | (stance < 0)).tolist()
+    left, right = (int(b) for b in robot.foot_body)
+    data_qpos, data_qvel, data_qacc, qfrc_inverse = data.qpos, data.qvel, data.qacc, data.qfrc_inverse
+    inverse, jac_body = mujoco.mj_inverse, mujoco.mj_jacBody
     for i in range(n):
-        data.qpos[:] = qpos[i]
-        data.qvel[:] = qvel[i]
-        data.qacc[:] = qacc[i]
-        mujoco.mj_inverse(inverse_model, data)
-        f_base[i] = data.qfrc_inverse[:6]
-        f_joint[i] = data.qfrc_inverse[dof]
-        for side in (0, 1):
-            if loaded[i, side]:
-                mujoco.mj_jacBody(inverse_model, data, jacp, jacr, int(robot.foot_body[side]))
-                jac[i, 6 * side : 6 * side + 3] = jacp
-                jac[i, 6 * side + 3 : 6 * side + 6] = jacr
+        data_qpos[:] = qpos[i]
+        data_qvel[:] = qvel[i]
+        data_qacc[:] = qacc[i]
+        inverse(inverse_model, data)
+        forces[i] = qfrc_inverse
+        jac_i = jac[i]  # mj_jacBody writes straight into this tick's rows
+        if left_loaded[i]:
+            jac_body(inverse_model, data, jac_i[0:3], jac_i[3:6], left)
+        if right_loaded[i]:
+            jac_body(inverse_model, data, jac_i[6:9], jac_i[9:12], right)
+    f_base = forces[:, :6]
+    f_joint = forces[:, dof]
     # Least-norm wrench: λ = A (Aᵀ A)⁻¹ f with A = J_base (12 × 6), zero rows for an unloaded foot.
     a = jac[:, :, :6]
     gram = np.einsum("nki,nkj->nij", a, a)
