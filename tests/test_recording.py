@@ -13,6 +13,7 @@ from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import pytest
 from rerun.chunk import RrdReader
 
@@ -386,3 +387,41 @@ def test_a_failed_write_is_reported_by_the_next_call(tmp_path, result):
         rec.log_trial(result)
     with pytest.raises(RecordingError, match="failed"):
         rec.close()
+
+
+def test_ready_arrow_columns_match_what_the_archetypes_build():
+    """The writer bypasses ``Archetype.columns()`` for speed; its columns must be the same arrow data."""
+    import rerun as rr
+
+    rng = np.random.default_rng(5)
+    vec, quat, scalars = rng.normal(size=(7, 3)), rng.normal(size=(7, 4)), rng.normal(size=7)
+    rings = rng.normal(size=(3, 9, 3))
+    present = np.array([1, 0, 1, 1, 0, 0, 1], dtype=bool)
+    in_contact = np.array([1, 0, 1, 1], dtype=bool)  # one ring per row in contact, none in the air
+    pairs = [
+        (
+            recording._column(recording._TRANSLATION, recording._vectors(vec, recording._VEC3)),
+            rr.Transform3D.columns(translation=vec),
+        ),
+        (
+            recording._column(recording._QUATERNION, recording._vectors(quat, recording._QUAT)),
+            rr.Transform3D.columns(quaternion=quat),
+        ),
+        (
+            recording._column(
+                recording._POSITIONS,
+                recording._vectors(vec[present], recording._VEC3),
+                recording._offsets(present),
+            ),
+            rr.Points3D.columns(positions=vec[present]).partition(present.astype(int)),
+        ),
+        (
+            recording._column(recording._STRIPS, recording._strips(rings), recording._offsets(in_contact)),
+            rr.LineStrips3D.columns(strips=rings).partition(in_contact.astype(int)),
+        ),
+        (recording._column(recording._SCALARS, pa.array(scalars)), rr.Scalars.columns(scalars=scalars)),
+    ]
+    for ours, theirs in pairs:
+        (expected,) = list(theirs)
+        assert ours.component_descriptor() == expected.component_descriptor()
+        assert ours.as_arrow_array().equals(expected.as_arrow_array())

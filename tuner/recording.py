@@ -46,18 +46,20 @@ from __future__ import annotations
 
 import dataclasses
 import datetime as _dt
+import functools
 import json
 import os
 import queue
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 
@@ -74,7 +76,7 @@ LANE_SPACING = 0.4
 """Lateral distance between the lanes of consecutive trials in the 3D view; m."""
 REPLAY_EVERY = 2
 """Body poses are logged every this many ticks (2 × 8 ms = 62.5 Hz, smooth to the eye): they are
-two thirds of a trial's bytes and of the writer's work; every plotted series keeps every tick; count."""
+over half of a trial's bytes; every plotted series keeps every tick; count."""
 _RRD_MAGIC = b"RRF"
 _WEB_VIEWER_URL = "http://localhost:9090/?url=rerun%2Bhttp%3A%2F%2Flocalhost%3A9876%2Fproxy"
 """Where ``rerun --web-viewer`` (default ports: 9090 web, 9876 gRPC) serves a recording."""
@@ -149,6 +151,82 @@ def blueprint() -> rrb.Blueprint:
 def _on_floor(xy: np.ndarray, height: float = 0.003) -> np.ndarray:
     """Floor points (n, 2) -> (n, 3) just above the floor, so they are not hidden in it; m."""
     return np.column_stack([xy, np.full(len(xy), height)])
+
+
+# Per-tick data goes to rerun as ready arrow arrays (one contiguous float32 buffer per column, the
+# type the file stores), not through the archetypes' ``columns()``: their per-call validation and
+# conversion (~0.2 ms a call, ~80 calls a trial) cost more than sending the data and put the writer
+# over its budget (≤ 10 % of a trial's plan + simulate time, benchmarks/bench_recording.py). The
+# arrays are the same as ``columns()`` builds (tests/test_recording.py checks it).
+_VEC3 = rr.components.Position3DBatch([(0.0, 0.0, 0.0)]).as_arrow_array().type
+_QUAT = rr.components.RotationQuatBatch([(0.0, 0.0, 0.0, 1.0)]).as_arrow_array().type
+_STRIP = rr.components.LineStrip3DBatch([[(0.0, 0.0, 0.0)]]).as_arrow_array().type
+_TRANSLATION = rr.Transform3D.descriptor_translation()
+_QUATERNION = rr.Transform3D.descriptor_quaternion()
+_POSITIONS = rr.Points3D.descriptor_positions()
+_STRIPS = rr.LineStrips3D.descriptor_strips()
+_SCALARS = rr.Scalars.descriptor_scalars()
+
+
+@dataclasses.dataclass(frozen=True)
+class _Arrow:
+    """A ready arrow array as a rerun component batch (what :class:`rr.ComponentColumn` wraps)."""
+
+    array: pa.Array
+
+    def as_arrow_array(self) -> pa.Array:
+        return self.array
+
+
+def _float32(values: np.ndarray) -> np.ndarray:
+    """``values`` as one C-contiguous float32 array (rerun stores positions and rotations as float32)."""
+    return np.ascontiguousarray(values, dtype=np.float32)
+
+
+def _vectors(values: np.ndarray, arrow_type: pa.DataType) -> pa.FixedSizeListArray:
+    """(n, d) values -> n fixed-size lists of ``arrow_type`` over one float32 buffer."""
+    return pa.FixedSizeListArray.from_arrays(pa.array(_float32(values).reshape(-1)), type=arrow_type)
+
+
+def _strips(rings: np.ndarray) -> pa.ListArray:
+    """(m, v, 3) closed rings -> m line strips of v points each."""
+    m, v = rings.shape[:2]
+    offsets = pa.array(np.arange(0, m * v + 1, v, dtype=np.int32))
+    return pa.ListArray.from_arrays(offsets, _vectors(rings.reshape(-1, 3), _VEC3), type=_STRIP)
+
+
+def _unit_offsets(n: int) -> np.ndarray:
+    """Row offsets for one instance per row; int32."""
+    return np.arange(n + 1, dtype=np.int32)
+
+
+def _offsets(present: np.ndarray) -> np.ndarray:
+    """Row offsets for one instance on the rows where ``present`` and none elsewhere; int32."""
+    return np.concatenate([[0], np.cumsum(present, dtype=np.int32)]).astype(np.int32)
+
+
+def _column(
+    descriptor: rr.ComponentDescriptor, array: pa.Array, offsets: np.ndarray | None = None
+) -> rr.ComponentColumn:
+    """``array`` as a ``send_columns`` column: row i holds instances ``offsets[i]:offsets[i+1]``
+    (default: one instance per row)."""
+    rows = _unit_offsets(len(array)) if offsets is None else offsets
+    return rr.ComponentColumn(descriptor, _Arrow(array), offsets=rows)
+
+
+_SUPPORT_STYLE = rr.LineStrips3D.from_fields(colors=[(40, 40, 40)], radii=[-2.0])
+_POINT_STYLE = {
+    "cop": rr.Points3D.from_fields(colors=[_RED], radii=[-5.0]),
+    "zmp_ref": rr.Points3D.from_fields(colors=[_GREY], radii=[-5.0]),
+    "com": rr.Points3D.from_fields(colors=[_ORANGE], radii=[-6.0]),
+}
+
+
+@functools.cache
+def _series_style(key: str, axis: str) -> rr.SeriesLines:
+    """The static legend name, colour and width of one plotted series (built once per session)."""
+    name, color, width = _STYLE[key]
+    return rr.SeriesLines(names=f"{name} {axis}".strip(), colors=color, widths=width)
 
 
 def _geometry_archetypes(
@@ -248,12 +326,13 @@ class Recording:
 
     Writing happens on a background thread, so :meth:`log_trial` returns at once (the UI calls it from
     its re-evaluation worker) and the next plan + simulate is not held up. The writer's own work
-    (turning a trial into rerun columns, compressing, writing) is about 20–30 ms of CPU for a 20-step
-    trial, a few to ten percent of simulating it (``benchmarks/bench_recording.py``), and overlaps the
-    next re-evaluation. The writer flushes the file after every trial; :meth:`flush` waits for it, and
-    :meth:`close` (or the ``with`` block) drains it. An existing file at ``path`` is replaced
-    (:func:`session_path` never names an existing one). Thread-safe; uses its own
-    ``rr.RecordingStream`` (not rerun's global one), so several can be open at once.
+    (turning a trial into rerun columns, compressing, writing) is about 18 ms for a 20-step trial
+    (~25 ms of CPU with rerun's encoder threads), about 5 % of planning + simulating it
+    (``benchmarks/bench_recording.py``), and overlaps the next re-evaluation. The writer flushes the
+    file after every trial; :meth:`flush` waits for it, and :meth:`close` (or the ``with`` block)
+    drains it. An existing file at ``path`` is replaced (:func:`session_path` never names an existing
+    one). Thread-safe; uses its own ``rr.RecordingStream`` (not rerun's global one), so several can be
+    open at once.
     """
 
     def __init__(self, path: Path | str | None) -> None:
@@ -415,31 +494,28 @@ class _TrialWriter:
         self._history(result, robustness)
         return self._notes(result, robustness)
 
-    def _columns(
-        self, path: str, t: np.ndarray, columns: Iterable[rr.ComponentColumn], *, with_trial: bool = False
-    ) -> None:
-        """``send_columns`` on ``sim_time`` (and ``trial``); nothing for an empty series."""
-        if len(t) == 0:
-            return
-        indexes = [rr.TimeColumn("sim_time", duration=t)]
-        if with_trial:
-            indexes.append(rr.TimeColumn("trial", sequence=np.full(len(t), self.trial)))
-        self.stream.send_columns(path, indexes=indexes, columns=columns)
-
     def _replay(self, result: SimResult) -> None:
         from tuner.sim.model import BODY_NAMES
 
         s, lane, gait = self.stream, f"world/{self.tag}", result.gait
         s.log(lane, rr.Transform3D(translation=[0.0, -LANE_SPACING * (self.trial - 1), 0.0]), static=True)
         ticks = slice(None, None, REPLAY_EVERY)
-        quat = quaternion.to_xyzw(np.asarray(result.body_quat[ticks]))
-        for b, body in enumerate(BODY_NAMES):
-            self._columns(
-                f"{lane}/robot/{body}",
-                result.t[ticks],
-                rr.Transform3D.columns(translation=result.body_pos[ticks, b], quaternion=quat[:, b]),
-                with_trial=True,
-            )
+        t = np.asarray(result.t)[ticks]
+        if len(t):
+            # One float32 buffer per quantity, body-major, so each body's rows are a contiguous slice.
+            pos = _float32(np.swapaxes(result.body_pos[ticks], 0, 1))
+            quat = _float32(np.swapaxes(quaternion.to_xyzw(np.asarray(result.body_quat[ticks])), 0, 1))
+            indexes = [
+                rr.TimeColumn("sim_time", duration=t),
+                rr.TimeColumn("trial", sequence=np.full(len(t), self.trial)),
+            ]
+            rows = _unit_offsets(len(t))
+            for b, body in enumerate(BODY_NAMES):
+                columns = [
+                    _column(_TRANSLATION, _vectors(pos[b], _VEC3), rows),
+                    _column(_QUATERNION, _vectors(quat[b], _QUAT), rows),
+                ]
+                s.send_columns(f"{lane}/robot/{body}", indexes=indexes, columns=columns)
         for body, shapes in self.geometry:
             s.log(f"{lane}/robot/{body}", *shapes, static=True)
 
@@ -464,62 +540,65 @@ class _TrialWriter:
         )
 
         # Per tick on sim_time; colour and size are static per entity (one value, not one per row).
+        sim_time = rr.TimeColumn("sim_time", duration=result.t)
         count = np.asarray(result.support_count)
         has = count > 0
         ring = np.concatenate([result.support_polygon, result.support_polygon[:, :1]], axis=1)[has]
         ring = np.concatenate([ring, np.full((*ring.shape[:2], 1), 0.002)], axis=2)  # just above the floor
-        s.log(
-            f"{lane}/support", rr.LineStrips3D.from_fields(colors=[(40, 40, 40)], radii=[-2.0]), static=True
-        )
-        self._columns(
-            f"{lane}/support", result.t, rr.LineStrips3D.columns(strips=ring).partition(has.astype(int))
-        )
+        s.log(f"{lane}/support", _SUPPORT_STYLE, static=True)
+        self._send(f"{lane}/support", sim_time, _column(_STRIPS, _strips(ring), _offsets(has)))
         valid = np.asarray(result.cop_valid, dtype=bool) & np.isfinite(result.cop).all(axis=1)
-        for name, t, positions, present, color, radius in (
-            ("cop", result.t, _on_floor(result.cop[valid]), valid, _RED, -5.0),
-            ("zmp_ref", gait.t, _on_floor(gait.zmp_ref), None, _GREY, -5.0),
-            ("com", result.t, result.com, None, _ORANGE, -6.0),
+        for name, index, positions, present in (
+            ("cop", sim_time, _on_floor(result.cop[valid]), _offsets(valid)),
+            ("zmp_ref", rr.TimeColumn("sim_time", duration=gait.t), _on_floor(gait.zmp_ref), None),
+            ("com", sim_time, result.com, None),
         ):
-            s.log(f"{lane}/{name}", rr.Points3D.from_fields(colors=[color], radii=[radius]), static=True)
-            points = rr.Points3D.columns(positions=positions)
-            self._columns(
-                f"{lane}/{name}", t, points if present is None else points.partition(present.astype(int))
-            )
+            s.log(f"{lane}/{name}", _POINT_STYLE[name], static=True)
+            points = _vectors(positions, _VEC3)
+            self._send(f"{lane}/{name}", index, _column(_POSITIONS, points, present))
         for name, path, color in (("com_path", result.com, _ORANGE), ("com_path_planned", gait.com, _PURPLE)):
             if len(path) > 1:
                 strip = np.asarray(path, dtype=np.float32)[None]
                 s.log(f"{lane}/{name}", rr.LineStrips3D(strip, colors=[color], radii=[-1.5]), static=True)
 
+    def _send(self, path: str, index: rr.TimeColumn, column: rr.ComponentColumn) -> None:
+        """``send_columns`` of one column on one timeline; nothing for an empty series."""
+        if len(index.as_arrow_array()):
+            self.stream.send_columns(path, indexes=[index], columns=[column])
+
     def _series(
         self,
         path: str,
         key: str,
-        t: np.ndarray,
+        times: tuple[np.ndarray, rr.TimeColumn],
         values: np.ndarray,
         mask: np.ndarray | None = None,
         axis: str = "",
     ) -> None:
         """One scalar series with its legend name and colour (static styling, bulk values)."""
+        t, index = times
         keep = np.isfinite(values) if mask is None else mask & np.isfinite(values)
-        name, color, width = _STYLE[key]
-        self.stream.log(
-            path, rr.SeriesLines(names=f"{name} {axis}".strip(), colors=color, widths=width), static=True
-        )
-        self._columns(path, t[keep], rr.Scalars.columns(scalars=values[keep]))
+        if not keep.all():
+            index = rr.TimeColumn("sim_time", duration=t[keep])
+        self.stream.log(path, _series_style(key, axis), static=True)
+        scalars = pa.array(np.asarray(values, dtype=np.float64)[keep])
+        self._send(path, index, _column(_SCALARS, scalars))
 
     def _plots(self, result: SimResult) -> None:
         gait = result.gait
         valid = np.asarray(result.cop_valid, dtype=bool)
+        sim = (result.t, rr.TimeColumn("sim_time", duration=result.t))
+        planned = (gait.t, rr.TimeColumn("sim_time", duration=gait.t))
         for axis, label in ((0, "zmp_x"), (1, "zmp_y")):
             root = f"plots/{label}/{self.tag}"
-            self._series(f"{root}/zmp_ref", "zmp_ref", gait.t, gait.zmp_ref[:, axis])
-            self._series(f"{root}/zmp_plan", "zmp_plan", gait.t, gait.zmp_plan[:, axis])
-            self._series(f"{root}/cop", "cop", result.t, result.cop[:, axis], valid)
-            self._series(f"{root}/zmp_multibody", "zmp_multibody", result.t, result.zmp_multibody[:, axis])
+            self._series(f"{root}/zmp_ref", "zmp_ref", planned, gait.zmp_ref[:, axis])
+            self._series(f"{root}/zmp_plan", "zmp_plan", planned, gait.zmp_plan[:, axis])
+            self._series(f"{root}/cop", "cop", sim, result.cop[:, axis], valid)
+            self._series(f"{root}/zmp_multibody", "zmp_multibody", sim, result.zmp_multibody[:, axis])
         for axis, label in enumerate("xyz"):
             root = f"plots/com/{self.tag}/{label}"
-            self._series(f"{root}/com_plan", "com_plan", gait.t, gait.com[:, axis], axis=label)
-            self._series(f"{root}/com", "com", result.t, result.com[:, axis], axis=label)
+            self._series(f"{root}/com_plan", "com_plan", planned, gait.com[:, axis], axis=label)
+            self._series(f"{root}/com", "com", sim, result.com[:, axis], axis=label)
 
     def _notes(self, result: SimResult, robustness: dict[str, Any] | None) -> str:
         """The trial's notes (verdict, robustness, parameters) and its session log line; the notes' text."""
@@ -541,9 +620,8 @@ class _TrialWriter:
             groups.append(("robustness", robustness))
         for group, values in groups:
             for name, value in _numeric_items(values):
-                self.stream.send_columns(
-                    f"history/{group}/{name}", indexes=index, columns=rr.Scalars.columns(scalars=[value])
-                )
+                column = _column(_SCALARS, pa.array([value], pa.float64()))
+                self.stream.send_columns(f"history/{group}/{name}", indexes=index, columns=[column])
 
 
 def _log_deployment(stream: rr.RecordingStream, index: int, trial: int, log: DeployLog) -> None:
