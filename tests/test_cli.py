@@ -35,6 +35,9 @@ def test_params_file_and_flags_combine_flags_winning(tmp_path, capsys):
         (["plan", "--stride", "0.5"], "stride_length=0.5 is not allowed"),
         (["plan", "--params", "missing.toml"], "cannot read parameters"),
         (["simulate", "not-a-gait.npz"], "not-a-gait.npz"),
+        (["simulate", "walk.npz", "--stride", "0.05"], "would be ignored"),
+        (["plan", "-o", "no-such-folder/walk.npz"], "No such file or directory"),
+        (["serve", "--host", "no-such-host.invalid"], "cannot serve on --host"),
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_code_2(argv, message, capsys):
@@ -80,3 +83,16 @@ def test_deploy_and_emulate_parse_without_the_simulation_stack():
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
     assert done.stdout.strip() == "ok"
+
+
+def test_simulate_output_saves_the_verdict_that_deploy_reads(tmp_path, capsys):
+    """The command-line path to a deployable gait: simulate -o writes verdict_json."""
+    from tuner.robot.deploy import load_gait
+
+    out = tmp_path / "sim.npz"
+    code = main(["simulate", "--num-steps", "4", "--json", "-o", str(out)])
+    report = json.loads(capsys.readouterr().out)
+    frames = load_gait(out)
+    assert frames.verdict == report["verdict"]
+    assert code == (0 if frames.verdict["walked"] else 1)
+    assert Gait.load(out).params.num_steps == 4

@@ -406,6 +406,21 @@ def test_sliders_show_degrees_and_millimetres_but_hand_back_si(server, tmp_path)
         app.close()
 
 
+def test_showing_values_outside_a_slider_keeps_them_for_the_next_change(server, tmp_path):
+    """A restored or loaded gait may use values beyond a slider's UI range (num_steps > 60 from the
+    command line): they are shown as they are and survive an edit of another control."""
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        params = dataclasses.replace(DEFAULT, num_steps=100, step_period=0.25)
+        app.controls.show(params)
+        values = app.controls.values()
+        assert (values["num_steps"], values["step_period"]) == (100, pytest.approx(0.25))
+        assert GaitParams.from_dict(values).to_dict() == pytest.approx(params.to_dict())
+    finally:
+        app.close()
+
+
 # -- app state --------------------------------------------------------------------------------------
 def test_app_opens_with_the_default_gait_evaluated_and_serves_the_page(server, tmp_path):
     counting = Counting()
@@ -727,7 +742,9 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
         app.close()
 
 
-def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c(tmp_path):
+@pytest.mark.parametrize("stop_signal", ["SIGINT", "SIGTERM"])
+def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c_or_kill(tmp_path, stop_signal):
+    """Ctrl-C and ``kill PID`` both end the session cleanly: exit 0, the recording closed whole."""
     import signal
     import subprocess
     import sys
@@ -751,9 +768,13 @@ def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c(tmp_path):
         port = int(url.rsplit(":", 1)[1].strip("/"))
         assert b"<html" in urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=5).read().lower()
         assert "recording this session to" in proc.stdout.readline()
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(getattr(signal, stop_signal))
         assert proc.wait(30) == 0
-        assert list((tmp_path / "sessions").glob("*.rrd"))
+        (rrd,) = (tmp_path / "sessions").glob("*.rrd")
+        verify = subprocess.run(
+            [sys.executable, "-m", "rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True
+        )
+        assert verify.returncode == 0, verify.stdout + verify.stderr
     finally:
         if proc.poll() is None:
             proc.kill()

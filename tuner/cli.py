@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import socket
 import sys
 import tomllib
 from pathlib import Path
@@ -60,6 +61,12 @@ def _gait_from_args(args: argparse.Namespace):
     from tuner.gait import Gait, plan
 
     if getattr(args, "gait", None) is not None:
+        flags = [k[2:] for k, v in vars(args).items() if k.startswith("p_") and v is not None]
+        if flags or args.params is not None:
+            raise TunerError(
+                f"{args.gait} is simulated as saved; parameter flags {flags or ['--params']} would be "
+                "ignored: give either a gait file or parameters"
+            )
         return Gait.load(args.gait)
     return plan(params_from_args(args))
 
@@ -82,6 +89,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.robust:
         robustness = evaluate_robustness(gait, nominal=result)
         report["robustness"] = robustness.to_dict()
+    if args.output is not None:
+        gait.save(args.output, verdict=result.verdict.to_dict(), robustness=report.get("robustness"))
     if args.record is not None:
         from tuner.recording import Recording
 
@@ -95,10 +104,30 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print(result.verdict.describe())
         if args.robust:
             print(robustness.describe())
+        if args.output is not None:
+            print(f"saved {args.output} with its verdict")
     return 0 if result.verdict.walked else 1
 
 
+def _check_host(host: str) -> None:
+    """Refuse a host this machine cannot bind (viser would retry the next port forever)."""
+    try:
+        family, kind, _proto, _name, address = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
+        with socket.socket(family, kind) as probe:
+            probe.bind(address)
+    except OSError as exc:
+        raise TunerError(f"cannot serve on --host {host}: {exc}") from exc
+
+
+def tcp_port(text: str) -> int:
+    port = int(text)
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(f"{port} is not a TCP port (0..65535)")
+    return port
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
+    _check_host(args.host)
     from tuner.ui.app import serve
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
@@ -150,7 +179,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
     p = sub.add_parser("serve", help="the browser tuner (default)")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8080)
+    p.add_argument("--port", type=tcp_port, default=8080)
     p.add_argument("--gaits", type=Path, default=Path("gaits"), help="folder of accepted gaits")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
     p.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
@@ -170,6 +199,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print the verdict and metrics as JSON")
     p.add_argument("--robust", action="store_true", help="also run the perturbation set")
     p.add_argument("--record", type=Path, help="record the trial to this .rrd file")
+    p.add_argument(
+        "-o", "--output", type=Path, help="save the gait with its simulated verdict (what deploy needs)"
+    )
     p.set_defaults(func=_cmd_simulate)
 
     p = sub.add_parser("deploy", help="stream a saved gait to a DARwIn-OP over serial")
@@ -206,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except TunerError as exc:
+    except (TunerError, OSError) as exc:  # OSError: an output folder that does not exist, a full disk
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

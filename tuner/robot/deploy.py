@@ -187,7 +187,7 @@ def _joint(i: int) -> str:
 def _check_verdict(verdict: dict | None, force: bool) -> str | None:
     """Refuse a gait that did not walk in simulation unless forced; the warning text if forced."""
     if verdict is None:
-        problem = "the gait has no simulated verdict (simulate and accept it in the tuner first)"
+        problem = "the gait has no simulated verdict (save one with `gait-tuner simulate -o` or Accept)"
     elif verdict["walked"]:
         return None
     elif verdict.get("unbuildable"):

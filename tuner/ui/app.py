@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import signal
 import threading
 import time
 import tomllib
@@ -531,9 +532,13 @@ def serve(host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gai
     from tuner.recording import Recording
 
     server = viser.ViserServer(host=host, port=port, verbose=False)
+    if threading.current_thread() is threading.main_thread():
+        # `kill PID` (SIGTERM) ends the session like Ctrl-C: workers stopped, the recording closed whole
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         with Recording(_recording_path(recording)) as rec:
             app = TunerApp(server, gaits_dir, rec)
+            app.worker.wait_idle(60.0)  # the page opens on the default gait planned and simulated
             shown = "localhost" if host in ("127.0.0.1", "::1") else host
             print(f"DARwIn-OP gait tuner: http://{shown}:{server.get_port()}/", flush=True)
             if rec.path is not None:

@@ -282,8 +282,8 @@ class Controls:
             for name, handle in self.handles.items():
                 spec = self.specs[name]
                 value = spec.to_display(getattr(params, name))
-                if spec.kind == "slider":
-                    value = min(max(value, spec.lo), spec.hi)
+                if spec.kind == "slider":  # widen rather than clamp: the next change must not alter it
+                    handle.min, handle.max = min(handle.min, value), max(handle.max, value)
                 handle.value = value
         finally:
             self._quiet.on = False
