@@ -96,3 +96,11 @@ def test_simulate_output_saves_the_verdict_that_deploy_reads(tmp_path, capsys):
     assert frames.verdict == report["verdict"]
     assert code == (0 if frames.verdict["walked"] else 1)
     assert Gait.load(out).params.num_steps == 4
+
+
+def test_thesis_flag_starts_from_the_thesis_best_trial_and_flags_still_win(tmp_path):
+    out = tmp_path / "thesis.npz"
+    assert main(["plan", "--thesis", "--num-steps", "4", "-o", str(out)]) == 0
+    params = Gait.load(out).params
+    assert params.stride_length == 0.104 and params.step_period == 0.536 and params.timing == "zmp"
+    assert params.num_steps == 4

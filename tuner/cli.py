@@ -26,6 +26,11 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
 
     group = parser.add_argument_group("gait parameters (SI units, angles in rad)")
     group.add_argument("--params", type=Path, help="a TOML file of GaitParams fields")
+    group.add_argument(
+        "--thesis",
+        action="store_true",
+        help="start from the thesis' best trial (Table 4.2, test 15) instead of the defaults",
+    )
     for f in dataclasses.fields(GaitParams):
         flags = [f"--{f.name.replace('_', '-')}"]
         if f.name in _ALIASES:
@@ -44,10 +49,11 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def params_from_args(args: argparse.Namespace):
-    """GaitParams from ``--params file.toml`` overlaid with the individual flags."""
+    """GaitParams: the defaults (or ``--thesis``), then ``--params file.toml``, then the flags."""
     from tuner.gait import GaitParams
+    from tuner.gait.params import THESIS_BEST_TRIAL
 
-    values: dict[str, object] = {}
+    values: dict[str, object] = dict(THESIS_BEST_TRIAL) if args.thesis else {}
     if args.params is not None:
         try:
             values.update(tomllib.loads(args.params.read_text()))
@@ -61,10 +67,11 @@ def _gait_from_args(args: argparse.Namespace):
     from tuner.gait import Gait, plan
 
     if getattr(args, "gait", None) is not None:
-        flags = [k[2:] for k, v in vars(args).items() if k.startswith("p_") and v is not None]
-        if flags or args.params is not None:
+        flags = [f"--{k[2:]}" for k, v in vars(args).items() if k.startswith("p_") and v is not None]
+        flags += ["--params"] * (args.params is not None) + ["--thesis"] * args.thesis
+        if flags:
             raise TunerError(
-                f"{args.gait} is simulated as saved; parameter flags {flags or ['--params']} would be "
+                f"{args.gait} is simulated as saved; parameter flags {flags} would be "
                 "ignored: give either a gait file or parameters"
             )
         return Gait.load(args.gait)
