@@ -98,7 +98,8 @@ def test_support_polygons_match_scipy_convex_hulls(feet) -> None:
         np.testing.assert_allclose(on_boundary, 0.0, atol=1e-9)
         edges = np.roll(got, -1, axis=0) - got
         turn = edges[:, 0] * np.roll(edges, -1, axis=0)[:, 1] - edges[:, 1] * np.roll(edges, -1, axis=0)[:, 0]
-        assert turn.min() > -1e-12  # counter-clockwise, convex
+        # counter-clockwise and convex; a kept collinear corner may turn by rounding (edges ~0.1 m)
+        assert turn.min() > -1e-9
         np.testing.assert_array_equal(poly[tick, count[tick] :], np.repeat(got[:1], 8 - count[tick], axis=0))
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -60,6 +61,8 @@ def _measure(gait: Gait, hold: int = 50, **override) -> metrics.Measurements:
         com=com,
         cop=com[:, :2].copy(),
         cop_valid=np.ones(k, bool),
+        zmp_multibody=com[:, :2].copy(),
+        zmp_multibody_valid=np.ones(k, bool),
         polygon=poly,
         polygon_count=np.full(k, 4),
         foot_load=load,
@@ -96,6 +99,7 @@ def test_a_perfect_run_walks() -> None:
     assert v.walked, v.reasons
     assert v.distance == pytest.approx(0.2) and v.steps_completed == 4
     assert v.zmp_margin_min == pytest.approx(0.05) and v.cop_error_rms == pytest.approx(0.0)
+    assert v.zmp_margin_multibody_min == pytest.approx(0.05) and v.cop_edge_fraction == 0.0
     assert len(v.torso_roll_per_step) == 4
     json.dumps(v.to_dict(), allow_nan=False)
 
@@ -207,6 +211,7 @@ def test_unbuildable_verdict_is_json_safe_and_says_why() -> None:
     d = v.to_dict()
     json.dumps(d, allow_nan=False)
     assert d["zmp_margin_min"] is None and d["torso_roll_per_step"] == []
+    assert d["zmp_margin_multibody_min"] is None and d["cop_edge_fraction"] is None
 
 
 def test_to_dict_replaces_non_finite_numbers() -> None:
@@ -219,3 +224,72 @@ def test_unstable_physics_is_no_verdict() -> None:
     g = _walk_gait()
     v = metrics.judge(g, _measure(g, unstable_steps=2))
     assert not v.walked and any("unstable 2 times" in r for r in v.reasons)
+
+
+def test_multibody_margin_is_signed_and_skips_the_one_sided_and_unloaded_ticks() -> None:
+    g = _walk_gait()
+    m = _measure(g, hold=0)  # no hold: the run's last tick is in the verdict window
+    k = len(m.t)
+    zmp = m.zmp_multibody.copy()
+    valid = m.zmp_multibody_valid.copy()
+    zmp[[0, k - 1], 0] += 1.0  # one-sided differences at the run's ends: far off, must not count
+    zmp[100, 0] += 0.05 + 0.007  # 7 mm beyond the front edge (the polygon is the CoM ± 5 cm in x)
+    zmp[150, 0] += 0.03  # 2 cm inside the front edge
+    zmp[200, 0] += 1.0
+    valid[200] = False  # the floor carries nothing: no multibody ZMP
+    v = metrics.judge(g, _measure(g, hold=0, zmp_multibody=zmp, zmp_multibody_valid=valid))
+    assert v.zmp_margin_multibody_min == pytest.approx(-0.007)
+    assert v.zmp_margin_multibody_p5 == pytest.approx(0.05)  # one tick in ~300 is not the 5th percentile
+    assert v.zmp_margin_min == pytest.approx(0.05)  # the CoP margin does not see it
+
+
+def test_edge_fraction_counts_the_ticks_with_the_cop_within_1_mm_of_the_edge() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    k = len(m.t)
+    cop = m.cop.copy()
+    cop[:40, 0] += 0.05 - 0.0005  # 0.5 mm from the front edge: rolling on the toes
+    cop[40:60, 0] += 0.05 - 0.002  # 2 mm in: flat
+    valid = m.cop_valid.copy()
+    valid[-10:] = False  # no CoP there: not in the denominator
+    count = m.polygon_count.copy()
+    count[60:70] = 0  # no support polygon: not counted either
+    v = metrics.judge(g, _measure(g, cop=cop, cop_valid=valid, polygon_count=count))
+    end = len(g.t)  # the verdict window is the gait's ticks
+    assert v.cop_edge_fraction == pytest.approx(40 / (end - 10))
+    assert 0.0 <= v.cop_edge_fraction <= 1.0
+    assert k > end
+
+
+def test_no_support_at_all_gives_none_not_nan() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    v = metrics.judge(g, _measure(g, polygon_count=np.zeros(len(m.t), dtype=np.int64)))
+    d = v.to_dict()
+    json.dumps(d, allow_nan=False)
+    for name in ("zmp_margin_min", "zmp_margin_p5", "zmp_margin_multibody_min", "zmp_margin_multibody_p5"):
+        assert d[name] is None, name
+    assert d["cop_edge_fraction"] is None
+    assert "n/a" in v.describe()
+
+
+NEGATIVE_ZERO = re.compile(r"(?<![\d.])-0(\.0+)?(?![\d.])")
+
+
+def test_describe_never_prints_negative_zero() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    cop = m.cop.copy()
+    cop[:, 0] += 0.05 + 1e-6  # a hair outside: the CoP margin is -0.001 mm
+    com = m.com.copy()
+    com[:, 1] -= 1e-6  # lateral drift -0.001 mm
+    rot = np.tile(np.eye(3), (len(m.t), 1, 1))
+    yaw = -1e-5  # -0.0006°
+    rot[-1, :2, :2] = [[math.cos(yaw), -math.sin(yaw)], [math.sin(yaw), math.cos(yaw)]]
+    v = metrics.judge(g, _measure(g, cop=cop, com=com, base_rot=rot, zmp_multibody=cop))
+    assert v.zmp_margin_min < 0 and v.zmp_margin_multibody_min < 0 and v.lateral_drift < 0
+    text = v.describe()
+    assert NEGATIVE_ZERO.search(text) is None, text
+    assert "ZMP margin (CoP): min 0.0 mm" in text and "ZMP margin (multibody): min 0.0 mm" in text
+    assert "on an edge 100 % of the time" in text
+    assert NEGATIVE_ZERO.search("min -0.0 mm, yaw -0°") and not NEGATIVE_ZERO.search("-0.5 -0.05 -10.0")

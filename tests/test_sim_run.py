@@ -12,6 +12,7 @@ import sim_gaits
 
 from tuner import darwin
 from tuner.gait import ReachViolation
+from tuner.sim.contact import signed_distance_to_polygon
 from tuner.sim.metrics import AFTER_FALL, FALL_TILT
 from tuner.sim.model import BODY_NAMES
 from tuner.sim.run import HOLD_TIME, SimResult, kinematic_playback, simulate
@@ -117,6 +118,31 @@ def test_a_toppling_pose_is_reported_fallen_at_the_right_time(lean, direction) -
     assert r.t[-1] - v.fall_time == pytest.approx(AFTER_FALL, abs=2 * sim_gaits.TS)
     _assert_finite_and_shaped(r)
     assert f"fell {direction}" in v.describe()
+    # The CoP stops on the sole's edge (margin 0, not below); the multibody ZMP leaves the polygon
+    # before the fall, and half the ticks have the CoP within 1 mm of an edge.
+    assert v.zmp_margin_min > -1e-6
+    assert v.zmp_margin_multibody_min < 0.0 and v.cop_edge_fraction > 0.4
+    margin = signed_distance_to_polygon(r.zmp_multibody, r.support_polygon, r.support_count)
+    before = (r.t > r.t[0]) & (r.t < v.fall_time) & (r.support_count >= 3)
+    assert np.min(margin[before]) < 0.0
+
+
+def test_standing_flat_keeps_both_zmp_margins_wide_and_never_on_an_edge(stand) -> None:
+    v = stand.verdict
+    # both soles flat (104 mm long): the CoP sits ~12 mm behind the ankles, ~40 mm from the heel edge
+    assert v.zmp_margin_min > 0.03 and v.zmp_margin_p5 > 0.03
+    assert v.zmp_margin_multibody_min > 0.03 and v.zmp_margin_multibody_p5 > 0.03
+    assert v.cop_edge_fraction == 0.0
+
+
+def test_the_default_gait_rolls_on_its_sole_edges_part_of_the_time() -> None:
+    v = simulate(sim_gaits.default_gait()).verdict
+    assert 0.0 < v.cop_edge_fraction < 1.0
+    d = v.to_dict()
+    json.dumps(d, allow_nan=False)
+    for name in ("zmp_margin_multibody_min", "zmp_margin_multibody_p5", "cop_edge_fraction"):
+        assert isinstance(d[name], float), name
+    assert "-0.0" not in v.describe()
 
 
 def test_an_unbuildable_gait_is_a_verdict_not_a_simulation() -> None:

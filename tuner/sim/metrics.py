@@ -43,6 +43,10 @@ STAND_LOAD_FRACTION = 0.1
 """Standing at the end needs each foot to carry at least this fraction of the weight; dimensionless."""
 STAND_TILT = math.radians(20.0)
 """Standing at the end needs the torso within this tilt from vertical; rad."""
+EDGE_MARGIN = 0.001
+"""A CoP closer than this to the support polygon's edge means the sole is rolling on that edge: the
+CoP of contact forces (thesis Eq. 1.1) cannot leave the polygon, it stops on its edge when the foot
+starts to tip, so the share of such ticks is what tells a flat-footed gait from a rolling one; m."""
 
 
 @dataclass(frozen=True)
@@ -71,9 +75,20 @@ class Verdict:
     yaw_drift: float
     """Final torso yaw minus the initial yaw; rad."""
     zmp_margin_min: float | None
-    """Minimum signed distance of the CoP to the support polygon's edge (+ inside); m."""
+    """Minimum signed distance of the CoP to the support polygon's edge (+ inside); never below 0 up
+    to rounding, since a CoP of contact forces lies in the hull of the contacts; m."""
     zmp_margin_p5: float | None
     """5th percentile of that signed distance; m."""
+    zmp_margin_multibody_min: float | None
+    """Minimum signed distance of the multibody ZMP (from the momentum rates, thesis App. A.2) to the
+    same support polygon (+ inside), over the ticks where it is defined (central differences, floor
+    loaded); by Newton–Euler it follows the CoP, so it leaves the polygon only while the support
+    changes faster than a control tick (tipping, touchdown); m."""
+    zmp_margin_multibody_p5: float | None
+    """5th percentile of that signed distance; m."""
+    cop_edge_fraction: float | None
+    """Share of the ticks with a CoP and a support polygon whose CoP margin is below 1 mm
+    (:data:`EDGE_MARGIN`): the sole rolls on an edge instead of standing flat; 0..1, dimensionless."""
     cop_error_rms: float | None
     """RMS distance between the measured CoP and the planned ZMP, each relative to its own support
     (the stance ankle in single support, the ankles' midpoint in double support), so that drift of
@@ -123,30 +138,38 @@ class Verdict:
         mm, pct = _fmt_mm, _fmt_pct
         roll = math.degrees(max(self.torso_roll_per_step, default=0.0))
         lines += [
-            f"  distance {self.distance:.3f} m of {self.planned_distance:.3f} m planned,"
-            f" speed {self.speed:.3f} m/s, steps {self.steps_completed}",
-            f"  drift: lateral {mm(self.lateral_drift)}, yaw {math.degrees(self.yaw_drift):.1f}°",
-            f"  ZMP margin: min {mm(self.zmp_margin_min)}, 5th pct {mm(self.zmp_margin_p5)};"
+            f"  distance {_fmt(self.distance, 3)} m of {_fmt(self.planned_distance, 3)} m planned,"
+            f" speed {_fmt(self.speed, 3)} m/s, steps {self.steps_completed}",
+            f"  drift: lateral {mm(self.lateral_drift)}, yaw {_fmt(math.degrees(self.yaw_drift), 1)}°",
+            f"  ZMP margin (CoP): min {mm(self.zmp_margin_min)}, 5th pct {mm(self.zmp_margin_p5)};"
+            f" on an edge {pct(self.cop_edge_fraction)} of the time;"
             f" CoP vs planned ZMP rms {mm(self.cop_error_rms)}",
+            f"  ZMP margin (multibody): min {mm(self.zmp_margin_multibody_min)},"
+            f" 5th pct {mm(self.zmp_margin_multibody_p5)}",
             f"  peak torque {pct(self.peak_torque_frac)} of stall"
             f" (planned {pct(self.peak_torque_frac_planned)}), peak speed {pct(self.peak_speed_frac)}"
             f" of no-load (planned {pct(self.peak_speed_frac_planned)})",
             f"  foot slip {mm(self.foot_slip)}, swing load max {pct(self.swing_load_max)} of weight"
             f" (loaded {pct(self.swing_drag_fraction)} of a single support),"
             f" foot–foot contacts {self.foot_foot_contact}",
-            f"  torso roll per step: max {roll:.1f}°,"
+            f"  torso roll per step: max {_fmt(roll, 1)}°,"
             f" standing at end: {'yes' if self.standing_at_end else 'no'},"
             f" IK reach margin {mm(self.reach_margin)}",
         ]
         return "\n".join(lines)
 
 
+def _fmt(x: float, digits: int) -> str:
+    """``x`` with ``digits`` decimals, never "-0.0": a value that rounds to zero prints as 0."""
+    return f"{round(x, digits) + 0.0:.{digits}f}"  # -0.0 + 0.0 == +0.0
+
+
 def _fmt_mm(x: float | None) -> str:
-    return "n/a" if x is None else f"{1000 * x:.1f} mm"
+    return "n/a" if x is None else f"{_fmt(1000 * x, 1)} mm"
 
 
 def _fmt_pct(x: float | None) -> str:
-    return "n/a" if x is None else f"{100 * x:.0f} %"
+    return "n/a" if x is None else f"{_fmt(100 * x, 0)} %"
 
 
 def _json_safe(v: Any) -> Any:
@@ -184,6 +207,9 @@ def unbuildable_verdict(gait: Gait) -> Verdict:
         yaw_drift=0.0,
         zmp_margin_min=None,
         zmp_margin_p5=None,
+        zmp_margin_multibody_min=None,
+        zmp_margin_multibody_p5=None,
+        cop_edge_fraction=None,
         cop_error_rms=None,
         peak_torque_frac_planned=None,
         peak_torque_frac=0.0,
@@ -219,6 +245,10 @@ class Measurements:
     """(k, 2) CoP, world; m."""
     cop_valid: np.ndarray
     """(k,) bool."""
+    zmp_multibody: np.ndarray
+    """(k, 2) multibody ZMP (thesis App. A.2), world; m."""
+    zmp_multibody_valid: np.ndarray
+    """(k,) bool: the ground reaction carries load, so the multibody ZMP exists."""
     polygon: np.ndarray
     """(k, 8, 2) support polygon, world; m."""
     polygon_count: np.ndarray
@@ -270,6 +300,13 @@ def _yaw(rot: np.ndarray) -> np.ndarray:
 
 def _roll(rot: np.ndarray) -> np.ndarray:
     return np.arctan2(rot[..., 2, 1], rot[..., 2, 2])
+
+
+def _min_p5(margin: np.ndarray) -> tuple[float | None, float | None]:
+    """(minimum, 5th percentile) of per-tick margins; (None, None) when there are none."""
+    if not margin.size:
+        return None, None
+    return float(margin.min()), float(np.percentile(margin, 5))
 
 
 def _finite_or_none(x: float | None) -> float | None:
@@ -350,10 +387,16 @@ def judge(gait: Gait, m: Measurements) -> Verdict:
     lateral = float(m.com[last, 1] - gait.com[min(last, len(gait.t) - 1), 1])
     yaw_drift = float(np.angle(np.exp(1j * (_yaw(m.base_rot[last]) - _yaw(m.base_rot[0])))))
 
-    ok = m.cop_valid[window] & (m.polygon_count[window] >= 3)
-    margin = signed_distance_to_polygon(m.cop[window], m.polygon[window], m.polygon_count[window])[ok]
-    zmp_min = float(margin.min()) if margin.size else None
-    zmp_p5 = float(np.percentile(margin, 5)) if margin.size else None
+    poly, count = m.polygon[window], m.polygon_count[window]
+    has_area = count >= 3
+    margin = signed_distance_to_polygon(m.cop[window], poly, count)[m.cop_valid[window] & has_area]
+    zmp_min, zmp_p5 = _min_p5(margin)
+    edge = float(np.mean(margin < EDGE_MARGIN)) if margin.size else None
+    # The first and last ticks of the run have one-sided momentum differences: not counted.
+    central = (np.arange(end) > 0) & (np.arange(end) < k - 1)
+    mb_ok = m.zmp_multibody_valid[window] & has_area & central
+    mb_margin = signed_distance_to_polygon(m.zmp_multibody[window], poly, count)[mb_ok]
+    mb_min, mb_p5 = _min_p5(mb_margin[np.isfinite(mb_margin)])
     valid = m.cop_valid[window]
     planned_ankles = np.stack([np.asarray(gait.left_ankle), np.asarray(gait.right_ankle)], axis=1)[:end]
     support = _support_point(gait, end)
@@ -427,6 +470,9 @@ def judge(gait: Gait, m: Measurements) -> Verdict:
         yaw_drift=yaw_drift,
         zmp_margin_min=zmp_min,
         zmp_margin_p5=zmp_p5,
+        zmp_margin_multibody_min=mb_min,
+        zmp_margin_multibody_p5=mb_p5,
+        cop_edge_fraction=edge,
         cop_error_rms=cop_rms,
         peak_torque_frac_planned=_finite_or_none(m.peak_torque_frac_planned),
         peak_torque_frac=float(tau.max() / STALL_TORQUE) if tau.size else 0.0,

@@ -291,7 +291,7 @@ def simulate(
     foot_rot = quaternion.to_matrix(body_quat[:, feet])
     corners = contact.sole_corners_in_world(body_pos[:, feet], foot_rot, fcm)
     poly, count = contact.support_polygons(corners[..., :2], foot_load > SUPPORT_LOAD_FRACTION * fcm.weight)
-    zmp_mb, _ = contact.multibody_zmp(t, com, linvel[:k], angmom[:k], fcm.mass, fcm.gravity)
+    zmp_mb, zmp_mb_valid = contact.multibody_zmp(t, com, linvel[:k], angmom[:k], fcm.mass, fcm.gravity)
     base_pos = body_pos[:, torso - 1]
     base_quat = body_quat[:, torso - 1]
     measurements = Measurements(
@@ -302,6 +302,8 @@ def simulate(
         com=com,
         cop=cop,
         cop_valid=cop_valid,
+        zmp_multibody=zmp_mb,
+        zmp_multibody_valid=zmp_mb_valid,
         polygon=poly,
         polygon_count=count,
         foot_load=foot_load,
