@@ -75,13 +75,14 @@ class RobustnessReport:
 
     @property
     def worst_index(self) -> int:
-        """The worst run: a failure before any walk, the earliest fall first, else the smallest ZMP margin."""
+        """The worst run: a failure before any walk, the earliest fall first; among walks the one whose
+        CoP sat on a sole edge most (the sole rolling: the CoP margin itself is ~0 for every gait)."""
 
         def badness(i: int) -> tuple[float, float, float]:
             v = self.verdicts[i]
             fall = v.fall_time if v.fall_time is not None else float("inf")
-            margin = v.zmp_margin_p5 if v.zmp_margin_p5 is not None else float("-inf")
-            return (float(v.walked), fall, margin)
+            edge = v.cop_edge_fraction if v.cop_edge_fraction is not None else 1.0
+            return (float(v.walked), fall, -edge)
 
         return min(range(self.total), key=badness)
 
@@ -111,7 +112,8 @@ class RobustnessReport:
         ]
         for var, ver in zip(self.variants, self.verdicts, strict=True):
             if ver.walked:
-                status = f"walked, ZMP margin p5 {1000 * (ver.zmp_margin_p5 or 0.0):.1f} mm"
+                edge = 100 * (ver.cop_edge_fraction or 0.0)
+                status = f"walked, CoP on a sole edge {edge:.0f} % of ticks"
             elif ver.fell:
                 status = f"fell {ver.fall_direction} at {ver.fall_time:.2f} s"
             else:
