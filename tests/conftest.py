@@ -1,4 +1,4 @@
-"""Shared test fixtures.
+"""Shared test fixtures: headless Chromium, and the robot emulator on a pty with a patient timeout.
 
 ``MUJOCO_GL`` must be set before anything imports mujoco (facts/libraries.md, gotcha 9).
 Browser tests need Debian's Chromium: they skip with a reason on a developer machine without it,
@@ -7,11 +7,32 @@ and fail instead of skipping in CI (``CI=true``), where ``make test`` installs i
 
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import pytest
+from hypothesis import settings
+
+from tuner.robot.emulator import Emulator
+
+# CI replays the same examples every run (a failure there is reproducible, not a coin toss);
+# developers get fresh random examples.
+settings.register_profile("ci", derandomize=True, print_blob=True)
+if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+    settings.load_profile("ci")
+
+PATIENT = 0.25
+"""USB allowance for tests that expect replies: a loaded CI machine may deschedule the emulator; s."""
+
+
+@pytest.fixture
+def emulator() -> Iterator[Emulator]:
+    """A fake CM-730 + 20 MX-28 on a fresh pty (test_deploy overrides it with an SCHED_RR one)."""
+    with Emulator() as emu:
+        yield emu
+
 
 _CHROMIUM_CANDIDATES = ("/usr/lib/chromium/chromium", "/usr/bin/chromium")
 

@@ -5,6 +5,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
+from conftest import PATIENT
 
 from tuner.robot.bus import (
     DEFAULT_RETURN_DELAY,
@@ -17,15 +18,6 @@ from tuner.robot.bus import (
 from tuner.robot.devices import CM730, CM730_ID, MX28, MX28_MODEL, word, word_bytes
 from tuner.robot.emulator import Emulator
 from tuner.robot.protocol import ERROR_ANGLE_LIMIT, ERROR_RANGE, ChecksumError, ServoError
-
-PATIENT = 0.25
-"""USB allowance for tests that expect replies: a loaded CI machine may deschedule the emulator; s."""
-
-
-@pytest.fixture
-def emulator() -> Iterator[Emulator]:
-    with Emulator() as emu:
-        yield emu
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -16,11 +16,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import tuner.robot.deploy as deploy
+from tuner.cli import main
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.errors import FileFormatError
 from tuner.robot.deploy import (
     GAIT_FORMAT,
+    LOG_FOLDER,
     DeployConfig,
+    DeployLog,
     Deployment,
     DeployRefused,
     GaitFrames,
@@ -310,8 +314,10 @@ def test_load_gait_reads_t_q_and_verdict(tmp_path: Path) -> None:
     with pytest.raises(FileFormatError, match="not a saved gait"):
         load_gait(tmp_path / "foreign.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    with pytest.raises(FileFormatError, match="cannot read"):
+    with pytest.raises(FileFormatError, match=r"junk\.npz is not a saved gait \(not an \.npz archive\)"):
         load_gait(tmp_path / "junk.npz")
+    with pytest.raises(FileFormatError, match="cannot read"):
+        load_gait(tmp_path / "missing.npz")
 
 
 def test_cli_refuses_before_connecting_and_without_a_terminal(tmp_path: Path) -> None:
@@ -323,13 +329,17 @@ def test_cli_refuses_before_connecting_and_without_a_terminal(tmp_path: Path) ->
         deploy_cli(ok, emu.port, None, yes=False, force=False)
 
 
-BLOCKER = """
+BLOCK = """
 import sys
 class Block:
     def find_spec(self, name, path=None, target=None):
         if name.split(".")[0] in {"mujoco", "viser", "rerun", "scipy"}:
             raise ImportError(f"{name} must not be imported on the deploy path")
 sys.meta_path.insert(0, Block())
+"""
+BLOCKER = (
+    BLOCK
+    + """
 import numpy as np
 import tuner.robot.deploy as deploy
 from tuner.robot import Emulator
@@ -340,6 +350,7 @@ with Emulator(realtime_priority=30) as emu:
     code = deploy_cli(sys.argv[1], emu.port, sys.argv[2], yes=True, force=False)
 print("exit", code)
 """
+)
 
 
 def test_deploy_cli_runs_with_numpy_and_pyserial_only(tmp_path: Path) -> None:
@@ -356,3 +367,143 @@ def test_deploy_cli_runs_with_numpy_and_pyserial_only(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stderr
     assert "exit 0" in out.stdout and "completed" in out.stdout, out.stdout
+
+
+def assert_logs_equal(saved: DeployLog, kept: DeployLog) -> None:
+    for f in fields(DeployLog):
+        a, b = getattr(saved, f.name), getattr(kept, f.name)
+        if isinstance(b, np.ndarray):
+            assert a.dtype == b.dtype, f.name
+            np.testing.assert_array_equal(a, b, err_msg=f.name)  # NaN (a failed read) equals NaN
+        else:
+            assert a == b, f.name
+
+
+@pytest.mark.parametrize(
+    ("faults", "outcome", "code"),
+    [((), "completed", 0), (("fall:0.4",), "fault", 1)],
+    ids=["completed", "fault"],
+)
+def test_cli_deploy_keeps_its_log_next_to_the_gait(
+    faults: tuple[str, ...], outcome: str, code: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """Issue 6: every command sent and every reading is kept, also when the stream ends in a fault."""
+    gait = _save(tmp_path / "walk.npz", synthetic_gait(1.2), verdict_json=np.array('{"walked": true}'))
+    kept: list[Deployment] = []
+
+    class Kept(Deployment):
+        def __init__(self, *args, **kwargs) -> None:
+            super().__init__(*args, **kwargs)
+            kept.append(self)
+
+    monkeypatch.setattr(deploy, "CLI_CONFIG", FAST)
+    monkeypatch.setattr(deploy, "Deployment", Kept)
+    with Emulator(faults=list(faults), seed=3, realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes"]) == code
+        received = emulator_goals(emu)
+    (path,) = (tmp_path / LOG_FOLDER).iterdir()
+    assert re.fullmatch(r"walk-\d{8}-\d{6}\.npz", path.name)
+    assert f"deployment log: {path}" in capsys.readouterr().out
+    saved = DeployLog.load(path)
+    assert_logs_equal(saved, kept[0].log)
+    assert saved.outcome == outcome and saved.gait_name == "walk" and saved.port == emu.port
+    np.testing.assert_array_equal(saved.goal_ticks, received)  # what the servos got, row for row
+    assert saved.events[-1][1].startswith(outcome)
+    if outcome == "fault":
+        assert "fall" in saved.reason and len(saved.t) < saved.gait_start + 150
+    else:
+        np.testing.assert_array_equal(
+            saved.goal_ticks[saved.gait_start :], angle_to_ticks(synthetic_gait(1.2).q)
+        )
+
+
+INTERRUPTED = (
+    BLOCK
+    + """
+import os, signal, threading
+import tuner.robot.deploy as deploy
+from tuner.cli import main
+from tuner.robot import Emulator
+from tuner.robot.deploy import DeployConfig
+deploy.CLI_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+started = deploy.Deployment.start
+def start_then_ctrl_c(self):
+    started(self)
+    threading.Timer(0.8, os.kill, (os.getpid(), signal.SIGINT)).start()
+deploy.Deployment.start = start_then_ctrl_c
+with Emulator(realtime_priority=30) as emu:
+    code = main(["deploy", sys.argv[1], "--port", emu.port, "--yes", "--log", sys.argv[2]])
+print("exit", code)
+"""
+)
+
+
+def test_ctrl_c_stops_the_stream_and_the_log_is_still_written(tmp_path: Path) -> None:
+    gait = _save(tmp_path / "walk.npz", synthetic_gait(3.0), verdict_json=np.array('{"walked": true}'))
+    log = tmp_path / "elsewhere.npz"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run(
+        [sys.executable, "-c", INTERRUPTED, str(gait), str(log)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert "exit 1" in out.stdout, out.stdout
+    saved = DeployLog.load(log)
+    assert saved.outcome == "stopped" and "stop requested" in saved.reason
+    assert 0 < len(saved.t) < saved.gait_start + 375  # stopped well before the end of the 3 s gait
+    assert {p.name for p in tmp_path.iterdir()} == {"walk.npz", "elsewhere.npz"}  # no temporary left
+
+
+def test_no_log_keeps_nothing_and_an_unwritable_log_refuses_before_connecting(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.2), verdict_json=np.array('{"walked": true}'))
+    monkeypatch.setattr(deploy, "CLI_CONFIG", FAST)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == 0
+    assert [p.name for p in tmp_path.iterdir()] == ["walk.npz"]
+    (tmp_path / "a-file").write_text("")
+    capsys.readouterr()
+    assert (
+        main(
+            ["deploy", str(gait), "--port", "/dev/no-such-port", "--log", str(tmp_path / "a-file" / "x.npz")]
+        )
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert "cannot keep the deployment log" in err and "no-such-port" not in err
+
+
+def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) -> None:
+    _, log = run(emulator, synthetic_gait(0.3))
+    log = replace(log, events=(*log.events, (9.5, "unicode survives: 45° ✓")), reason="")
+    path = tmp_path / "log.npz"
+    log.save(path)
+    assert_logs_equal(DeployLog.load(path), log)
+    assert [p.name for p in tmp_path.iterdir()] == ["log.npz"]  # no temporary left behind
+    empty = replace(
+        log,
+        t=log.t[:0],
+        goal_ticks=log.goal_ticks[:0],
+        accel=log.accel[:0],
+        gyro=log.gyro[:0],
+        voltage=log.voltage[:0],
+        present_ticks=log.present_ticks[:0],
+        events=(),
+    )
+    empty.save(path)
+    assert_logs_equal(DeployLog.load(path), empty)
+    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.1))
+    with pytest.raises(FileFormatError, match="is not a deployment log"):
+        DeployLog.load(gait)
+    (tmp_path / "notes.txt").write_text("a deployment, honest")
+    with pytest.raises(FileFormatError, match=r"not a deployment log \(not an \.npz archive\)"):
+        DeployLog.load(tmp_path / "notes.txt")
+    with np.load(path) as data:
+        arrays = {k: data[k] for k in data.files}
+    np.savez(tmp_path / "short.npz", **{**arrays, "accel": np.zeros((1, 3))})
+    with pytest.raises(FileFormatError, match=r"accel has shape \(1, 3\), expected \(0, 3\)"):
+        DeployLog.load(tmp_path / "short.npz")

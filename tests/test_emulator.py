@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import serial
+from conftest import PATIENT
 
 from tuner.errors import ParameterError
 from tuner.robot.bus import Bus, BusTimeout
@@ -32,14 +33,6 @@ from tuner.robot.protocol import (
 
 sdk = pytest.importorskip("dynamixel_sdk")
 ROOT = Path(__file__).resolve().parents[1]
-PATIENT = 0.25
-"""USB allowance for tests that expect replies: a loaded CI machine may deschedule the emulator; s."""
-
-
-@pytest.fixture
-def emulator() -> Iterator[Emulator]:
-    with Emulator() as emu:
-        yield emu
 
 
 @pytest.fixture

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 
 import numpy as np
 import pytest
@@ -116,3 +117,45 @@ def test_a_failed_save_keeps_the_previous_file_and_leaves_no_temporary(gait, tmp
         gait.save(path)
     assert path.read_bytes() == original
     assert [p.name for p in tmp_path.iterdir()] == ["walk.npz"]
+
+
+def test_two_threads_saving_one_name_never_interleave(gait, tmp_path, monkeypatch):
+    """Two browser tabs accepting the same name: both writers are mid-file at once (a barrier holds
+    them there); the result is one of the two gaits whole, and no temporary is left."""
+    path = tmp_path / "walk.npz"
+    other = dataclasses.replace(gait, q=gait.q + 0.01)
+    both_writing = threading.Barrier(2, timeout=10)
+    real = np.savez_compressed
+
+    def meet_then_write(fh, **arrays):
+        fh.write(b"partial")  # what each writer has in its file when the other starts
+        both_writing.wait()
+        fh.seek(0)
+        fh.truncate()
+        real(fh, **arrays)
+
+    monkeypatch.setattr(np, "savez_compressed", meet_then_write)
+    errors: list[BaseException] = []
+
+    def save(g, who):
+        try:
+            g.save(path, verdict={"walked": True, "who": who})
+        except BaseException as exc:  # reported by the assertion below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=save, args=args) for args in ((gait, 0), (other, 1))]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    who = json.loads(str(_arrays(path)[VERDICT_KEY]))["who"]
+    np.testing.assert_array_equal(Gait.load(path).q, (gait, other)[who].q)
+    assert [p.name for p in tmp_path.iterdir()] == ["walk.npz"]
+
+
+def test_a_text_file_is_reported_as_not_an_npz_archive(tmp_path):
+    text = tmp_path / "walk.npz"
+    text.write_text("stride_length = 0.05\n")
+    with pytest.raises(FileFormatError, match=r"walk\.npz is not a gait file \(not an \.npz archive\)"):
+        Gait.load(text)

@@ -152,10 +152,11 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def _cmd_deploy(args: argparse.Namespace) -> int:
-    from tuner.robot.deploy import deploy_cli
+    from tuner.robot.deploy import default_log_path, deploy_cli
 
+    log = None if args.no_log else args.log or default_log_path(args.gait)
     return deploy_cli(
-        gait_path=args.gait, port=args.port, offsets=args.offsets, yes=args.yes, force=args.force
+        gait_path=args.gait, port=args.port, offsets=args.offsets, yes=args.yes, force=args.force, log=log
     )
 
 
@@ -217,6 +218,14 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
     p.add_argument("--force", action="store_true", help="deploy even if the simulated verdict is a fall")
+    logging = p.add_mutually_exclusive_group()
+    logging.add_argument(
+        "--log",
+        type=Path,
+        help="save every goal sent and every reading here (.npz; default: "
+        "deploy-logs/<gait>-<YYYYmmdd-HHMMSS>.npz next to the gait), also after a fault or Ctrl-C",
+    )
+    logging.add_argument("--no-log", action="store_true", help="keep no deployment log")
     p.set_defaults(func=_cmd_deploy)
 
     p = sub.add_parser(

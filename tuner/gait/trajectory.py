@@ -9,7 +9,6 @@ a version, so a file is self-describing and a foreign or damaged one is refused 
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 
 from tuner import darwin
 from tuner.errors import FileFormatError, TunerError
+from tuner.files import is_npz, write_atomically
 from tuner.gait.params import GaitParams
 
 FORMAT = "darwin-op-gait"
@@ -134,35 +134,28 @@ class Gait:
 
         ``verdict`` / ``robustness`` (``Verdict.to_dict()``, ``RobustnessReport.to_dict()``) are
         stored as JSON under :data:`VERDICT_KEY` / :data:`ROBUSTNESS_KEY`: the deploy path refuses a
-        gait without a walking verdict. The file is written to a temporary name, synced and renamed,
-        so a crash never leaves a half-written gait behind.
+        gait without a walking verdict. The file is written to a temporary name of its own, synced
+        and renamed (:func:`tuner.files.write_atomically`), so neither a crash nor a second writer
+        of the same name (two browser tabs) leaves a half-written or interleaved gait behind.
         """
-        path = Path(path)
-        arrays = {name: getattr(self, name) for name in _ARRAYS}
         notes = {VERDICT_KEY: verdict, ROBUSTNESS_KEY: robustness}
-        arrays |= {key: np.array(json.dumps(value)) for key, value in notes.items() if value is not None}
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez_compressed(
-                    fh,
-                    format=np.array(FORMAT),
-                    version=np.array(VERSION),
-                    params=np.array(json.dumps(self.params.to_dict())),
-                    violations=np.array(json.dumps([asdict(v) for v in self.violations])),
-                    reach_margin=np.array(self.reach_margin),
-                    **arrays,
-                )
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
+        arrays = {
+            "format": np.array(FORMAT),
+            "version": np.array(VERSION),
+            "params": np.array(json.dumps(self.params.to_dict())),
+            "violations": np.array(json.dumps([asdict(v) for v in self.violations])),
+            "reach_margin": np.array(self.reach_margin),
+            **{name: getattr(self, name) for name in _ARRAYS},
+            **{key: np.array(json.dumps(value)) for key, value in notes.items() if value is not None},
+        }
+        write_atomically(path, lambda fh: np.savez_compressed(fh, **arrays))
 
     @classmethod
     def load(cls, path: str | Path) -> Gait:
         """Read a gait written by :meth:`save`; a corrupt or foreign file raises FileFormatError."""
         try:
+            if not is_npz(path):
+                raise FileFormatError(f"{path} is not a gait file (not an .npz archive)")
             with np.load(path, allow_pickle=False) as data:
                 if "format" not in data or str(data["format"]) != FORMAT:
                     raise FileFormatError(f"{path} is not a gait file (no format key {FORMAT!r})")

@@ -31,6 +31,9 @@ The sequence (DESIGN.md §8):
    ``sensor_window``). After a stop **nothing more is sent**: torque stays on and every servo
    holds the last goal it was given, which was at most one speed-checked tick away from the one
    before — never a jump, never a limp robot.
+6. **Keep the record**: every row sent and every reading is in :attr:`Deployment.log`
+   (:class:`DeployLog`); ``gait-tuner deploy`` saves it (:meth:`DeployLog.save`, an .npz) however
+   the stream ended, Ctrl-C included.
 
 Only numpy, pyserial and the standard library are imported here, so this runs on the robot's own
 small PC. The gait file is read with numpy directly (tuner.gait needs scipy); the keys read are
@@ -43,6 +46,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import sys
 import threading
 import time
@@ -67,6 +71,7 @@ from tuner.darwin import (
     angle_to_ticks,
 )
 from tuner.errors import FileFormatError, TunerError
+from tuner.files import is_npz, write_atomically
 from tuner.robot.bus import Bus, BusTimeout, PortGone, raise_thread_priority, sleep_until
 from tuner.robot.calibration import load_offsets
 from tuner.robot.devices import (
@@ -161,6 +166,8 @@ def load_gait(path: Path | str) -> GaitFrames:
     """Read a saved gait (.npz) with numpy only: ``format``, ``t``, ``q`` and optional ``verdict_json``."""
     path = Path(path)
     try:
+        if not is_npz(path):
+            raise FileFormatError(f"{path} is not a saved gait (not an .npz archive)")
         with np.load(path, allow_pickle=False) as npz:
             if "format" not in npz or str(npz["format"]) != GAIT_FORMAT or "t" not in npz or "q" not in npz:
                 raise FileFormatError(f"{path} is not a saved gait (needs format={GAIT_FORMAT!r}, t and q)")
@@ -423,6 +430,69 @@ class DeployLog:
     """Why it ended, for a person ("" while running)."""
     port: str
     gait_name: str
+
+    def save(self, path: Path | str) -> None:
+        """Write the log as ``.npz`` (numpy only, no pickle), atomically: every array under its
+        field name, ``events`` as ``event_t`` (m,) s + ``event_text`` (m,), the strings as 0-d
+        arrays, plus ``format`` = :data:`LOG_FORMAT` and ``version`` = :data:`LOG_VERSION`."""
+        arrays = {
+            "format": np.array(LOG_FORMAT),
+            "version": np.array(LOG_VERSION),
+            **{name: np.asarray(getattr(self, name)) for name in _LOG_WIDTH},
+            "gait_start": np.array(self.gait_start),
+            "event_t": np.array([t for t, _ in self.events], dtype=float),
+            "event_text": np.array([text for _, text in self.events], dtype=str),
+            **{name: np.array(getattr(self, name), dtype=str) for name in _LOG_TEXTS},
+        }
+        write_atomically(path, lambda fh: np.savez_compressed(fh, **arrays))
+
+    @classmethod
+    def load(cls, path: Path | str) -> DeployLog:
+        """Read a log written by :meth:`save`; FileFormatError for a corrupt or foreign file."""
+        path = Path(path)
+        try:
+            if not is_npz(path):
+                raise FileFormatError(f"{path} is not a deployment log (not an .npz archive)")
+            with np.load(path, allow_pickle=False) as npz:
+                if "format" not in npz or str(npz["format"]) != LOG_FORMAT:
+                    raise FileFormatError(f"{path} is not a deployment log (needs format={LOG_FORMAT!r})")
+                if int(npz["version"]) != LOG_VERSION:
+                    raise FileFormatError(
+                        f"{path} has deployment log version {int(npz['version'])}; this reads {LOG_VERSION}"
+                    )
+                arrays = {name: np.array(npz[name]) for name in _LOG_WIDTH}
+                event_t, event_text = np.array(npz["event_t"], dtype=float), npz["event_text"]
+                texts = {name: str(npz[name]) for name in _LOG_TEXTS}
+                gait_start = int(npz["gait_start"])
+        except FileFormatError:
+            raise
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
+            raise FileFormatError(f"cannot read deployment log {path}: {exc}") from exc
+        k = len(arrays["t"])
+        for name, width in _LOG_WIDTH.items():
+            expected = (k,) if width is None else (k, width)
+            if arrays[name].shape != expected:
+                raise FileFormatError(f"{path}: {name} has shape {arrays[name].shape}, expected {expected}")
+        if event_t.shape != event_text.shape or event_t.ndim != 1:
+            raise FileFormatError(f"{path}: event_t {event_t.shape} and event_text {event_text.shape} differ")
+        events = tuple((float(t), str(text)) for t, text in zip(event_t, event_text, strict=True))
+        return cls(**arrays, gait_start=gait_start, events=events, **texts)
+
+
+LOG_FORMAT = "darwin-op-deploy-log"
+"""The ``format`` key of a saved :class:`DeployLog`."""
+LOG_VERSION = 1
+"""The ``version`` key of a saved :class:`DeployLog`; bumped when the layout changes."""
+_LOG_WIDTH: dict[str, int | None] = {
+    "t": None,
+    "goal_ticks": NUM_JOINTS,
+    "accel": 3,
+    "gyro": 3,
+    "voltage": None,
+    "present_ticks": NUM_JOINTS,
+}
+"""Column count of each array of a DeployLog (None = one value per row)."""
+_LOG_TEXTS = ("outcome", "reason", "port", "gait_name")
 
 
 @dataclass
@@ -731,12 +801,51 @@ CLI_CONFIG = DeployConfig()
 """The configuration ``gait-tuner deploy`` runs with."""
 
 
-def deploy_cli(gait_path: Path, port: str, offsets: Path | None, yes: bool, force: bool) -> int:
-    """``gait-tuner deploy``: check, connect, ask, stream; 0 if the whole gait ran, 1 otherwise."""
+LOG_FOLDER = "deploy-logs"
+"""Subfolder of the gait's folder where ``gait-tuner deploy`` keeps its logs: a log saved beside the
+gait as another ``*.npz`` would show up in the browser's gait list (it globs the gaits folder)."""
+
+
+def default_log_path(gait_path: Path | str) -> Path:
+    """``<gait folder>/deploy-logs/<gait stem>-<YYYYmmdd-HHMMSS>.npz`` for a deployment starting now
+    (``_2``, ``_3`` … if taken)."""
+    gait_path = Path(gait_path)
+    stem = f"{gait_path.stem}-{time.strftime('%Y%m%d-%H%M%S')}"
+    folder = gait_path.parent / LOG_FOLDER
+    path, n = folder / f"{stem}.npz", 2
+    while path.exists():
+        path, n = folder / f"{stem}_{n}.npz", n + 1
+    return path
+
+
+def _prepare_log_folder(log: Path) -> None:
+    """Create the log's folder; refuse before connecting if the log could not be written there."""
+    problem = None
+    try:
+        log.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        problem = str(exc)
+    else:
+        if not os.access(log.parent, os.W_OK):
+            problem = f"{log.parent} is not writable"
+    if problem is not None:
+        raise DeployRefused(f"cannot keep the deployment log {log}: {problem} (--log elsewhere or --no-log)")
+
+
+def deploy_cli(
+    gait_path: Path, port: str, offsets: Path | None, yes: bool, force: bool, log: Path | None = None
+) -> int:
+    """``gait-tuner deploy``: check, connect, ask, stream; 0 if the whole gait ran, 1 otherwise.
+
+    Once the robot has moved, the :class:`DeployLog` is saved to ``log`` (None = kept nowhere)
+    however the stream ended: completed, a fault, or Ctrl-C (which stops the stream first).
+    """
     frames = load_gait(gait_path)
     calibration = load_offsets(offsets) if offsets is not None else None
     goals = check_gait(frames, calibration, force=force, config=CLI_CONFIG)
     print(f"{gait_path}: {len(goals)} frames, {len(goals) * CLI_CONFIG.period:.2f} s, checks passed")
+    if log is not None:
+        _prepare_log_folder(log)
     robot = connect(port, CLI_CONFIG)
     try:
         print(robot.describe())
@@ -756,9 +865,14 @@ def deploy_cli(gait_path: Path, port: str, offsets: Path | None, yes: bool, forc
             while not deployment.wait(0.5):
                 print(f"\r{deployment.status:<70}", end="", flush=True)
         except KeyboardInterrupt:
+            print()
+        finally:  # also on Ctrl-C or an unexpected error here: stop, then keep what was sent
             deployment.stop()
             deployment.wait()
-        print(f"\r{deployment.status}")
+            print(f"\r{deployment.status}")
+            if log is not None:
+                deployment.log.save(log)
+                print(f"deployment log: {log}")
         return 0 if deployment.log.outcome == "completed" else 1
     finally:
         robot.close()
