@@ -169,6 +169,30 @@ def test_a_second_tab_shows_the_same_state(browser, page, tuner):
         other.close()
 
 
+def test_the_r_slider_moves_in_decades_and_shows_the_actual_weight(page, tuner):
+    """R (down to 1e-10, below a number box's 7 decimals) is set on a log10 slider whose label shows R."""
+    page.get_by_text("Advanced").first.click()
+    try:
+        thumb = slider(page, "Jerk weight R")
+        thumb.wait_for(timeout=10000)
+        assert thumb.get_attribute("aria-valuenow") == "-6"
+        page.get_by_text("Jerk weight R = 1e-06 [log10]").wait_for(timeout=5000)
+        for key, log_r, shown in (("ArrowLeft", -6.1, "7.94e-07"), ("ArrowRight", -6.0, "1e-06")):
+            thumb.focus()
+            thumb.press(key)
+            assert _wait(
+                lambda log_r=log_r: (
+                    tuner.current.params.r == pytest.approx(10**log_r, rel=1e-12, abs=0)
+                    and not tuner.worker.busy
+                ),
+                30,
+            ), key
+            page.get_by_text(f"Jerk weight R = {shown} [log10]").wait_for(timeout=5000)
+        assert tuner.current.params.r == 1e-6
+    finally:
+        page.get_by_text("Advanced").first.click()
+
+
 def test_an_infeasible_value_shows_a_message_not_a_traceback(page, tuner):
     tuner._on_controls({**tuner.controls.values(), "num_steps": 0})
     page.get_by_text(re.compile("Not evaluated")).wait_for(timeout=10000)
@@ -204,10 +228,20 @@ def _wait(predicate, timeout: float = 10.0) -> bool:
 
 
 def test_deploy_panel_connect_confirm_and_stop(page, tuner):
-    """Last (after the screenshot): connect to the emulator, Deploy → confirm → STOP → "stopped"."""
+    """Last (after the screenshot): connect to the emulator, Deploy → confirm → STOP → "stopped".
+
+    The deployed walk lasts over 20 s, so the stream is surely still running when STOP is clicked:
+    the module's 8-step walk (about 10 s with the ramp) could end while a page busy with software
+    WebGL kept the button from settling, and a click on a finished stream meets a disabled button.
+    STOP is clicked once the stream runs, without waiting for the button to stop moving. The
+    perturbation set of the new walk finishes first, so its CPU load cannot make the emulator late."""
     from tuner.robot.emulator import Emulator
 
-    assert tuner.current.verdict.walked, "the module's walk must walk to be deployable"
+    long_walk = dataclasses.replace(tuner.current.params, num_steps=20)
+    tuner.submit(ui_app.Request(long_walk))
+    assert _wait(lambda: tuner.current.params == long_walk, 60) and tuner.wait_idle(120)
+    assert tuner.current.verdict.walked, "the walk must walk to be deployable"
+    assert tuner.current.gait.duration > 15.0
     assert tuner.accept("browser-walk") is not None
     with Emulator(realtime_priority=30) as emu:
         assert not page.get_by_role("button", name="STOP ROBOT").is_visible(), "no STOP before connecting"
@@ -223,10 +257,17 @@ def test_deploy_panel_connect_confirm_and_stop(page, tuner):
         page.get_by_text("This moves the robot.").wait_for(timeout=10000)
         assert tuner.deploy.deployment is None, "nothing starts before the confirmation"
         page.get_by_role("button", name="Move the robot").click()
+        assert _wait(lambda: tuner.deploy.deployment is not None and tuner.deploy.deployment.progress > 0, 10)
         assert _wait(lambda: stop.is_enabled(), 10)
-        stop.click()
+        deployment = tuner.deploy.deployment
+        assert not deployment.done, f"the stream ended before STOP: {deployment.status}"
+        stop.click(force=True, timeout=10000)
+        assert _wait(lambda: deployment.done, 10), "STOP did not end the stream"
         page.get_by_text(re.compile("STOPPED")).wait_for(timeout=10000)
-        assert tuner.deploy.deployment.log.outcome == "stopped"
+        page.get_by_text(re.compile("last deployment: browser-walk stopped")).wait_for(timeout=10000)
+        log = deployment.log
+        assert log.outcome == "stopped", deployment.status
+        assert log.t[-1] < tuner.current.gait.duration, "stopped before the walk's end"
         assert "Traceback" not in page.content()
         page.get_by_role("button", name="Disconnect").click()
         assert _wait(lambda: tuner.deploy.robot is None)

@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tuner import darwin
 from tuner.errors import TunerError
@@ -110,6 +112,9 @@ def make_verdict(speed: float, walked: bool = True) -> Verdict:
         yaw_drift=0.01,
         zmp_margin_min=0.004,
         zmp_margin_p5=0.006,
+        zmp_margin_multibody_min=-0.001,
+        zmp_margin_multibody_p5=0.002,
+        cop_edge_fraction=0.1,
         cop_error_rms=0.003,
         peak_torque_frac_planned=0.5,
         peak_torque_frac=0.6,
@@ -419,6 +424,98 @@ def test_showing_values_outside_a_slider_keeps_them_for_the_next_change(server, 
         assert GaitParams.from_dict(values).to_dict() == pytest.approx(params.to_dict())
     finally:
         app.close()
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.floats(-10.0, -1.0), st.floats(-4.0, 4.0))
+def test_log10_sliders_hand_back_every_weight_in_range_exactly(log_r, log_qe):
+    """Qe and R span decades (R down to 1e-10, below a number box's 7 decimals): their sliders set
+    log10 of the value and hand back 10**x, so any weight shown comes back within 1e-12 relative."""
+    specs = {s.name: s for s in panels.control_specs(GaitParams, panels.load_help())}
+    for name, log_value in (("r", log_r), ("qe", log_qe)):
+        spec, value = specs[name], 10.0**log_value
+        assert spec.kind == "log10" and spec.lo <= spec.to_display(value) <= spec.hi
+        assert spec.to_si(spec.to_display(value), False) == pytest.approx(value, rel=1e-12, abs=0)
+        GaitParams.from_dict({**DEFAULT.to_dict(), name: spec.to_si(spec.to_display(value), False)})
+
+
+def test_log10_slider_of_r_round_trips_and_shows_the_actual_value(server, tmp_path):
+    specs = {s.name: s for s in panels.control_specs(GaitParams, panels.load_help())}
+    r, qe = specs["r"], specs["qe"]
+    assert (r.lo, r.hi, r.step) == (-10.0, -1.0, 0.1) and (qe.lo, qe.hi) == (-4.0, 4.0)
+    assert r.to_display(1e-6) == -6.0
+    assert r.to_si(-6.0, False) == pytest.approx(1e-6, rel=1e-12, abs=0)
+    assert (r.to_si(-10.0, False), r.to_si(-1.0, False)) == (1e-10, 0.1), "the range's bounds exactly"
+    app = make_app(server, tmp_path, Counting())
+    try:
+        handle = app.controls.handles["r"]
+        assert handle.value == -6.0 and handle.label == "Jerk weight R = 1e-06 [log10]"
+        assert app.controls.values()["r"] == pytest.approx(1e-6, rel=1e-12, abs=0)
+        app.controls.show(dataclasses.replace(DEFAULT, r=3e-8))
+        assert app.controls.values()["r"] == pytest.approx(3e-8, rel=1e-12, abs=0)
+        assert handle.label == "Jerk weight R = 3e-08 [log10]"
+        handle.value = -9.5  # as a person dragging it: below what a 7-decimal number box can hold
+        assert wait_for(lambda: app.current.params.r == pytest.approx(10**-9.5, rel=1e-12, abs=0))
+        assert handle.label == "Jerk weight R = 3.16e-10 [log10]"
+        assert app.wait_idle(10)
+    finally:
+        app.close()
+
+
+def test_sliders_span_exactly_the_allowed_range_with_the_default_on_their_grid():
+    """The browser snaps a slider to min + k·step, so min is the range's lower bound itself (not
+    rounded up to a multiple of the step: step_period starts at 0.25 s, not 0.256 s), both bounds hand
+    back values GaitParams accepts, and the default lies on the grid."""
+    specs = panels.control_specs(GaitParams, panels.load_help())
+    by_name = {s.name: s for s in specs}
+    assert (by_name["step_period"].lo, by_name["step_period"].hi) == (0.25, 2.0)
+    assert (by_name["body_pitch"].lo, by_name["body_pitch"].hi) == (-20.0, 30.0)
+    fields = {f.name: f for f in dataclasses.fields(GaitParams)}
+    for spec in specs:
+        if spec.kind != "slider":
+            continue
+        lo, hi = panels.UI_RANGES.get(spec.name, fields[spec.name].metadata["range"])
+        is_int = isinstance(getattr(DEFAULT, spec.name), int)
+        assert spec.lo == pytest.approx(spec.to_display(lo), abs=1e-9), spec.name
+        assert spec.hi == pytest.approx(spec.to_display(hi), abs=1e-9), spec.name
+        for bound in (spec.lo, spec.hi):
+            GaitParams.from_dict({**DEFAULT.to_dict(), spec.name: spec.to_si(bound, is_int)})
+        steps = (spec.to_display(getattr(DEFAULT, spec.name)) - spec.lo) / spec.step
+        assert steps == pytest.approx(round(steps), abs=1e-6), f"{spec.name}: default off the slider grid"
+
+
+def test_labels_write_every_subscript_the_same_way():
+    """S_x next to S_y, not Sₓ next to S_y: symbols use the underscore notation throughout."""
+    unicode_subscripts = set("₀₁₂₃₄₅₆₇₈₉ₐₑₒₓₔₕₖₗₘₙₚₛₜ")
+    specs = {s.name: s for s in panels.control_specs(GaitParams, panels.load_help())}
+    assert specs["stride_length"].label == "Stride length S_x [mm]"
+    assert specs["stride_width"].label == "Stride width S_y [mm]"
+    for name, info in panels.load_help().items():
+        for key in ("label", "symbol", "text", "equation"):
+            assert not set(info.get(key, "")) & unicode_subscripts, f"{name}.{key}: {info[key]}"
+
+
+def test_verdict_panel_explains_swing_load_and_the_zmp_margins():
+    verdict = dataclasses.replace(
+        make_verdict(0.1),
+        zmp_margin_min=-0.00001,
+        zmp_margin_p5=0.0,
+        zmp_margin_multibody_min=-0.0123,
+        zmp_margin_multibody_p5=0.001,
+        cop_edge_fraction=0.31,
+        swing_load_max=0.56,
+        swing_drag_fraction=0.21,
+    )
+    text = panels.verdict_html(trials.Trial(1, DEFAULT, verdict=verdict))
+    assert "WALKED" in text
+    assert "max 56 % of weight; loaded 21 % of a single support" in text
+    assert "CoP min 0.0 / p5 0.0 mm · multibody ZMP min -12.3 / p5 1.0 mm · on sole edge 31 %" in text
+    assert "-0.0" not in text
+    missing = dataclasses.replace(
+        verdict, zmp_margin_multibody_min=None, zmp_margin_multibody_p5=None, cop_edge_fraction=None
+    )
+    text = panels.verdict_html(trials.Trial(1, DEFAULT, verdict=missing))
+    assert "multibody ZMP min — / p5 — mm · on sole edge —" in text
 
 
 # -- app state --------------------------------------------------------------------------------------

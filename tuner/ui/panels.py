@@ -42,7 +42,7 @@ MAIN_FIELDS = (
 STEPS = {
     "stride_length": 1.0,
     "stride_width": 1.0,
-    "step_period": 0.008,
+    "step_period": 0.01,
     "zmp_offset": 0.5,
     "body_pitch": 0.5,
     "com_offset": 0.5,
@@ -54,19 +54,27 @@ STEPS = {
     "num_steps": 1,
     "init_period": 0.008,
     "first_step_fraction": 0.05,
-    "first_step_period": 0.008,
-    "preview_time": 0.08,
-    "zc": 1.0,
+    "first_step_period": 0.01,
+    "preview_time": 0.1,
+    "zc": 0.1,
     "double_support_ratio": 0.01,
     "sample_time": 0.001,
 }
-"""Slider step of each parameter, in its display unit (mm, deg, s, or none)."""
+"""Slider step of each parameter, in its display unit (mm, deg, s, or none).
+
+A slider runs from its range's lower bound in these steps (the browser snaps to min + k·step), so each
+step divides the distance from the lower bound to the default: the default is on the slider's grid."""
 
 UI_RANGES = {"num_steps": (2, 60)}
 """Slider ranges narrower than the parameter's allowed range, where the full one is unwieldy (SI)."""
 
-NUMBER_FIELDS = ("qe", "r")
-"""Weights spanning decades: typed into a number box rather than dragged."""
+LOG_FIELDS = ("qe", "r")
+"""Weights spanning decades: the slider sets their log10 (a number box rounds to 7 decimals; R goes
+down to 1e-10)."""
+LOG_STEP = 0.1
+"""Slider step of the log10 sliders; decades."""
+LOG_SUFFIX = " [log10]"
+"""Label suffix of a log10 slider, in place of a unit."""
 
 CHOICES_FALLBACK = {"timing": ("zmp", "fixed"), "swing_profile": ("thesis", "smooth")}
 
@@ -101,7 +109,7 @@ class ControlSpec:
     name: str
     label: str
     kind: str
-    """'slider', 'number', 'dropdown', 'checkbox'."""
+    """'slider', 'log10' (a slider over log10 of the value), 'dropdown', 'checkbox'."""
     unit: DisplayUnit
     lo: float | None = None
     hi: float | None = None
@@ -109,19 +117,39 @@ class ControlSpec:
     choices: tuple[str, ...] = ()
     hint: str = ""
     advanced: bool = False
+    si_range: tuple[float, float] | None = None
+    """The parameter's allowed range (SI): a value shown at a bound hands back the bound exactly."""
+
+    @property
+    def is_slider(self) -> bool:
+        return self.kind in ("slider", "log10")
 
     def to_display(self, si_value):
         if self.kind in ("dropdown", "checkbox"):
             return si_value
+        if self.kind == "log10":
+            return math.log10(si_value)
         value = si_value * self.unit.factor
         return round(value) if isinstance(si_value, int) and not isinstance(si_value, bool) else value
 
     def to_si(self, shown, is_int: bool):
         if self.kind in ("dropdown", "checkbox"):
             return shown
+        if self.kind == "log10":  # 14 significant digits: exact decades, no slider float noise
+            return float(f"{10.0 ** float(shown):.14g}")
         if is_int:
             return round(shown)
-        return round(float(shown) / self.unit.factor, 12)
+        value = round(float(shown) / self.unit.factor, 12)
+        for bound in self.si_range or ():  # -20 deg -> -0.349065850399 would be just outside the range
+            if abs(value - bound) <= 1e-9 * max(1.0, abs(bound)):
+                return bound
+        return value
+
+    def live_label(self, si_value) -> str:
+        """The label with the actual value where the slider shows something else (log10 sliders)."""
+        if self.kind != "log10":
+            return self.label
+        return f"{self.label.removesuffix(LOG_SUFFIX)} = {si_value:.3g}{LOG_SUFFIX}"
 
 
 def control_specs(params_cls, help_text: dict[str, dict[str, str]]) -> list[ControlSpec]:
@@ -162,37 +190,41 @@ def control_specs(params_cls, help_text: dict[str, dict[str, str]]) -> list[Cont
             )
         else:
             lo, hi = (float(rng[0]), float(rng[1])) if rng else (0.0, 2.0 * abs(default) or 1.0)
-            if f.name in UI_RANGES and f.name not in NUMBER_FIELDS:
+            if f.name in UI_RANGES:
                 lo, hi = max(lo, UI_RANGES[f.name][0]), min(hi, UI_RANGES[f.name][1])
-            if f.name in NUMBER_FIELDS:
+            if f.name in LOG_FIELDS:
                 specs.append(
                     ControlSpec(
                         f.name,
-                        shown_label,
-                        "number",
+                        shown_label + LOG_SUFFIX,
+                        "log10",
                         unit,
-                        lo * unit.factor,
-                        hi * unit.factor,
-                        None,
-                        hint=hint,
+                        math.log10(lo),
+                        math.log10(hi),
+                        LOG_STEP,
+                        hint=f"The slider sets log10 of the value. {hint}",
                         advanced=advanced,
                     )
                 )
                 continue
             step = STEPS.get(f.name) or _nice_step((hi - lo) * unit.factor / 100.0)
-            smin = math.ceil(round(lo * unit.factor / step, 6)) * step
-            smax = math.floor(round(hi * unit.factor / step, 6)) * step
+            # the range's bounds exactly (rounded only to shed float noise such as -20.000000000000004
+            # deg): a slider minimum rounded up to a multiple of the step would hide allowed values
+            smin, smax = round(lo * unit.factor, 9), round(hi * unit.factor, 9)
+            if isinstance(default, int):
+                smin, smax = round(smin), round(smax)
             specs.append(
                 ControlSpec(
                     f.name,
                     shown_label,
                     "slider",
                     unit,
-                    round(smin, 9),
-                    round(smax, 9),
+                    smin,
+                    smax,
                     step,
                     hint=hint,
                     advanced=advanced,
+                    si_range=(lo, hi),
                 )
             )
     order = {name: i for i, name in enumerate(MAIN_FIELDS)}
@@ -250,21 +282,27 @@ class Controls:
 
     def _add(self, server: viser.ViserServer, spec: ControlSpec, default) -> viser.GuiInputHandle:
         value = spec.to_display(default)
-        if spec.kind == "slider":
+        if spec.is_slider:
             value = min(max(value, spec.lo), spec.hi)
             return server.gui.add_slider(
-                spec.label, min=spec.lo, max=spec.hi, step=spec.step, initial_value=value, hint=spec.hint
-            )
-        if spec.kind == "number":
-            return server.gui.add_number(
-                spec.label, initial_value=value, min=spec.lo, max=spec.hi, hint=spec.hint
+                spec.live_label(default),
+                min=spec.lo,
+                max=spec.hi,
+                step=spec.step,
+                initial_value=value,
+                hint=spec.hint,
             )
         if spec.kind == "dropdown":
             return server.gui.add_dropdown(spec.label, spec.choices, initial_value=value, hint=spec.hint)
         return server.gui.add_checkbox(spec.label, initial_value=bool(value), hint=spec.hint)
 
     def _changed_callback(self, name: str):
+        spec = self.specs[name]
+
         def changed(_event) -> None:
+            if spec.kind == "log10":
+                handle = self.handles[name]
+                handle.label = spec.live_label(spec.to_si(handle.value, False))
             if getattr(self._quiet, "on", False):
                 return
             self._on_change(self.values())
@@ -282,7 +320,7 @@ class Controls:
             for name, handle in self.handles.items():
                 spec = self.specs[name]
                 value = spec.to_display(getattr(params, name))
-                if spec.kind == "slider":  # widen rather than clamp: the next change must not alter it
+                if spec.is_slider:  # widen rather than clamp: the next change must not alter it
                     handle.min, handle.max = min(handle.min, value), max(handle.max, value)
                 handle.value = value
         finally:
@@ -290,8 +328,20 @@ class Controls:
 
 
 # -- verdict --------------------------------------------------------------------------------------
+def _mm_number(x: float | None) -> str:
+    """Millimetres to 0.1 mm; a value that rounds to zero is "0.0", never "-0.0"."""
+    if x is None:
+        return "—"
+    text = f"{x * 1000:.1f}"
+    return "0.0" if text == "-0.0" else text
+
+
 def _mm(x: float | None) -> str:
-    return "—" if x is None else f"{x * 1000 + 0.0:.1f} mm".replace("-0.0 ", "0.0 ")
+    return "—" if x is None else f"{_mm_number(x)} mm"
+
+
+def _min_p5(lowest: float | None, p5: float | None) -> str:
+    return f"min {_mm_number(lowest)} / p5 {_mm_number(p5)} mm"
 
 
 def _pct(x: float | None) -> str:
@@ -324,13 +374,22 @@ def verdict_html(trial: Trial) -> str:
         ("distance", f"{v.distance:.3f} m of {v.planned_distance:.3f} m"),
         ("speed", f"{v.speed:.3f} m/s"),
         ("steps", f"{v.steps_completed}"),
-        ("ZMP margin", f"min {_mm(v.zmp_margin_min)}, p5 {_mm(v.zmp_margin_p5)}"),
+        (
+            "ZMP margin",
+            f"CoP {_min_p5(v.zmp_margin_min, v.zmp_margin_p5)} · multibody ZMP"
+            f" {_min_p5(v.zmp_margin_multibody_min, v.zmp_margin_multibody_p5)}"
+            f" · on sole edge {_pct(v.cop_edge_fraction)}",
+        ),
         ("CoP − ZMP rms", _mm(v.cop_error_rms)),
         ("drift", f"lateral {_mm(v.lateral_drift)}, yaw {math.degrees(v.yaw_drift):.1f}°"),
         ("peak torque", f"{_pct(v.peak_torque_frac)} (planned {_pct(v.peak_torque_frac_planned)})"),
         ("peak speed", f"{_pct(v.peak_speed_frac)} (planned {_pct(v.peak_speed_frac_planned)})"),
         ("foot slip", _mm(v.foot_slip)),
-        ("swing load", f"{_pct(v.swing_load_max)} of weight"),
+        (
+            "swing load",
+            f"max {_pct(v.swing_load_max)} of weight;"
+            f" loaded {_pct(v.swing_drag_fraction)} of a single support",
+        ),
         ("foot–foot", f"{v.foot_foot_contact}"),
         ("IK reach margin", _mm(v.reach_margin)),
     ]
