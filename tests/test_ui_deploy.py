@@ -66,7 +66,8 @@ def connect(panel: DeployPanel, port: str) -> None:
     panel.port.value = port
     thread = panel.connect()
     assert thread is not None
-    assert not panel.connect_button.disabled or panel.connect_progress.visible  # busy while connecting
+    with panel._lock:  # _redraw sets the controls under this lock: read a consistent snapshot
+        assert not panel.connect_button.disabled or panel.connect_progress.visible  # busy while connecting
     thread.join(20)
     assert not thread.is_alive()
 
