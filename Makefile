@@ -28,6 +28,7 @@ browser:
 lint: $(STAMP)
 	$(BIN)/ruff check tuner tests benchmarks tools
 	$(BIN)/ruff format --check tuner tests benchmarks tools
+	$(BIN)/mypy
 
 test: $(STAMP) browser lint
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q

@@ -407,7 +407,7 @@ class Recording:
             self._check_usable()
             self._deployments += 1
             index, trial = self._deployments, self._trials
-            self._submit(lambda: _log_deployment(self._stream, index, trial, log))
+            self._submit(lambda: _log_deployment(self._open_stream, index, trial, log))
         return index
 
     def flush(self) -> None:
@@ -446,13 +446,20 @@ class Recording:
                 f"writing the recording {self.path} failed: {self._failure}"
             ) from self._failure
 
+    @property
+    def _open_stream(self) -> rr.RecordingStream:
+        """The stream the writer's jobs log to; they exist only for an enabled recording."""
+        if self._stream is None:
+            raise RecordingError("internal: a logging job ran on a disabled recording")
+        return self._stream
+
     def _write_jobs(self) -> None:
         """The writer thread: one job per logged item, in order, each followed by a flush to disk."""
         while (job := self._jobs.get()) is not None:
             try:
                 if self._failure is None:
                     job()
-                    self._stream.flush()
+                    self._open_stream.flush()
             except Exception as exc:  # reported to the caller by the next call (see _check_usable)
                 self._failure = exc
             finally:
@@ -465,13 +472,13 @@ class Recording:
             from tuner.sim import body_geometry, load_model
 
             shapes = self._shapes[result.variant] = _robot_shapes(body_geometry(load_model(result.variant)))
-        self._notes[trial] = _TrialWriter(self._stream, trial, shapes).write(result, robustness)
+        self._notes[trial] = _TrialWriter(self._open_stream, trial, shapes).write(result, robustness)
 
     def _write_accepted(self, trial: int, name: str) -> None:
         stamp = _dt.datetime.now().isoformat(timespec="seconds")
         self._notes[trial] = f"**Accepted** as `{name}` at {stamp}\n\n{self._notes[trial]}"
-        _log_notes(self._stream, trial, self._notes[trial])
-        _log_line(self._stream, "session/accepted", trial, f"accepted trial {trial} as {name!r}")
+        _log_notes(self._open_stream, trial, self._notes[trial])
+        _log_line(self._open_stream, "session/accepted", trial, f"accepted trial {trial} as {name!r}")
 
 
 @dataclasses.dataclass(frozen=True)

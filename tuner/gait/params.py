@@ -180,7 +180,7 @@ class GaitParams:
                 continue
             if f.type in (int, "int"):
                 if float(value).is_integer():
-                    object.__setattr__(self, f.name, int(value))
+                    object.__setattr__(self, f.name, int(float(value)))
             else:
                 object.__setattr__(self, f.name, float(value))
         self.validate()

@@ -12,6 +12,7 @@ import json
 import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -139,7 +140,7 @@ class Gait:
         of the same name (two browser tabs) leaves a half-written or interleaved gait behind.
         """
         notes = {VERDICT_KEY: verdict, ROBUSTNESS_KEY: robustness}
-        arrays = {
+        arrays: dict[str, Any] = {
             "format": np.array(FORMAT),
             "version": np.array(VERSION),
             "params": np.array(json.dumps(self.params.to_dict())),

@@ -241,7 +241,8 @@ class Walker:
         cart = preview.track(p_ref, n, self._cart, gains)
         t = (self._sample + np.arange(n)) * ts
         violations: list[ReachViolation] = []
-
+        lift: int | None
+        land: int | None
         if step.swings:
             lift, land, problem = support_split(step, cart.zmp, p, float(t[0]))
             if problem is not None:

@@ -54,7 +54,7 @@ import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 import serial.tools.list_ports
@@ -435,7 +435,7 @@ class DeployLog:
         """Write the log as ``.npz`` (numpy only, no pickle), atomically: every array under its
         field name, ``events`` as ``event_t`` (m,) s + ``event_text`` (m,), the strings as 0-d
         arrays, plus ``format`` = :data:`LOG_FORMAT` and ``version`` = :data:`LOG_VERSION`."""
-        arrays = {
+        arrays: dict[str, Any] = {
             "format": np.array(LOG_FORMAT),
             "version": np.array(LOG_VERSION),
             **{name: np.asarray(getattr(self, name)) for name in _LOG_WIDTH},
@@ -460,9 +460,9 @@ class DeployLog:
                     raise FileFormatError(
                         f"{path} has deployment log version {int(npz['version'])}; this reads {LOG_VERSION}"
                     )
-                arrays = {name: np.array(npz[name]) for name in _LOG_WIDTH}
+                arrays: dict[str, Any] = {name: np.array(npz[name]) for name in _LOG_WIDTH}
                 event_t, event_text = np.array(npz["event_t"], dtype=float), npz["event_text"]
-                texts = {name: str(npz[name]) for name in _LOG_TEXTS}
+                texts: dict[str, Any] = {name: str(npz[name]) for name in _LOG_TEXTS}
                 gait_start = int(npz["gait_start"])
         except FileFormatError:
             raise

@@ -132,7 +132,7 @@ def foot_contact_model(model: mujoco.MjModel) -> FootContactModel:
     robot_bodies = slice(1, model.nbody)
     return FootContactModel(
         floor_geom=floor,
-        foot_body=body_ids,
+        foot_body=(body_ids[0], body_ids[1]),
         pair_category=table.ravel(),
         pair_key=np.array([model.ngeom, 1]),
         cone_rows=cone_rows,
