@@ -10,15 +10,13 @@ from __future__ import annotations
 
 import json
 import time
-import warnings
-from collections import defaultdict
 from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import viser
-from rerun.chunk import RrdReader
+from test_recording import read
 
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.gait import GaitParams, plan
@@ -89,16 +87,6 @@ def fell_gait(folder: Path) -> None:
     )
 
 
-def read_rrd(path: Path) -> dict[str, list]:
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*no footer.*")
-        store = RrdReader(path).stream().collect()
-    chunks = defaultdict(list)
-    for chunk in store.stream().to_chunks():
-        chunks[chunk.entity_path].append(chunk)
-    return chunks
-
-
 def test_connect_deploy_stop_mid_stream_and_the_deployment_is_recorded(server, emulator, two_steps, tmp_path):
     gaits = tmp_path / "gaits"
     trials.save_gait(gaits, "two-steps", two_steps)
@@ -154,7 +142,7 @@ def test_connect_deploy_stop_mid_stream_and_the_deployment_is_recorded(server, e
             assert panel.robot is None and not panel.stop_button.visible and panel.deploy_button.disabled
         finally:
             panel.close()
-    chunks = read_rrd(rrd)
+    chunks = read(rrd)
     assert "/deploy/deploy_001/goal_ticks" in chunks
     (outcome,) = [c for c in chunks["/deploy/deploy_001/outcome"] if c.is_static]
     text = outcome.to_record_batch().column("TextDocument:text").to_pylist()
