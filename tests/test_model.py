@@ -288,7 +288,7 @@ def test_walk_ready_is_the_default_gait_first_pose(model: mujoco.MjModel) -> Non
         model.key(darwin.WALK_READY_KEY).ctrl,
         first,
         atol=1e-5,
-        err_msg="stale keyframe: run `PYTHONPATH=. python models/darwin_op/update_walk_ready.py`",
+        err_msg="stale keyframe: run `PYTHONPATH=. python tuner/models/darwin_op/update_walk_ready.py`",
     )
 
 

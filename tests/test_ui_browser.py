@@ -1,7 +1,7 @@
 """The tuner in a real headless Chromium (playwright): what a person sees and clicks.
 
 One server (a short walk, so each trial takes a fraction of a second) and one browser for the whole
-module. The README screenshot ``web_assets/screenshot.png`` is refreshed here, after the page has
+module. The README screenshot ``docs/screenshot.png`` is refreshed here, after the page has
 rendered a trial; a copy goes to the test artifacts folder ($TUNER_TEST_ARTIFACTS or pytest's tmp).
 """
 
@@ -21,7 +21,6 @@ import viser
 
 from tuner.gait import GaitParams
 from tuner.ui import app as ui_app
-from tuner.ui.panels import WEB_ASSETS
 
 pytestmark = pytest.mark.browser
 
@@ -215,7 +214,7 @@ def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
     shot = out / "tuner.png"
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 50_000
-    shutil.copyfile(shot, WEB_ASSETS / "screenshot.png")
+    shutil.copyfile(shot, Path(__file__).resolve().parents[1] / "docs" / "screenshot.png")
 
 
 def _wait(predicate, timeout: float = 10.0) -> bool:

@@ -377,7 +377,9 @@ def test_every_parameter_has_a_control_with_help_and_a_unit():
     help_text = panels.load_help()
     specs = {s.name: s for s in panels.control_specs(GaitParams, help_text)}
     assert set(specs) == {f.name for f in dataclasses.fields(GaitParams)}
-    assert set(help_text) == set(specs), "web_assets/help.toml must document exactly the GaitParams fields"
+    assert set(help_text) == set(specs), (
+        "tuner/web_assets/help.toml must document exactly the GaitParams fields"
+    )
     for name, info in help_text.items():
         assert info["text"] and info["equation"] and info["label"], name
     assert [s.name for s in specs.values() if not s.advanced] == list(panels.MAIN_FIELDS)

@@ -132,7 +132,7 @@ def ticks_to_angle(ticks: np.ndarray | int) -> np.ndarray:
     return (np.asarray(ticks, dtype=float) - TICK_CENTRE) * RAD_PER_TICK
 
 
-# --- MJCF names (models/darwin_op/; tested against the loaded model in tests/test_model.py) ------
+# --- MJCF names (tuner/models/darwin_op/; tested against the loaded model in tests/test_model.py) ------
 # Joints and actuators are named as JOINT_NAMES (actuators in ID order 1..20).
 ROOT_JOINT = "root"
 """The torso's free joint."""

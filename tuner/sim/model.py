@@ -1,6 +1,6 @@
 """The DARwIn-OP MuJoCo model: load it with a servo/contact variant, place it, describe its shapes.
 
-``models/darwin_op/scene.xml`` is the one model (README.md there is its card). Its servo figures
+``tuner/models/darwin_op/scene.xml`` is the one model (README.md there is its card). Its servo figures
 (stiffness, torque clip, back-EMF damping, armature, friction) and the torso's centre of mass are
 estimates, and a gait's verdict depends on them (DESIGN.md §4), so :func:`load_model` rewrites them
 from a :class:`ModelVariant` after compiling: the simulation can vary them per run without touching
@@ -26,7 +26,7 @@ import numpy as np
 from tuner import darwin
 from tuner.errors import ParameterError, TunerError
 
-MODEL_DIR = Path(__file__).resolve().parents[2] / "models" / "darwin_op"
+MODEL_DIR = Path(__file__).resolve().parents[1] / "models" / "darwin_op"
 """Folder of the MJCF files and the model card."""
 SCENE_XML = MODEL_DIR / "scene.xml"
 """The robot on a floor: what the simulation loads."""

@@ -25,8 +25,8 @@ import viser
 
 from tuner.ui.trials import Trial
 
-WEB_ASSETS = Path(__file__).resolve().parents[2] / "web_assets"
-"""The repository's web_assets/ folder (logo, theme, help text, screenshot)."""
+WEB_ASSETS = Path(__file__).resolve().parents[1] / "web_assets"
+"""The package's web_assets/ folder (logo, theme, help text), shipped in the wheel."""
 
 MAIN_FIELDS = (
     "stride_length",
@@ -97,7 +97,7 @@ def display_unit(si_unit: str) -> DisplayUnit:
 
 
 def load_help(path: Path = WEB_ASSETS / "help.toml") -> dict[str, dict[str, str]]:
-    """Per-parameter help (label, symbol, text, equation) from web_assets/help.toml."""
+    """Per-parameter help (label, symbol, text, equation) from tuner/web_assets/help.toml."""
     with open(path, "rb") as fh:
         return tomllib.load(fh)
 

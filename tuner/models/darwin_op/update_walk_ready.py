@@ -1,7 +1,7 @@
 """Rewrite the ``walk_ready`` keyframe of darwin_op.xml as the default gait's first pose.
 
 Run after the default ``GaitParams`` change (``tests/test_model.py`` fails until then):
-``PYTHONPATH=. python models/darwin_op/update_walk_ready.py``. The pose is
+``PYTHONPATH=. python tuner/models/darwin_op/update_walk_ready.py``. The pose is
 ``tuner.gait.plan(GaitParams()).q[0]`` placed by ``tuner.sim.model.standing_qpos`` (soles flat on the
 floor, their midpoint at the origin); values are written with 6 decimals.
 """
