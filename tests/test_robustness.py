@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
 import sim_gaits
 
+from tuner.errors import ParameterError
 from tuner.gait import GaitParams, plan
 from tuner.sim.model import ModelVariant
-from tuner.sim.robustness import evaluate_robustness, perturbation_set
+from tuner.sim.robustness import PoolRunner, evaluate_robustness, perturbation_set
 
 
 def test_default_perturbation_set_is_nominal_plus_eight_combinations() -> None:
@@ -68,7 +70,6 @@ def test_the_default_gait_walks_in_every_perturbation_run() -> None:
 
 
 def test_a_nominal_run_of_another_variant_is_refused() -> None:
-    from tuner.errors import ParameterError
     from tuner.sim.run import simulate
 
     gait = sim_gaits.standing(0.1)
@@ -76,3 +77,42 @@ def test_a_nominal_run_of_another_variant_is_refused() -> None:
     other = simulate(gait, variants[1])
     with pytest.raises(ParameterError, match="first variant"):
         evaluate_robustness(gait, nominal=other, variants=variants)
+
+
+def test_child_process_runner_matches_in_process_simulation_and_stops_when_cancelled() -> None:
+    import time
+
+    from tuner.sim import simulate
+    from tuner.sim.variant_runner import ChildProcessRunner
+
+    gait = plan(dataclasses.replace(GaitParams(), num_steps=2))
+    variant = perturbation_set()[1]
+    runner = ChildProcessRunner()
+    try:
+        verdicts = runner(gait, [variant])
+        assert verdicts == [simulate(gait, variant).verdict]
+        t0 = time.monotonic()
+        assert runner(gait, [variant] * 4, cancelled=lambda: time.monotonic() - t0 > 0.05) is None
+        assert runner.restarts == 1
+        assert runner(gait, [variant]) == verdicts, "a fresh child takes over"
+    finally:
+        runner.close()
+    assert runner._proc is None
+
+
+def test_pool_runner_stops_at_the_first_failure_and_reports_progress() -> None:
+    import math
+
+    gait = sim_gaits.topple(lean_start=0.3, duration=2.0, lean=math.radians(25.0))
+    variants = perturbation_set(stiffness=(0.9, 1.1), friction=(0.7,), torso_com_mm=(5.0,))
+    seen: list[tuple[int, int]] = []
+    for workers in (1, 2):
+        seen.clear()
+        verdicts = PoolRunner(workers)(
+            gait, variants, stop_at_first_failure=True, on_progress=lambda k, n: seen.append((k, n))
+        )
+        assert verdicts is not None and len(verdicts) == 1 and not verdicts[0].walked
+        assert seen == [(1, 3)]
+    assert PoolRunner(2)(gait, variants, cancelled=lambda: True) is None
+    with pytest.raises(ParameterError):
+        PoolRunner(0)

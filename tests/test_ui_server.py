@@ -24,10 +24,12 @@ from hypothesis import strategies as st
 
 from tuner import darwin
 from tuner.errors import TunerError
-from tuner.gait import GaitParams
+from tuner.evaluation import Evaluator
+from tuner.gait import Gait, GaitParams
 from tuner.gait.trajectory import ROBUSTNESS_KEY, VERDICT_KEY
 from tuner.sim import body_geometry, load_model
 from tuner.sim.metrics import Verdict
+from tuner.sim.model import ModelVariant
 from tuner.ui import app as ui_app
 from tuner.ui import panels, playback, scene, trials
 from tuner.ui.worker import LatestWorker
@@ -190,39 +192,44 @@ class Counting:
         self.fail_sim_when = None
         self.plan_delay, self.sim_delay = plan_delay, sim_delay
 
-    def pipeline(self) -> trials.Pipeline:
+    def pipeline(self) -> ui_app.Pipeline:
+        counting = self
+
         def plan(p):
             self.plans += 1
             return fake_plan(p, self.plan_delay)
 
-        def run_variants(g, variants, stale, on_progress=None):
-            verdicts = []
-            for k, _variant in enumerate(variants):
-                if stale():
-                    return None
-                self.robust += 1
-                if on_progress is not None:
-                    on_progress(k, len(variants))
-                verdicts.append(fake_simulate(g, self.sim_delay).verdict)
-            return verdicts
+        class Runner:
+            def __call__(self, g, variants, *, cancelled=None, on_progress=None, **_ignored):
+                verdicts = []
+                for _variant in variants:
+                    if cancelled is not None and cancelled():
+                        return None
+                    counting.robust += 1
+                    verdicts.append(fake_simulate(g, counting.sim_delay).verdict)
+                    if on_progress is not None:
+                        on_progress(len(verdicts), len(variants))
+                return verdicts
 
-        def simulate(g):
+            def start(self) -> None:
+                pass
+
+            def close(self) -> None:
+                pass
+
+        def simulate(g, _variant):
             self.sims += 1
             if self.fail_sim_when is not None and self.fail_sim_when(g.params):
                 raise RuntimeError("solver diverged (injected)")
             return fake_simulate(g, self.sim_delay)
 
-        return trials.Pipeline(
+        evaluator = Evaluator(
             plan=plan,
             simulate=simulate,
-            kinematic_playback=fake_playback,
-            perturbation_set=lambda: ("nominal", *[f"v{i}" for i in range(8)]),
-            run_variants=run_variants,
-            robustness_report=lambda variants, verdicts: FakeReport(
-                sum(v.walked for v in verdicts), len(verdicts)
-            ),
-            geometry=lambda: GEOMETRY,
+            perturbation_set=lambda base: (base, *[ModelVariant(name=f"v{i}") for i in range(8)]),
+            runner=Runner(),
         )
+        return ui_app.Pipeline(evaluator, kinematic_playback=fake_playback, geometry=lambda: GEOMETRY)
 
 
 @pytest.fixture
@@ -755,13 +762,8 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
         assert app.deploy.deploy_button.disabled, "not connected: nothing to deploy to"
         assert app.accept("bad/name") is None and "Not saved" in app.message.content
 
-        loaded = trials.SavedGait(
-            path=path,
-            gait=fake_plan(dataclasses.replace(GaitParams(), stride_length=0.07)),
-            verdict={"walked": True},
-            robustness=None,
-        )
-        monkeypatch.setattr(trials, "load_gait", lambda p: loaded)
+        loaded = fake_plan(dataclasses.replace(GaitParams(), stride_length=0.07))
+        monkeypatch.setattr(ui_app.Gait, "load", lambda p: loaded)
         plans = counting.plans
         app.load("first-gait")
         assert wait_for(lambda: app.current.source == "loaded first-gait.npz")
@@ -785,11 +787,12 @@ def test_real_pipeline_end_to_end_on_a_short_walk(server, tmp_path):
         assert wait_for(lambda: app.current.robustness is not None, timeout=90), app.message.content
         assert app.current.robustness.total == 9 and " of 9" in app.verdict.content
         path = app.accept("short-walk")
-        saved = trials.load_gait(path)
-        assert saved.verdict["walked"] == trial.result.verdict.walked
-        assert saved.robustness["total"] == 9
-        np.testing.assert_allclose(saved.gait.q, trial.gait.q)
-        assert darwin.NUM_JOINTS == saved.gait.q.shape[1]
+        saved = Gait.load(path)
+        with np.load(path) as data:
+            assert json.loads(str(data[VERDICT_KEY]))["walked"] == trial.result.verdict.walked
+            assert json.loads(str(data[ROBUSTNESS_KEY]))["total"] == 9
+        np.testing.assert_allclose(saved.q, trial.gait.q)
+        assert darwin.NUM_JOINTS == saved.q.shape[1]
     except TunerError as exc:
         pytest.fail(f"the real pipeline raised {exc}")
     finally:
@@ -813,7 +816,8 @@ class FakeRecording:
         self.accepted: list[tuple[int, str]] = []
 
     def log_trial(self, result, robustness=None) -> int:
-        self.logged.append((result.gait.params.stride_length, robustness))
+        count = None if robustness is None else {k: robustness[k] for k in ("walked", "total")}
+        self.logged.append((result.gait.params.stride_length, count))
         return len(self.logged)
 
     def mark_accepted(self, trial: int, name: str) -> None:
@@ -877,26 +881,6 @@ def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c_or_kill(tmp_pa
     finally:
         if proc.poll() is None:
             proc.kill()
-
-
-def test_variant_runner_child_matches_in_process_simulation_and_stops_when_superseded():
-    from tuner.gait import plan
-    from tuner.sim import perturbation_set, simulate
-    from tuner.ui.robust import VariantRunner
-
-    gait = plan(dataclasses.replace(GaitParams(), num_steps=2))
-    variant = perturbation_set()[1]
-    runner = VariantRunner()
-    try:
-        verdicts = runner(gait, [variant], lambda: False)
-        assert verdicts == [simulate(gait, variant).verdict]
-        t0 = time.monotonic()
-        assert runner(gait, [variant] * 4, lambda: time.monotonic() - t0 > 0.05) is None
-        assert runner.restarts == 1
-        assert runner(gait, [variant], lambda: False) == verdicts, "a fresh child takes over"
-    finally:
-        runner.close()
-    assert runner._proc is None
 
 
 def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):

@@ -6,12 +6,12 @@ stride) and those that set the swing leg's joint speed (swing fraction α, knee 
 candidate whose planned peak joint speed exceeds :data:`MAX_SPEED_FRACTION` of the MX-28 no-load
 speed is rejected before any simulation: the deploy path refuses it. The rest are first screened
 on three variants (nominal and the two corners that fail first: soft servos with the torso CoM 5 mm
-back on the slippery floor, stiff servos with it 5 mm forward); survivors are judged by
-:func:`tuner.sim.evaluate_robustness` over the default 9-run set. Ranked by runs walked, then by the
-worst run's swing drag (the share of a single support with the swing foot loaded; the sim fails a
-run above 25 %, and within the speed limit this is what fails first), then by the worst run's torso
-roll, then by the worst run's distance. Prints every candidate and the best parameter set as a
-``GaitParams`` override dict.
+back on the slippery floor, stiff servos with it 5 mm forward); survivors are judged over the default
+9-run set — both through :mod:`tuner.evaluation`, the path the CLI and the tuner judge gaits on.
+Ranked by runs walked, then by the worst run's swing drag (the share of a single support with the
+swing foot loaded; the sim fails a run above 25 %, and within the speed limit this is what fails
+first), then by the worst run's torso roll, then by the worst run's distance. Prints every
+candidate and the best parameter set as a ``GaitParams`` override dict.
 
 Run: ``PYTHONPATH=. python tools/search_default_gait.py [candidates] [seed]`` (~1–3 s per candidate
 on 2 cores, ~10 s for one that reaches the 9-run set), or ``... verify`` to check :data:`PROPOSAL`:
@@ -29,9 +29,9 @@ import time
 import numpy as np
 
 from tuner.darwin import JOINT_NAMES, NO_LOAD_SPEED
+from tuner.evaluation import Evaluator, evaluate
 from tuner.gait import Gait, GaitParams, plan
-from tuner.sim import simulate
-from tuner.sim.robustness import evaluate_robustness, perturbation_set
+from tuner.sim.robustness import RobustnessReport, perturbation_set
 
 DEG = math.pi / 180.0
 SPACE = {
@@ -57,6 +57,8 @@ MAX_SPEED_FRACTION = 0.9
 
 VARIANTS = perturbation_set()
 SCREEN = (VARIANTS[0], VARIANTS[1], VARIANTS[-1])
+SCREENING = Evaluator(perturbation_set=lambda _base: SCREEN)
+FULL = Evaluator()
 
 
 def joint_speeds(gait: Gait) -> np.ndarray:
@@ -64,7 +66,7 @@ def joint_speeds(gait: Gait) -> np.ndarray:
     return np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
 
 
-def evaluate(overrides: dict) -> tuple[tuple[float, ...], str]:
+def score(overrides: dict) -> tuple[tuple[float, ...], str]:
     params = dataclasses.replace(GaitParams(), **FIXED, **overrides)
     gait = plan(params)
     if not gait.buildable:
@@ -77,25 +79,33 @@ def evaluate(overrides: dict) -> tuple[tuple[float, ...], str]:
             f"too fast: {JOINT_NAMES[worst]} {speeds[worst]:.2f} rad/s planned "
             f"(> {MAX_SPEED_FRACTION:g} × {NO_LOAD_SPEED} rad/s)",
         )
-    report = evaluate_robustness(gait, variants=SCREEN)
+    screened = SCREENING.evaluate(gait, robust=True)
+    report = _report(screened.robustness, screened.error)
     if report.walked == len(SCREEN):
-        report = evaluate_robustness(gait, nominal=None, variants=VARIANTS)
+        assert screened.verdict is not None
+        report = FULL.robustness(gait, screened.verdict)
     verdicts = report.verdicts
     roll = max(max(v.torso_roll_per_step, default=math.pi) for v in verdicts)
     dist = min(v.distance / max(v.planned_distance, 1e-9) for v in verdicts)
     drag = max(v.swing_drag_fraction for v in verdicts)
-    score = (float(report.walked) + (0.0 if report.total == len(VARIANTS) else -10.0), -drag, -roll, dist)
+    value = (float(report.walked) + (0.0 if report.total == len(VARIANTS) else -10.0), -drag, -roll, dist)
     fails = "; ".join(
         f"{var.name}: {ver.reasons[0]}"
         for var, ver in zip(report.variants, verdicts, strict=True)
         if not ver.walked
     )
     return (
-        score,
+        value,
         f"walked {report.walked}/{report.total}, worst drag {drag:.0%}, "
         f"worst roll {math.degrees(roll):.1f}°, min dist {dist:.2f}, peak speed {speeds.max():.2f} rad/s"
         f" | {fails}",
     )
+
+
+def _report(report: RobustnessReport | None, error: str | None) -> RobustnessReport:
+    if report is None:
+        raise SystemExit(f"the simulation failed: {error}")
+    return report
 
 
 def sample(rng: np.random.Generator) -> dict:
@@ -136,18 +146,26 @@ def verify(overrides: dict) -> None:
     gait = plan(dataclasses.replace(GaitParams(), **overrides))
     print(gait.summary())
     print(speed_report(gait))
-    print(evaluate_robustness(gait).describe())
-    print(simulate(gait).verdict.describe())
-    wide = perturbation_set(stiffness=(0.85, 1.15), friction=(0.6, 1.0), torso_com_mm=(-8.0, 8.0))
+    judged = evaluate(gait, robust=True)
+    print(_report(judged.robustness, judged.error).describe())
+    assert judged.verdict is not None
+    print(judged.verdict.describe())
+    wide = Evaluator(
+        perturbation_set=lambda base: perturbation_set(
+            stiffness=(0.85, 1.15), friction=(0.6, 1.0), torso_com_mm=(-8.0, 8.0), base=base
+        )
+    )
     print("wider set (kp ±15 %, μ 0.6, torso CoM ±8 mm):")
-    print(evaluate_robustness(gait, variants=wide).describe())
+    wider = wide.evaluate(gait, robust=True)
+    print(_report(wider.robustness, wider.error).describe())
     limit = MAX_SPEED_FRACTION * NO_LOAD_SPEED
     for key, value in overrides.items():
         if not isinstance(value, float):
             continue
         for factor in (0.9, 1.1):
             moved = plan(dataclasses.replace(GaitParams(), **{**overrides, key: value * factor}))
-            report = evaluate_robustness(moved)
+            moved_eval = evaluate(moved, robust=True)
+            report = _report(moved_eval.robustness, moved_eval.error)
             drag = max(v.swing_drag_fraction for v in report.verdicts)
             peak = joint_speeds(moved).max()
             print(
@@ -167,11 +185,11 @@ def main() -> None:
     for i in range(count):
         overrides = sample(rng)
         start = time.perf_counter()
-        score, text = evaluate(overrides)
+        value, text = score(overrides)
         shown = {k: round(v, 4) if isinstance(v, float) else v for k, v in overrides.items()}
         print(f"[{i}] {time.perf_counter() - start:.1f}s {shown} -> {text}", flush=True)
-        if best is None or score > best[0]:
-            best = (score, overrides)
+        if best is None or value > best[0]:
+            best = (value, overrides)
     print("best:", {**FIXED, **best[1]}, "score", best[0])
 
 

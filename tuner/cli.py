@@ -88,16 +88,16 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from tuner.sim import evaluate_robustness, simulate
+    from tuner.evaluation import evaluate
 
     gait = _gait_from_args(args)
-    result = simulate(gait)
-    report = {"verdict": result.verdict.to_dict()}
-    if args.robust:
-        robustness = evaluate_robustness(gait, nominal=result)
-        report["robustness"] = robustness.to_dict()
+    evaluation = evaluate(gait, robust=args.robust)
+    result, verdict, robustness = evaluation.result, evaluation.verdict, evaluation.robustness
+    if result is None or verdict is None:
+        raise TunerError(evaluation.error or "the gait could not be simulated")
+    report = evaluation.to_dict()
     if args.output is not None:
-        gait.save(args.output, verdict=result.verdict.to_dict(), robustness=report.get("robustness"))
+        gait.save(args.output, verdict=verdict.to_dict(), robustness=report.get("robustness"))
     if args.record is not None:
         from tuner.recording import Recording
 
@@ -108,12 +108,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print()
     else:
         print(gait.summary())
-        print(result.verdict.describe())
-        if args.robust:
+        print(verdict.describe())
+        if robustness is not None:
             print(robustness.describe())
         if args.output is not None:
             print(f"saved {args.output} with its verdict")
-    return 0 if result.verdict.walked else 1
+    return 0 if verdict.walked else 1
 
 
 def _check_host(host: str) -> None:

@@ -3,8 +3,9 @@
 Near the edge of stability a verdict is chaotic: a servo 10 % softer, a slipperier floor or a torso
 CoM 5 mm off turns a walk into a fall. The model's servo figures and torso CoM are estimates, so a
 gait is only trusted when it walks on every variant of :func:`perturbation_set`. The nominal run
-comes first (and is handed to ``on_nominal`` at once, so a UI can show it while the rest runs); the
-perturbed runs are spread over every core with forked worker processes.
+comes first; the perturbed runs are run by a :class:`VariantRunner`: :class:`PoolRunner` spreads them
+over every core with forked worker processes (the CLI, tools), :mod:`tuner.sim.variant_runner` runs
+them in one low-priority child process (the web server). :mod:`tuner.evaluation` stages the two.
 """
 
 from __future__ import annotations
@@ -13,9 +14,8 @@ import itertools
 import multiprocessing
 import os
 from collections.abc import Callable, Sequence
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from tuner.errors import ParameterError
 from tuner.sim.metrics import Verdict
@@ -62,6 +62,14 @@ class RobustnessReport:
     """The variants, nominal first."""
     verdicts: tuple[Verdict, ...]
     """One verdict per variant, same order."""
+    skipped: int = 0
+    """Variants of the set not run because an earlier run failed (``stop_at_first_failure``); count."""
+
+    def __post_init__(self) -> None:
+        if len(self.variants) != len(self.verdicts) or not self.verdicts:
+            raise ParameterError(
+                "verdicts", len(self.verdicts), f"one verdict for each of the {len(self.variants)} variants"
+            )
 
     @property
     def walked(self) -> int:
@@ -93,6 +101,7 @@ class RobustnessReport:
             "walked": self.walked,
             "total": self.total,
             "worst": self.variants[worst].name,
+            "skipped": self.skipped,
             "runs": [
                 {
                     "variant": var.name,
@@ -107,8 +116,10 @@ class RobustnessReport:
 
     def describe(self) -> str:
         """Multi-line text: walked k of N, then one line per variant."""
+        skipped = f" ({self.skipped} more not run after a failure)" if self.skipped else ""
         lines = [
-            f"robustness: walked {self.walked} of {self.total}; worst: {self.variants[self.worst_index].name}"
+            f"robustness: walked {self.walked} of {self.total}{skipped};"
+            f" worst: {self.variants[self.worst_index].name}"
         ]
         for var, ver in zip(self.variants, self.verdicts, strict=True):
             if ver.walked:
@@ -122,9 +133,113 @@ class RobustnessReport:
         return "\n".join(lines)
 
 
+Cancelled = Callable[[], bool]
+"""Polled between (and, where a runner can, during) runs: True once the result is no longer wanted."""
+Progress = Callable[[int, int], None]
+"""``on_progress(done, total)``: runs finished so far of the runs asked for."""
+POLL = 0.05
+"""How often a runner waiting for a run checks ``cancelled``; s."""
+
+
+class VariantRunner(Protocol):
+    """Runs one gait on model variants: ``runner(gait, variants, ...)`` -> their verdicts in order.
+
+    Returns None once ``cancelled()`` is true (nothing partial). With ``stop_at_first_failure`` it
+    returns the verdicts up to and including the first that did not walk (a prefix of ``variants``).
+    Two implementations: :class:`PoolRunner` (this process and forked workers: the CLI, tools) and
+    :class:`tuner.sim.variant_runner.ChildProcessRunner` (a low-priority child: the web server).
+    """
+
+    def __call__(
+        self,
+        gait: Gait,
+        variants: Sequence[ModelVariant],
+        *,
+        planned_torque_peak: float | None = None,
+        cancelled: Cancelled | None = None,
+        on_progress: Progress | None = None,
+        stop_at_first_failure: bool = False,
+    ) -> list[Verdict] | None: ...
+
+    def start(self) -> None:
+        """Start background resources early (a no-op where there are none)."""
+
+    def close(self) -> None:
+        """Release background resources."""
+
+
 def _verdict(job: tuple[Gait, ModelVariant, float | None]) -> Verdict:
     gait, variant, planned_torque_peak = job
     return simulate(gait, variant, planned_torque_peak=planned_torque_peak).verdict
+
+
+@dataclass
+class PoolRunner:
+    """Runs the variants here (one worker) or in forked worker processes, every core by default.
+
+    Forking copies this process: fine for the CLI and tools, unsafe in a process that runs a web
+    server's threads (use :class:`~tuner.sim.variant_runner.ChildProcessRunner` there). Each model
+    variant is loaded here before forking: the parent's cache outlives the call and the workers
+    inherit it, so repeated evaluations pay only the fork (~15 ms). A cancelled or stopped pool is
+    terminated at once, not drained.
+    """
+
+    workers: int | None = None
+    """Worker processes; None for every core, 1 for none (runs in this process)."""
+
+    def __post_init__(self) -> None:
+        if self.workers is not None and (isinstance(self.workers, bool) or self.workers < 1):
+            raise ParameterError("workers", self.workers, "an int >= 1, or None for every core")
+
+    def start(self) -> None:
+        """Nothing to start: workers are forked per call."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def __call__(
+        self,
+        gait: Gait,
+        variants: Sequence[ModelVariant],
+        *,
+        planned_torque_peak: float | None = None,
+        cancelled: Cancelled | None = None,
+        on_progress: Progress | None = None,
+        stop_at_first_failure: bool = False,
+    ) -> list[Verdict] | None:
+        cancelled = cancelled or (lambda: False)
+        jobs = [(gait, v, planned_torque_peak) for v in variants]
+        n_workers = min(self.workers or os.cpu_count() or 1, len(jobs))
+        verdicts: list[Verdict] = []
+        if n_workers <= 1 or not gait.buildable:
+            for job in jobs:
+                if cancelled():
+                    return None
+                verdicts.append(_verdict(job))
+                if on_progress is not None:
+                    on_progress(len(verdicts), len(jobs))
+                if stop_at_first_failure and not verdicts[-1].walked:
+                    break
+            return None if cancelled() else verdicts
+        for variant in variants:
+            robot_for(variant)
+        pool = multiprocessing.get_context("fork").Pool(n_workers)
+        try:
+            pending = [pool.apply_async(_verdict, (job,)) for job in jobs]
+            for result in pending:
+                while not result.ready():
+                    if cancelled():
+                        return None
+                    result.wait(POLL)
+                verdicts.append(result.get())
+                if on_progress is not None:
+                    on_progress(len(verdicts), len(jobs))
+                if stop_at_first_failure and not verdicts[-1].walked:
+                    break
+        finally:
+            pool.terminate()
+            pool.join()
+        return None if cancelled() else verdicts
 
 
 def evaluate_robustness(
@@ -137,14 +252,14 @@ def evaluate_robustness(
     """Simulate ``gait`` on every variant (default :func:`perturbation_set`), nominal (``variants[0]``) first.
 
     ``nominal`` reuses an already simulated nominal run; ``on_nominal`` is called with it before the
-    perturbed runs start. ``workers`` (default: every core) forked processes run the rest; with one
-    worker they run in this process.
+    perturbed runs start. ``workers`` (default: every core) forked processes run the rest
+    (:class:`PoolRunner`). With cancellation, progress and early stopping this is
+    :func:`tuner.evaluation.evaluate`'s robustness stage.
     """
     variants = perturbation_set() if variants is None else tuple(variants)
     if not variants:
         raise ParameterError("variants", variants, "at least one model variant (the nominal first)")
-    if workers is not None and workers < 1:
-        raise ParameterError("workers", workers, "an int >= 1, or None for every core")
+    runner = PoolRunner(workers)
     if nominal is not None and nominal.variant != variants[0]:
         raise ParameterError(
             "nominal", nominal.variant.name, f"a run of the first variant, {variants[0].name!r}"
@@ -152,17 +267,6 @@ def evaluate_robustness(
     first = nominal if nominal is not None else simulate(gait, variants[0])
     if on_nominal is not None:
         on_nominal(first)
-    rest = variants[1:]
-    jobs = [(gait, v, first.verdict.peak_torque_frac_planned) for v in rest]
-    n_workers = min(workers or os.cpu_count() or 1, len(jobs))
-    if n_workers <= 1 or not gait.buildable:
-        others = [_verdict(j) for j in jobs]
-    else:
-        # Load every variant's model here, once: the parent's cache outlives this call and the forked
-        # workers inherit it, so repeated evaluations (the UI) pay only the fork (~15 ms).
-        for variant in rest:
-            robot_for(variant)
-        context = multiprocessing.get_context("fork")
-        with ProcessPoolExecutor(max_workers=n_workers, mp_context=context) as pool:
-            others = list(pool.map(_verdict, jobs))
+    others = runner(gait, variants[1:], planned_torque_peak=first.verdict.peak_torque_frac_planned)
+    assert others is not None  # never cancelled
     return RobustnessReport(variants=tuple(variants), verdicts=(first.verdict, *others))

@@ -4,10 +4,11 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
 
 * GUI callbacks only read controls and hand a :class:`~tuner.ui.trials.Request` to the worker.
 * The nominal worker (:class:`~tuner.ui.worker.LatestWorker`, debounced, newest wins) plans and
-  simulates, shows the verdict, publishes the trial to the presenter and hands it to the robustness
-  worker, which runs the perturbation set in a low-priority child process (:mod:`tuner.ui.robust`;
-  stopped when superseded) and then logs the trial to the session recording, with its report if it
-  finished — so every trial is recorded once, in order.
+  simulates (:meth:`tuner.evaluation.Evaluator.nominal`), shows the verdict, publishes the trial to the
+  presenter and hands it to the robustness worker, which runs the perturbation set
+  (:meth:`~tuner.evaluation.Evaluator.robustness`) in a low-priority child process
+  (:mod:`tuner.sim.variant_runner`; stopped when superseded) and then logs the trial to the session
+  recording, with its report if it finished — so every trial is recorded once, in order.
 * The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scene and
   the charts, paced at 50 Hz while playing.
 * The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
@@ -25,16 +26,21 @@ import signal
 import threading
 import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 
 import viser
 
 from tuner.errors import TunerError
+from tuner.evaluation import EvaluationCancelled, Evaluator
+from tuner.gait import Gait
+from tuner.sim import BodyPoses, RobustnessReport
+from tuner.sim.model import BodyGeometry
 from tuner.ui import panels, scene, trials
 from tuner.ui.deploy_panel import DeployPanel
 from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
-from tuner.ui.trials import Pipeline, Request, Trial, TrialHistory
+from tuner.ui.trials import Request, Trial, TrialHistory
 from tuner.ui.worker import CancelToken, LatestWorker
 
 SOURCES = {"simulated (physics)": "simulated", "planned (kinematic)": "planned"}
@@ -55,6 +61,33 @@ def _theme() -> dict:
 def _logo_data_url() -> str:
     svg = (panels.WEB_ASSETS / "logo.svg").read_bytes()
     return "data:image/svg+xml;base64," + base64.b64encode(svg).decode()
+
+
+@dataclasses.dataclass
+class Pipeline:
+    """What the tuner evaluates and draws with (tuner.evaluation and tuner.sim; fast fakes in tests).
+
+    The perturbation set runs in a low-priority child process (:mod:`tuner.sim.variant_runner`), not in
+    forked workers: forking a process that runs a web server's threads is unsafe, a pool cannot be
+    stopped when the user moves on, and it would take every core from the next nominal trial.
+    """
+
+    evaluator: Evaluator
+    kinematic_playback: Callable[[Gait], BodyPoses]
+    """Gait -> the plan's body poses (the "planned" playback)."""
+    geometry: Callable[[], tuple[BodyGeometry, ...]]
+    """() -> the robot's bodies (what the 3D view draws)."""
+
+    @classmethod
+    def default(cls) -> Pipeline:
+        from tuner.sim import body_geometry, kinematic_playback, load_model
+        from tuner.sim.variant_runner import ChildProcessRunner
+
+        return cls(
+            evaluator=Evaluator(runner=ChildProcessRunner()),
+            kinematic_playback=kinematic_playback,
+            geometry=lambda: body_geometry(load_model()),
+        )
 
 
 class TunerApp:
@@ -108,7 +141,7 @@ class TunerApp:
             on_busy=self._busy_changed,
             name="trial-worker",
         )
-        self.robust_worker: LatestWorker[Trial, object] = LatestWorker(
+        self.robust_worker: LatestWorker[Trial, RobustnessReport | None] = LatestWorker(
             self._robustness,
             self._show_robustness,
             self._robustness_failed,
@@ -118,7 +151,7 @@ class TunerApp:
         )
         self.presenter = Presenter(self.clock, self._draw, self._apply, self._on_tick)
         self.submit(Request(self.defaults))
-        self.pipeline.start()
+        self.pipeline.evaluator.start()
 
     # -- layout ------------------------------------------------------------------------------------
     def _configure_theme(self) -> None:
@@ -246,7 +279,14 @@ class TunerApp:
         self.submit(Request(self.defaults))
 
     def _evaluate(self, request: Request, token: CancelToken) -> Trial:
-        return trials.evaluate(self.pipeline, self.history.next_index(), request, token.stale)
+        evaluation = self.pipeline.evaluator.nominal(request.candidate, token.stale)
+        planned = None
+        if evaluation.gait is not None and evaluation.error is None:
+            try:
+                planned = self.pipeline.kinematic_playback(evaluation.gait)
+            except TunerError as exc:
+                evaluation = dataclasses.replace(evaluation, result=None, verdict=None, error=str(exc))
+        return Trial.of(self.history.next_index(), evaluation, planned, request.source)
 
     def _show_trial(self, _generation: int, _request: Request, trial: Trial) -> None:
         self.history.add(trial)
@@ -273,7 +313,7 @@ class TunerApp:
         self._message(f"**Simulation failed:** {type(exc).__name__}: {exc}")
 
     # -- robustness --------------------------------------------------------------------------------
-    def _robustness(self, trial: Trial, token: CancelToken):
+    def _robustness(self, trial: Trial, token: CancelToken) -> RobustnessReport | None:
         """Walked k of N over the perturbation set; None if a newer trial superseded it meanwhile.
 
         The trial is logged to the recording here, with its robustness report when the set finished
@@ -281,16 +321,19 @@ class TunerApp:
         """
         report = None
         try:
-            variants = tuple(self.pipeline.perturbation_set())
+            if trial.gait is None or trial.verdict is None:
+                return None
 
             def progress(k: int, n: int) -> None:
                 self.status.content = f"Running the perturbation set… {k}/{n}"
 
-            verdicts = self.pipeline.run_variants(trial.gait, variants[1:], token.stale, progress)
-            if verdicts is None or token.stale():
+            try:
+                report = self.pipeline.evaluator.robustness(
+                    trial.gait, trial.verdict, cancelled=token.stale, on_progress=progress
+                )
+            except EvaluationCancelled:
                 return None
-            report = self.pipeline.robustness_report(variants, [trial.result.verdict, *verdicts])
-            return report
+            return None if token.stale() else report
         finally:
             self._log(trial.index, None if report is None else report.to_dict())
 
@@ -308,7 +351,7 @@ class TunerApp:
                 self.history.update(k, recording_index=self._recorded[k])
             return self._recorded.get(index)
 
-    def _show_robustness(self, _generation: int, trial: Trial, report) -> None:
+    def _show_robustness(self, _generation: int, trial: Trial, report: RobustnessReport | None) -> None:
         if report is None:
             return
         updated = self.history.update(trial.index, robustness=report)
@@ -417,15 +460,14 @@ class TunerApp:
     def load(self, name: str) -> None:
         """Load a saved gait, show its parameters and simulate it exactly as saved."""
         try:
-            saved = trials.load_gait(self.gaits_dir / f"{trials.check_name(name)}.npz")
+            path = self.gaits_dir / f"{trials.check_name(name)}.npz"
+            gait = Gait.load(path)
         except (TunerError, OSError) as exc:
             self._message(f"**Not loaded:** {exc}")
             return
-        self.controls.show(saved.gait.params)
-        verdict = saved.verdict or {}
-        outcome = "walked" if verdict.get("walked") else "did not walk" if verdict else "no saved verdict"
-        self._message(f"Loaded `{saved.path.name}` (saved verdict: {outcome}); simulating it again…")
-        self.submit(Request(saved.gait.params, gait=saved.gait, source=f"loaded {saved.path.name}"))
+        self.controls.show(gait.params)
+        self._message(f"Loaded `{path.name}`; simulating it as saved…")
+        self.submit(Request(gait.params, gait=gait, source=f"loaded {path.name}"))
 
     # -- playback ----------------------------------------------------------------------------------
     def set_playing(self, playing: bool) -> None:
@@ -511,7 +553,7 @@ class TunerApp:
         self.worker.close()
         self.robust_worker.close()
         self.presenter.close()
-        self.pipeline.close()
+        self.pipeline.evaluator.close()
         if self._unlogged:
             self._log(max(self._unlogged))
 

@@ -1,9 +1,9 @@
-"""Trials of one tuning session: evaluating parameters, the history, and saving accepted gaits.
+"""Trials of one tuning session: the history, its labels, and the folder of accepted gaits.
 
-A *trial* is one parameter set carried as far as it goes: planned (tuner.gait), simulated in MuJoCo
-(tuner.sim), and later judged over the perturbation set. Failures are part of the record, not
-exceptions: a ParameterError or a gait that cannot be built becomes a trial whose ``error`` says why,
-so the panel can show it and the session goes on.
+A *trial* is one :class:`~tuner.evaluation.Evaluation` (parameters planned, simulated in MuJoCo, later
+judged over the perturbation set) with what the session adds: its number, the kinematic playback,
+where it was recorded and under which name it was accepted. Failures are part of the record: an
+evaluation whose ``error`` says why is a trial too, so the panel can show it and the session goes on.
 
 Accepted gaits are ``Gait.save`` files (written atomically, so a crash never leaves a half-written
 gait the deploy path could pick up) with the simulated verdict and, when there is one, the
@@ -12,18 +12,16 @@ robustness report: the deploy path reads the verdict to refuse gaits that fell i
 
 from __future__ import annotations
 
-import json
 import re
 import threading
-import time
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-
-from tuner.errors import FileFormatError, TunerError
-from tuner.gait.trajectory import ROBUSTNESS_KEY, VERDICT_KEY
+from tuner.errors import TunerError
+from tuner.evaluation import Evaluation
+from tuner.gait import Gait, GaitParams
+from tuner.sim import BodyPoses, RobustnessReport, SimResult, Verdict
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -38,17 +36,17 @@ class Trial:
 
     index: int
     """Session trial number, from 1."""
-    params: object
-    """The GaitParams evaluated."""
-    gait: object | None = None
+    params: GaitParams
+    """The parameters evaluated."""
+    gait: Gait | None = None
     """The planned Gait; None when planning failed."""
-    result: object | None = None
+    result: SimResult | None = None
     """The nominal SimResult; None when planning or simulation failed."""
-    planned: object | None = None
+    planned: BodyPoses | None = None
     """Kinematic playback poses (BodyPoses) of the plan; None when planning failed."""
     error: str | None = None
     """Why the trial could not be carried through (one line, for a person); None when it was."""
-    robustness: object | None = None
+    robustness: RobustnessReport | None = None
     """RobustnessReport over the perturbation set, once it has finished."""
     plan_seconds: float = 0.0
     """Wall time of planning; s."""
@@ -58,10 +56,27 @@ class Trial:
     """Index of this trial in the session recording, once logged."""
     accepted_as: str | None = None
     """Name under which the trial was accepted, if it was."""
-    verdict: object | None = None
+    verdict: Verdict | None = None
     """The nominal Verdict (kept when the heavy arrays are dropped from old trials)."""
     source: str = "planned from parameters"
     """Where the gait came from: planned from the parameters, or a saved file."""
+
+    @classmethod
+    def of(cls, index: int, evaluation: Evaluation, planned: BodyPoses | None, source: str) -> Trial:
+        """Trial ``index`` of an evaluation (its nominal stage) and the plan's kinematic playback."""
+        return cls(
+            index=index,
+            params=evaluation.params,
+            gait=evaluation.gait,
+            result=evaluation.result,
+            planned=planned,
+            error=evaluation.error,
+            robustness=evaluation.robustness,
+            plan_seconds=evaluation.plan_seconds,
+            sim_seconds=evaluation.sim_seconds,
+            verdict=evaluation.verdict,
+            source=source,
+        )
 
     @property
     def complete(self) -> bool:
@@ -73,139 +88,28 @@ class Trial:
         v = self.verdict
         if v is None:
             outcome = "error"
-        elif getattr(v, "unbuildable", None):
+        elif v.unbuildable:
             outcome = "unbuildable"
         elif v.walked:
             outcome = f"walked {v.speed:.3f} m/s"
         else:
             outcome = f"fell {v.fall_time:.1f} s" if v.fall_time is not None else "fell"
         if self.robustness is not None:
-            outcome += f" · {_robust_fraction(self.robustness)}"
+            outcome += f" · {self.robustness.walked}/{self.robustness.total}"
         return f"#{self.index} {outcome}"
-
-
-def _robust_fraction(report) -> str:
-    return f"{report.walked}/{report.total}"
-
-
-@dataclass
-class Pipeline:
-    """The functions a trial is evaluated with (tuner.gait / tuner.sim by default; swappable in tests).
-
-    The perturbation set is run variant by variant (``run_variants``, by default in a low-priority
-    child process, :mod:`tuner.ui.robust`) rather than through ``evaluate_robustness``'s forked pool:
-    forking a process that runs a web server's threads is unsafe, that pool cannot be stopped when the
-    user moves on, and it would take every core from the next nominal trial. The report is the same
-    RobustnessReport.
-    """
-
-    plan: Callable
-    """GaitParams -> Gait."""
-    simulate: Callable
-    """Gait -> SimResult (nominal model)."""
-    kinematic_playback: Callable
-    """Gait -> BodyPoses."""
-    perturbation_set: Callable
-    """() -> tuple[ModelVariant, ...], nominal first."""
-    run_variants: Callable
-    """(gait, variants, stale, on_progress) -> list of Verdicts, or None if stale() became true."""
-    robustness_report: Callable
-    """(variants, verdicts) -> RobustnessReport."""
-    geometry: Callable
-    """() -> the robot's BodyGeometry tuple (what the 3D view draws)."""
-
-    @classmethod
-    def default(cls) -> Pipeline:
-        from tuner.gait import plan
-        from tuner.sim import (
-            RobustnessReport,
-            body_geometry,
-            kinematic_playback,
-            load_model,
-            perturbation_set,
-            simulate,
-        )
-        from tuner.ui.robust import VariantRunner
-
-        return cls(
-            plan=plan,
-            simulate=simulate,
-            kinematic_playback=kinematic_playback,
-            perturbation_set=perturbation_set,
-            run_variants=VariantRunner(),
-            robustness_report=lambda variants, verdicts: RobustnessReport(tuple(variants), tuple(verdicts)),
-            geometry=lambda: body_geometry(load_model()),
-        )
-
-    def start(self) -> None:
-        """Start background resources early (the robustness child process)."""
-        getattr(self.run_variants, "start", lambda: None)()
-
-    def close(self) -> None:
-        getattr(self.run_variants, "close", lambda: None)()
 
 
 @dataclass(frozen=True)
 class Request:
     """What the worker evaluates: parameters to plan, or a saved gait to simulate as it is."""
 
-    params: object
-    gait: object | None = None
+    params: GaitParams
+    gait: Gait | None = None
     source: str = "planned from parameters"
 
-
-def evaluate(
-    pipeline: Pipeline, index: int, request: Request, stale: Callable[[], bool] = lambda: False
-) -> Trial:
-    """Plan (unless a gait is given) and simulate; user-caused failures become ``Trial.error``."""
-    params = request.params
-    t0 = time.perf_counter()
-    gait = request.gait
-    if gait is None:
-        try:
-            gait = pipeline.plan(params)
-        except TunerError as exc:
-            return Trial(
-                index=index,
-                params=params,
-                error=str(exc),
-                plan_seconds=time.perf_counter() - t0,
-                source=request.source,
-            )
-    t1 = time.perf_counter()
-    if stale():
-        return Trial(
-            index=index,
-            params=params,
-            gait=gait,
-            error="superseded",
-            plan_seconds=t1 - t0,
-            source=request.source,
-        )
-    try:
-        planned = pipeline.kinematic_playback(gait)
-        result = pipeline.simulate(gait)
-    except TunerError as exc:
-        return Trial(
-            index=index,
-            params=params,
-            gait=gait,
-            error=str(exc),
-            plan_seconds=t1 - t0,
-            sim_seconds=time.perf_counter() - t1,
-            source=request.source,
-        )
-    return Trial(
-        index=index,
-        params=params,
-        gait=gait,
-        result=result,
-        planned=planned,
-        verdict=result.verdict,
-        plan_seconds=t1 - t0,
-        sim_seconds=time.perf_counter() - t1,
-        source=request.source,
-    )
+    @property
+    def candidate(self) -> GaitParams | Gait:
+        return self.params if self.gait is None else self.gait
 
 
 KEEP_FULL = 6
@@ -235,7 +139,7 @@ class TrialHistory:
                 if old.gait is not None or old.result is not None:
                     self.trials[k] = replace(old, gait=None, result=None, planned=None)
 
-    def update(self, index: int, **changes) -> Trial | None:
+    def update(self, index: int, **changes: Any) -> Trial | None:
         """Replace fields of trial ``index`` (e.g. its robustness once known); the new trial or None."""
         with self._lock:
             for k, trial in enumerate(self.trials):
@@ -279,33 +183,6 @@ def save_gait(folder: Path, name: str, trial: Trial, overwrite: bool = True) -> 
     robustness = None if trial.robustness is None else trial.robustness.to_dict()
     trial.gait.save(final, verdict=trial.result.verdict.to_dict(), robustness=robustness)
     return final
-
-
-@dataclass(frozen=True)
-class SavedGait:
-    """A gait read back from the gaits folder."""
-
-    path: Path
-    gait: object
-    verdict: dict | None
-    """The simulated verdict saved with it (Verdict.to_dict()); None for a bare Gait.save file."""
-    robustness: dict | None
-
-
-def load_gait(path: Path) -> SavedGait:
-    """Read a saved gait and its verdict; FileFormatError for corrupt or foreign files."""
-    from tuner.gait import Gait
-
-    path = Path(path)
-    gait = Gait.load(path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            extra = {k: json.loads(str(data[k])) for k in (VERDICT_KEY, ROBUSTNESS_KEY) if k in data.files}
-    except (OSError, ValueError) as exc:
-        raise FileFormatError(f"{path} has an unreadable verdict: {exc}") from exc
-    return SavedGait(
-        path=path, gait=gait, verdict=extra.get(VERDICT_KEY), robustness=extra.get(ROBUSTNESS_KEY)
-    )
 
 
 def list_saved(folder: Path) -> list[str]:

@@ -5,12 +5,12 @@ while the perturbation set (8 more simulations of the same walk, DESIGN.md §5) 
 In a thread of the server process the two would share one interpreter lock and one core; in a child
 process niced to the lowest priority the robustness runs only on CPU time nothing else wants.
 
-The child is a fresh ``python -m tuner.ui.robust`` (not a fork: forking a process that runs a web
-server's threads can deadlock; not multiprocessing's spawn either, which re-imports the parent's
-``__main__`` script). It is kept for the session so its imports and model compile are paid once.
-Variants are sent one at a time as pickled ``(gait, variant)`` frames and answered with the verdict;
-when a newer trial supersedes the set, the child is killed at once — freeing the CPU for the new
-nominal trial — and a new one is started with the next set.
+The child is a fresh ``python -m tuner.sim.variant_runner`` (not a fork: forking a process that runs
+a web server's threads can deadlock; not multiprocessing's spawn either, which re-imports the
+parent's ``__main__`` script). It is kept for the session so its imports and model compile are paid
+once. Variants are sent one at a time as pickled ``(gait, variant, planned torque peak)`` frames and
+answered with the verdict; when a newer trial supersedes the set, the child is killed at once —
+freeing the CPU for the new nominal trial — and a new one is started with the next set.
 """
 
 from __future__ import annotations
@@ -23,12 +23,17 @@ import struct
 import subprocess
 import sys
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import BinaryIO
+from typing import IO, TYPE_CHECKING, Any
 
-POLL = 0.05
-"""How often a waiting run checks whether it was superseded; s."""
+from tuner.sim.robustness import POLL, Cancelled, Progress
+
+if TYPE_CHECKING:
+    from tuner.gait import Gait
+    from tuner.sim.metrics import Verdict
+    from tuner.sim.model import ModelVariant
+
 _HEADER = struct.Struct("!I")
 
 
@@ -36,13 +41,13 @@ class RobustnessChildError(RuntimeError):
     """The robustness child process failed (its message is shown in the panel)."""
 
 
-def _write(stream: BinaryIO, obj: object) -> None:
+def _write(stream: IO[bytes], obj: object) -> None:
     data = pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
     stream.write(_HEADER.pack(len(data)) + data)
     stream.flush()
 
 
-def _read_exact(stream: BinaryIO, n: int) -> bytes:
+def _read_exact(stream: IO[bytes], n: int) -> bytes:
     chunks = []
     while n:
         chunk = stream.read(n)
@@ -53,17 +58,17 @@ def _read_exact(stream: BinaryIO, n: int) -> bytes:
     return b"".join(chunks)
 
 
-def _read(stream: BinaryIO) -> object:
+def _read(stream: IO[bytes]) -> Any:
     (size,) = _HEADER.unpack(_read_exact(stream, _HEADER.size))
     return pickle.loads(_read_exact(stream, size))
 
 
-class VariantRunner:
-    """``runner(gait, variants, stale, on_progress)`` -> the variants' verdicts, or None once ``stale()``."""
+class ChildProcessRunner:
+    """A :class:`~tuner.sim.robustness.VariantRunner` in a low-priority child process, killed if cancelled."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
-        self._proc: subprocess.Popen | None = None
+        self._proc: subprocess.Popen[bytes] | None = None
         self.restarts = 0
         """Children killed because their work was superseded; count."""
 
@@ -75,7 +80,7 @@ class VariantRunner:
                 path = os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))
                 env = {**os.environ, "PYTHONPATH": path}
                 self._proc = subprocess.Popen(
-                    [sys.executable, "-m", "tuner.ui.robust"],
+                    [sys.executable, "-m", "tuner.sim.variant_runner"],
                     stdin=subprocess.PIPE,
                     stdout=subprocess.PIPE,
                     env=env,
@@ -84,23 +89,26 @@ class VariantRunner:
 
     def __call__(
         self,
-        gait,
-        variants: Sequence,
-        stale: Callable[[], bool],
-        on_progress: Callable[[int, int], None] | None = None,
-    ) -> list | None:
-        verdicts = []
-        for k, variant in enumerate(variants):
-            if stale():
+        gait: Gait,
+        variants: Sequence[ModelVariant],
+        *,
+        planned_torque_peak: float | None = None,
+        cancelled: Cancelled | None = None,
+        on_progress: Progress | None = None,
+        stop_at_first_failure: bool = False,
+    ) -> list[Verdict] | None:
+        cancelled = cancelled or (lambda: False)
+        verdicts: list[Verdict] = []
+        for variant in variants:
+            if cancelled():
                 return None
-            if on_progress is not None:
-                on_progress(k, len(variants))
             self.start()
             proc = self._proc
+            assert proc is not None and proc.stdin is not None and proc.stdout is not None
             try:
-                _write(proc.stdin, (gait, variant))
+                _write(proc.stdin, (gait, variant, planned_torque_peak))
                 while not select.select([proc.stdout], [], [], POLL)[0]:
-                    if stale():
+                    if cancelled():
                         self._kill(proc)
                         return None
                     if proc.poll() is not None:
@@ -112,9 +120,13 @@ class VariantRunner:
             if status != "ok":
                 raise RobustnessChildError(value)
             verdicts.append(value)
+            if on_progress is not None:
+                on_progress(len(verdicts), len(variants))
+            if stop_at_first_failure and not value.walked:
+                break
         return verdicts
 
-    def _kill(self, proc: subprocess.Popen) -> None:
+    def _kill(self, proc: subprocess.Popen[bytes]) -> None:
         """Kill a child whose work was superseded; the next run starts a fresh one (not now: the new
         nominal trial is being computed and should have the CPU)."""
         proc.kill()
@@ -126,6 +138,7 @@ class VariantRunner:
         with self._lock:
             proc, self._proc = self._proc, None
         if proc is not None and proc.poll() is None:
+            assert proc.stdin is not None
             proc.stdin.close()
             try:
                 proc.wait(2.0)
@@ -135,7 +148,7 @@ class VariantRunner:
 
 
 def _child() -> None:
-    """The child: read (gait, variant) frames from stdin, answer ("ok", verdict) or ("error", text).
+    """The child: read (gait, variant, planned torque peak) frames, answer ("ok", verdict) or ("error", text).
 
     It ignores Ctrl-C (the terminal sends it to the whole process group) and exits when the parent
     closes the pipe — or dies, which closes it too.
@@ -151,11 +164,14 @@ def _child() -> None:
     load_model(ModelVariant())
     while True:
         try:
-            gait, variant = _read(stdin)
+            gait, variant, planned_torque_peak = _read(stdin)
         except EOFError:
             return
         try:
-            reply = ("ok", simulate(gait, variant).verdict)
+            reply: tuple[str, Verdict | str] = (
+                "ok",
+                simulate(gait, variant, planned_torque_peak=planned_torque_peak).verdict,
+            )
         except Exception as exc:  # reported to the panel by the parent
             reply = ("error", f"{variant.name}: {type(exc).__name__}: {exc}")
         _write(stdout, reply)
