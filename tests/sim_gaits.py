@@ -6,6 +6,7 @@ built around the default gait's first pose.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import numpy as np
@@ -28,15 +29,15 @@ def first_pose() -> np.ndarray:
     return default_gait().q[0].copy()
 
 
-def held_gait(q: np.ndarray) -> Gait:
-    """A gait that commands ``q`` (n, 20) tick by tick with both feet down (stance 0) and no steps."""
+def held_gait(q: np.ndarray, ts: float = TS) -> Gait:
+    """A gait that commands ``q`` (n, 20) every ``ts`` seconds with both feet down (stance 0), no steps."""
     q = np.asarray(q, dtype=float)
     n = q.shape[0]
     start = default_gait()
     left, right = start.left_ankle[0], start.right_ankle[0]
     return Gait(
-        params=start.params,
-        t=np.arange(n) * TS,
+        params=dataclasses.replace(start.params, sample_time=ts),
+        t=np.arange(n) * ts,
         q=q,
         com=np.tile(start.com[0], (n, 1)),
         zmp_ref=np.tile(start.zmp_ref[0], (n, 1)),
@@ -55,18 +56,18 @@ def standing(duration: float) -> Gait:
     return held_gait(np.tile(first_pose(), (round(duration / TS), 1)))
 
 
-def sway(duration: float, amplitude: float, period: float) -> Gait:
+def sway(duration: float, amplitude: float, period: float, ts: float = TS) -> Gait:
     """Both legs rolled together (hip roll and ankle roll, feet and torso stay level): a lateral sway.
 
     The hip-roll servo axis is −x and the ankle-roll servo axis +x on both legs, so equal servo
     angles tilt each leg by the same angle while the foot stays parallel to the torso.
     """
-    n = round(duration / TS)
+    n = round(duration / ts)
     q = np.tile(first_pose(), (n, 1))
-    roll = amplitude * np.sin(2 * np.pi * np.arange(n) * TS / period)
+    roll = amplitude * np.sin(2 * np.pi * np.arange(n) * ts / period)
     for name in ("r_hip_roll", "l_hip_roll", "r_ankle_roll", "l_ankle_roll"):
         q[:, darwin.JOINT_INDEX[name]] += roll
-    return held_gait(q)
+    return held_gait(q, ts)
 
 
 def topple(lean_start: float, duration: float, lean: float) -> Gait:

@@ -81,3 +81,11 @@ def test_cancelled_work_raises_instead_of_returning_a_stale_result() -> None:
     assert nominal.verdict is not None
     with pytest.raises(EvaluationCancelled):
         small(PoolRunner(2)).robustness(gait, nominal.verdict, cancelled=lambda: True)
+
+
+def test_what_is_not_a_gait_is_an_error_never_a_walk() -> None:
+    gait = sim_gaits.standing(0.3)
+    broken = dataclasses.replace(gait, footprints=gait.footprints[:0])
+    evaluation = evaluate(broken, robust=True)
+    assert evaluation.verdict is None and evaluation.robustness is None and not evaluation.walked
+    assert evaluation.error is not None and evaluation.error.startswith("not a gait: footprints")

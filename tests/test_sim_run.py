@@ -13,7 +13,7 @@ import sim_gaits
 from tuner import darwin
 from tuner.gait import ReachViolation
 from tuner.sim.contact import signed_distance_to_polygon
-from tuner.sim.metrics import AFTER_FALL, FALL_TILT
+from tuner.sim.metrics import AFTER_FALL, FALL_TILT, NotAGaitError
 from tuner.sim.model import BODY_NAMES
 from tuner.sim.run import HOLD_TIME, SimResult, kinematic_playback, simulate
 
@@ -177,3 +177,73 @@ def test_kinematic_playback_pins_the_stance_foot_flat_at_its_planned_ankle() -> 
     # and the other foot lands where planned too (the IK is consistent with the model, item 5)
     np.testing.assert_allclose(poses.pos[:, left], gait.left_ankle, atol=1e-6)
     np.testing.assert_allclose(poses.pos[:, right], gait.right_ankle, atol=1e-6)
+
+
+@pytest.mark.parametrize("ts", [0.001, 0.003, 0.005, 0.008, 0.009, 0.0125, 0.02])
+def test_simulated_time_is_the_planned_time_for_every_sample_time(ts) -> None:
+    """Issue 14: a sample time that is not a multiple of the 2 ms physics step was played at another
+    speed (1 / 3 / 5 / 9 ms at 0.5 / 0.75 / 1.25 / 1.12×). Now every tick is a whole number of physics
+    steps: the physics' own clock matches the plan tick for tick, and the servos follow the planned
+    sway at its planned frequency."""
+    period, amplitude = 0.45, 0.06
+    gait = sim_gaits.sway(0.9, amplitude, period, ts)
+    r = simulate(gait)
+    n = len(gait.t)
+    assert len(r.t) == n + round(HOLD_TIME / ts)
+    np.testing.assert_allclose(r.t[:n], gait.t, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.diff(r.t), ts, rtol=0, atol=1e-9)
+    # the measured hip roll is a sinusoid of the planned frequency (a mis-timed run is another one)
+    j = darwin.JOINT_INDEX["r_hip_roll"]
+    late = slice(n // 3, n)
+    t, roll = r.t[late], r.q[late, j]
+    basis = np.column_stack([np.sin(2 * np.pi * t / period), np.cos(2 * np.pi * t / period), np.ones_like(t)])
+    coef, *_ = np.linalg.lstsq(basis, roll, rcond=None)
+    residual = roll - basis @ coef
+    assert np.hypot(coef[0], coef[1]) == pytest.approx(amplitude, rel=0.3)
+    assert np.sqrt(np.mean(residual**2)) < 0.15 * amplitude
+
+
+def _sliced(gait, rows: slice):
+    arrays = {name: getattr(gait, name)[rows] for name in _SAMPLE_FIELDS}
+    return dataclasses.replace(gait, **arrays)
+
+
+_SAMPLE_FIELDS = (
+    "t",
+    "q",
+    "com",
+    "zmp_ref",
+    "zmp_plan",
+    "left_ankle",
+    "right_ankle",
+    "stance",
+    "double_support",
+)
+
+
+def _not_gaits():
+    g = sim_gaits.standing(0.3)
+    nan_t = g.t.copy()
+    nan_t[5] = np.nan
+    nan_q = g.q.copy()
+    nan_q[3, 4] = np.inf
+    return {
+        "t with NaN": dataclasses.replace(g, t=nan_t),
+        "one sample": _sliced(g, slice(0, 1)),
+        "empty arrays": _sliced(g, slice(0, 0)),
+        "2-D t": dataclasses.replace(g, t=np.column_stack([g.t, g.t])),
+        "huge t": dataclasses.replace(g, t=g.t * 1e300),
+        "t not from 0": dataclasses.replace(g, t=g.t + 1e6),
+        "no footprints": dataclasses.replace(g, footprints=np.zeros((0, 4))),
+        "q with inf": dataclasses.replace(g, q=nan_q),
+        "short q": dataclasses.replace(g, q=g.q[:-1]),
+        "q of 19 servos": dataclasses.replace(g, q=g.q[:, :19]),
+        "stance 2": dataclasses.replace(g, stance=np.full(len(g.t), 2, dtype=np.int8)),
+    }
+
+
+@pytest.mark.parametrize("name", list(_not_gaits()))
+def test_what_is_not_a_gait_is_refused_not_judged(name) -> None:
+    """Issue 14: these were judged WALKED (rc 0) or raised deep in numpy."""
+    with pytest.raises(NotAGaitError, match=r"^not a gait: "):
+        simulate(_not_gaits()[name])

@@ -9,7 +9,7 @@ Entity layout — every trial gets its own subtree, so no trial overwrites anoth
 ``world/trial_NNN/…`` (3D)
     ``robot/<body>`` the simulated body poses (``Transform3D`` columns, xyzw, every ``REPLAY_EVERY``
     ticks) and, static on the same entity, the body's shapes (boxes, capsules, spheres, cylinders from
-    :func:`tuner.sim.body_geometry`, in the body frame), logged once per lane;
+    the run's ``SimResult.bodies``, in the body frame), logged once per lane;
     ``footprints`` (planned soles), ``support`` (the support polygon per tick), ``cop``, ``zmp_ref`` and
     ``com`` points per tick, ``com_path`` / ``com_path_planned`` lines. Each trial walks in its own lane,
     ``LANE_SPACING`` to the right of the one before (a static lane offset on ``world/trial_NNN``; the data
@@ -469,9 +469,7 @@ class Recording:
     def _write_trial(self, trial: int, result: SimResult, robustness: dict[str, Any] | None) -> None:
         shapes = self._shapes.get(result.variant)
         if shapes is None:
-            from tuner.sim import body_geometry, load_model
-
-            shapes = self._shapes[result.variant] = _robot_shapes(body_geometry(load_model(result.variant)))
+            shapes = self._shapes[result.variant] = _robot_shapes(result.bodies)
         self._notes[trial] = _TrialWriter(self._open_stream, trial, shapes).write(result, robustness)
 
     def _write_accepted(self, trial: int, name: str) -> None:
@@ -502,8 +500,6 @@ class _TrialWriter:
         return self._notes(result, robustness)
 
     def _replay(self, result: SimResult) -> None:
-        from tuner.sim.model import BODY_NAMES
-
         s, lane, gait = self.stream, f"world/{self.tag}", result.gait
         s.log(lane, rr.Transform3D(translation=[0.0, -LANE_SPACING * (self.trial - 1), 0.0]), static=True)
         ticks = slice(None, None, REPLAY_EVERY)
@@ -517,7 +513,7 @@ class _TrialWriter:
                 rr.TimeColumn("trial", sequence=np.full(len(t), self.trial)),
             ]
             rows = _unit_offsets(len(t))
-            for b, body in enumerate(BODY_NAMES):
+            for b, body in enumerate(shape.name for shape in result.bodies):
                 columns = [
                     _column(_TRANSLATION, _vectors(pos[b], _VEC3), rows),
                     _column(_QUATERNION, _vectors(quat[b], _QUAT), rows),

@@ -8,12 +8,13 @@ constants, each with the reason for its value.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, fields
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tuner.darwin import NO_LOAD_SPEED, STALL_TORQUE
+from tuner.darwin import NO_LOAD_SPEED, NUM_JOINTS, STALL_TORQUE
+from tuner.errors import TunerError
 from tuner.sim.contact import signed_distance_to_polygon
 
 if TYPE_CHECKING:
@@ -49,76 +50,140 @@ CoP of contact forces (thesis Eq. 1.1) cannot leave the polygon, it stops on its
 starts to tip, so the share of such ticks is what tells a flat-footed gait from a rolling one; m."""
 
 
+class NotAGaitError(TunerError):
+    """What was handed to the simulation is not a gait it can judge (says what is wrong with it)."""
+
+
+SAMPLE_TIME_RTOL = 1e-6
+"""How far (relative) a step of ``t`` may differ from ``params.sample_time``; dimensionless."""
+
+
+def check_gait(gait: Gait) -> None:
+    """Refuse what is not a gait — a verdict on it would be about nothing (issue 14: a ``t`` with NaN,
+    one sample, no footprints, empty or 2-D arrays, a huge ``t`` were judged WALKED).
+
+    A gait has n ≥ 2 samples at ``t = 0, Ts, 2 Ts, …`` (Ts = ``params.sample_time``), every other
+    per-sample array has n rows of finite values, ``q`` has one column per servo, ``stance`` is in
+    {−1, 0, 1}, and there are at least the two initial footprints (k, 4). :class:`NotAGaitError`
+    names the first problem.
+    """
+    try:
+        t = np.asarray(gait.t, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise NotAGaitError(f"not a gait: its sample times t are not numbers ({exc})") from exc
+    if t.ndim != 1 or t.size < 2:
+        raise NotAGaitError(f"not a gait: t must be (n,) with n >= 2 samples; it is {t.shape}")
+    ts = float(gait.params.sample_time)
+    expected = ts * np.arange(t.size)
+    bad = ~(np.abs(t - expected) <= SAMPLE_TIME_RTOL * np.maximum(ts, np.abs(expected)))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise NotAGaitError(
+            f"not a gait: t[{i}] = {t[i]!r} s, expected {expected[i]:.6g} s (samples every"
+            f" params.sample_time = {ts:g} s from 0)"
+        )
+    n = t.size
+    for name in _per_sample_arrays(gait):
+        try:
+            values = np.asarray(getattr(gait, name), dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise NotAGaitError(f"not a gait: {name} is not numbers ({exc})") from exc
+        if values.ndim < 1 or values.shape[0] != n:
+            raise NotAGaitError(f"not a gait: {name} has shape {values.shape}; it needs {n} rows, one per t")
+        if not np.isfinite(values).all():
+            raise NotAGaitError(f"not a gait: {name} has values that are not finite (NaN or inf)")
+    if np.shape(gait.q) != (n, NUM_JOINTS):
+        raise NotAGaitError(f"not a gait: q has shape {np.shape(gait.q)}; it needs ({n}, {NUM_JOINTS})")
+    if not np.isin(np.asarray(gait.stance), (-1, 0, 1)).all():
+        raise NotAGaitError("not a gait: stance has values other than +1 (left), -1 (right) and 0 (both)")
+    feet = np.asarray(gait.footprints, dtype=float)
+    if feet.ndim != 2 or feet.shape[0] < 2 or feet.shape[1] != 4 or not np.isfinite(feet).all():
+        raise NotAGaitError(
+            f"not a gait: footprints must be (k, 4) finite rows, k >= 2 (the feet at the start);"
+            f" they are {feet.shape}"
+        )
+
+
+def _per_sample_arrays(gait: Gait) -> list[str]:
+    """The names of Gait's (n, …) arrays other than t: its array fields, as Gait declares them."""
+    arrays = [f.name for f in fields(gait) if f.type in ("np.ndarray", np.ndarray)]
+    return [name for name in arrays if name not in ("t", "footprints")]
+
+
 @dataclass(frozen=True)
 class Verdict:
-    """Walked or not, and why; ``None`` marks a number that does not exist for this run (never NaN)."""
+    """Walked or not, and why; ``None`` marks a number that does not exist for this run (never NaN).
+
+    Built once per run by :func:`judge`; the defaults are the figures of a run that did not happen
+    (:func:`unbuildable_verdict` gives only what the plan itself says).
+    """
 
     walked: bool
     """No fall, walk completed, ≥ 80 % of the planned distance, no dragging, no repeated foot–foot
     contact, standing at the end."""
-    fell: bool
+    fell: bool = False
     """Torso below half its settled height or tilted past 45°."""
-    fall_time: float | None
+    fall_time: float | None = None
     """Gait time of the fall; s."""
-    fall_direction: str | None
+    fall_direction: str | None = None
     """'forward' / 'backward' / 'left' / 'right' relative to the initial heading."""
-    unbuildable: str | None
+    unbuildable: str | None = None
     """Why the gait cannot be built (IK reach / joint limits: time, target, shortfall); no physics ran."""
-    distance: float
+    distance: float = 0.0
     """Forward (x) displacement of the whole-body CoM from the gait's start to its end or the fall; m."""
-    planned_distance: float
+    planned_distance: float = 0.0
     """Forward displacement of the planned CoM; m."""
-    speed: float
+    speed: float = 0.0
     """Mean forward speed over the walk (until the fall if it fell); m/s."""
-    lateral_drift: float
+    lateral_drift: float = 0.0
     """Final CoM y minus the planned final CoM y; m."""
-    yaw_drift: float
+    yaw_drift: float = 0.0
     """Final torso yaw minus the initial yaw; rad."""
-    zmp_margin_min: float | None
+    zmp_margin_min: float | None = None
     """Minimum signed distance of the CoP to the support polygon's edge (+ inside); never below 0 up
     to rounding, since a CoP of contact forces lies in the hull of the contacts; m."""
-    zmp_margin_p5: float | None
+    zmp_margin_p5: float | None = None
     """5th percentile of that signed distance; m."""
-    zmp_margin_multibody_min: float | None
+    zmp_margin_multibody_min: float | None = None
     """Minimum signed distance of the multibody ZMP (from the momentum rates, thesis App. A.2) to the
     same support polygon (+ inside), over the ticks where it is defined (central differences, floor
     loaded); by Newton–Euler it follows the CoP, so it leaves the polygon only while the support
     changes faster than a control tick (tipping, touchdown); m."""
-    zmp_margin_multibody_p5: float | None
+    zmp_margin_multibody_p5: float | None = None
     """5th percentile of that signed distance; m."""
-    cop_edge_fraction: float | None
+    cop_edge_fraction: float | None = None
     """Share of the ticks with a CoP and a support polygon whose CoP margin is below 1 mm
     (:data:`EDGE_MARGIN`): the sole rolls on an edge instead of standing flat; 0..1, dimensionless."""
-    cop_error_rms: float | None
+    cop_error_rms: float | None = None
     """RMS distance between the measured CoP and the planned ZMP, each relative to its own support
     (the stance ankle in single support, the ankles' midpoint in double support), so that drift of
     the whole walk does not count as ZMP error; m."""
-    peak_torque_frac_planned: float | None
+    peak_torque_frac_planned: float | None = None
     """Peak joint torque of the planned motion (inverse dynamics) / the 2.5 N·m stall torque; None if
     not computed; dimensionless."""
-    peak_torque_frac: float
+    peak_torque_frac: float = 0.0
     """Peak simulated actuator torque / 2.5 N·m; dimensionless."""
-    peak_speed_frac_planned: float
+    peak_speed_frac_planned: float = 0.0
     """Peak planned joint speed (finite differences of q) / 5.76 rad/s; dimensionless."""
-    peak_speed_frac: float
+    peak_speed_frac: float = 0.0
     """Peak simulated joint speed / 5.76 rad/s; dimensionless."""
-    foot_slip: float
+    foot_slip: float = 0.0
     """Largest horizontal sole displacement while the foot stayed loaded; m."""
-    swing_load_max: float
+    swing_load_max: float = 0.0
     """Largest swing-foot load in single support, sustained over 40 ms, / the weight; dimensionless."""
-    swing_drag_fraction: float
+    swing_drag_fraction: float = 0.0
     """Largest fraction of a single-support phase during which the swing foot was loaded; dimensionless."""
-    foot_foot_contact: int
+    foot_foot_contact: int = 0
     """Number of separate foot/leg-to-leg collisions; count."""
-    torso_roll_per_step: tuple[float, ...]
+    torso_roll_per_step: tuple[float, ...] = ()
     """Peak |torso roll| during each step (between landings); rad."""
-    steps_completed: int
+    steps_completed: int = 0
     """Planned footprints that landed before the end (or the fall); count."""
-    standing_at_end: bool
+    standing_at_end: bool = False
     """Both feet loaded and the torso upright at the end of the run."""
-    reach_margin: float | None
+    reach_margin: float | None = None
     """The planned gait's IK reach margin (Gait.reach_margin); m."""
-    reasons: tuple[str, ...] = field(default=())
+    reasons: tuple[str, ...] = ()
     """Why ``walked`` is False (empty when it walked)."""
 
     def to_dict(self) -> dict[str, Any]:
@@ -196,32 +261,9 @@ def unbuildable_verdict(gait: Gait) -> Verdict:
         text += f"; and {len(gait.violations) - len(shown)} more"
     return Verdict(
         walked=False,
-        fell=False,
-        fall_time=None,
-        fall_direction=None,
         unbuildable=text,
-        distance=0.0,
         planned_distance=float(gait.com[-1, 0] - gait.com[0, 0]),
-        speed=0.0,
-        lateral_drift=0.0,
-        yaw_drift=0.0,
-        zmp_margin_min=None,
-        zmp_margin_p5=None,
-        zmp_margin_multibody_min=None,
-        zmp_margin_multibody_p5=None,
-        cop_edge_fraction=None,
-        cop_error_rms=None,
-        peak_torque_frac_planned=None,
-        peak_torque_frac=0.0,
         peak_speed_frac_planned=planned_peak_speed_fraction(gait),
-        peak_speed_frac=0.0,
-        foot_slip=0.0,
-        swing_load_max=0.0,
-        swing_drag_fraction=0.0,
-        foot_foot_contact=0,
-        torso_roll_per_step=(),
-        steps_completed=0,
-        standing_at_end=False,
         reach_margin=_finite_or_none(gait.reach_margin),
         reasons=("the gait cannot be built",),
     )

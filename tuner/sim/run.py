@@ -4,7 +4,10 @@ The robot is placed on the floor in the gait's first pose (soles flat, torso tur
 forward kinematics so the soles touch z = 0, the ankles where the plan put them) and settles for
 :data:`SETTLE_TIME` holding that pose. Then, every control tick (the gait's sample time, 8 ms as on
 the CM-730): read the measurements, write the tick's joint targets to the position servos, and step
-the physics ``nstep`` times (2 ms steps: the targets are a zero-order hold, DESIGN.md §5). After the
+the physics ``nstep`` times (the model's 2 ms step, or the longest shorter one that divides the
+sample time, :func:`physics_step`: the targets are a zero-order hold, DESIGN.md §5), so the simulated
+time is the planned time for every sample time. A gait :func:`~tuner.sim.metrics.check_gait` refuses
+is not simulated. After the
 gait, the last pose is held for :data:`HOLD_TIME` so "stops and stands" can be judged; a run stops
 :data:`AFTER_FALL` after a fall.
 
@@ -37,12 +40,15 @@ from tuner.sim.metrics import (
     FALL_TILT,
     Measurements,
     Verdict,
+    check_gait,
     judge,
     unbuildable_verdict,
 )
 from tuner.sim.model import (
     BODY_NAMES,
+    BodyGeometry,
     ModelVariant,
+    body_geometry,
     joint_dof_adr,
     joint_qpos_adr,
     load_model,
@@ -117,6 +123,9 @@ class SimResult:
     """(k, nbody, 3) body origins (order BODY_NAMES), world; m."""
     body_quat: np.ndarray
     """(k, nbody, 4) body orientations, world, wxyz; dimensionless."""
+    bodies: tuple[BodyGeometry, ...]
+    """The shapes of those bodies (the variant's model, shared, not copied): what a replay draws, so
+    the recording and the UI need not load the model themselves (only sim/ touches MuJoCo)."""
     verdict: Verdict
     """Walked or not, and the metrics."""
 
@@ -139,12 +148,28 @@ class LoadedRobot:
     """Body id of the torso; index."""
     foot_body: np.ndarray
     """(2,) body ids of the (left, right) feet; index."""
+    bodies: tuple[BodyGeometry, ...]
+    """Every body's shapes (:func:`~tuner.sim.model.body_geometry`), order BODY_NAMES."""
 
 
-@functools.lru_cache(maxsize=16)
-def robot_for(variant: ModelVariant) -> LoadedRobot:
-    """The loaded model of ``variant`` and its index tables, cached per process (loading costs ~10 ms)."""
+def physics_step(sample_time: float, model_step: float) -> float:
+    """The longest physics step, at most ``model_step``, that divides ``sample_time`` exactly; s.
+
+    Why: the targets are a zero-order hold of one control tick, as on the CM-730, so each tick must
+    be a whole number of physics steps. Rounding the count instead (the model's 2 ms into a 3 ms tick)
+    played a gait at another speed than planned (1 / 3 / 5 / 9 ms at 0.5 / 0.75 / 1.25 / 1.12×, issue
+    14) and the verdict judged another gait. A shorter step only makes the integration more accurate.
+    """
+    return sample_time / math.ceil(sample_time / model_step - 1e-9)
+
+
+@functools.lru_cache(maxsize=32)
+def robot_for(variant: ModelVariant, timestep: float | None = None) -> LoadedRobot:
+    """The loaded model of ``variant`` (with its physics step set to ``timestep``, s, when given) and
+    its index tables, cached per process (loading costs ~10 ms)."""
     model = load_model(variant)
+    if timestep is not None:
+        model.opt.timestep = timestep
     names = tuple(model.body(i).name for i in range(1, model.nbody))
     if names != BODY_NAMES:
         raise contact.ContactModelError(f"model bodies {names} differ from tuner.sim.model.BODY_NAMES")
@@ -162,6 +187,7 @@ def robot_for(variant: ModelVariant) -> LoadedRobot:
         dof_adr=joint_dof_adr(model),
         torso=mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, darwin.TORSO_BODY),
         foot_body=np.array(fcm.foot_body),
+        bodies=body_geometry(model),
     )
 
 
@@ -207,6 +233,7 @@ def _unbuildable_result(gait: Gait, variant: ModelVariant, robot: LoadedRobot) -
         tau=np.zeros((1, darwin.NUM_JOINTS)),
         body_pos=data.xpos[1:][None].copy(),
         body_quat=data.xquat[1:][None].copy(),
+        bodies=robot.bodies,
         verdict=unbuildable_verdict(gait),
     )
 
@@ -220,13 +247,17 @@ def simulate(
     given; the robustness runner passes the nominal run's, since it hardly depends on the variant.
     """
     variant = ModelVariant() if variant is None else variant
+    check_gait(gait)
     robot = robot_for(variant)
     if not gait.buildable:
         return _unbuildable_result(gait, variant, robot)
+    ts = float(gait.params.sample_time)
+    step = physics_step(ts, robot.model.opt.timestep)
+    if step != robot.model.opt.timestep:
+        robot = robot_for(variant, step)
     model, fcm = robot.model, robot.fcm
     t_gait = np.asarray(gait.t, dtype=float)
-    ts = float(t_gait[1] - t_gait[0]) if len(t_gait) > 1 else darwin.CONTROL_PERIOD
-    nstep = max(1, round(ts / model.opt.timestep))
+    nstep = round(ts / step)
     n_gait = len(t_gait)
     n_hold = round(HOLD_TIME / ts)
     k_max = n_gait + n_hold
@@ -236,9 +267,10 @@ def simulate(
     data.qpos[:] = _initial_qpos(robot, gait)
     data.ctrl[:] = targets[0]
     mujoco.mj_forward(model, data)
-    mujoco.mj_step(model, data, nstep=max(1, round(SETTLE_TIME / model.opt.timestep)))
+    mujoco.mj_step(model, data, nstep=max(1, round(SETTLE_TIME / step)))
 
     nb = model.nbody - 1
+    clock = np.zeros(k_max)
     body_pos = np.zeros((k_max, nb, 3))
     body_quat = np.zeros((k_max, nb, 4))
     com = np.zeros((k_max, 3))
@@ -264,6 +296,7 @@ def simulate(
     fell_at = None
     k = 0
     while k < stop_at:
+        clock[k] = data.time
         body_pos[k] = xpos_bodies
         body_quat[k] = xquat_bodies
         com[k] = subtree_com
@@ -281,7 +314,7 @@ def simulate(
         step(model, data, nstep)
         k += 1
 
-    t = t_gait[0] + ts * np.arange(k)
+    t = t_gait[0] + (clock[:k] - clock[0])  # the physics' own time: the planned time, tick for tick
     body_pos, body_quat, com = body_pos[:k], body_quat[:k], com[:k]
     readings = contacts.readings()
     cop, cop_valid, foot_load = readings.cop, readings.cop_valid, readings.foot_load
@@ -340,6 +373,7 @@ def simulate(
         tau=tau[:k],
         body_pos=body_pos,
         body_quat=body_quat,
+        bodies=robot.bodies,
         verdict=judge(gait, measurements),
     )
 
