@@ -8,7 +8,6 @@ import re
 import subprocess
 import sys
 import threading
-import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -41,10 +40,8 @@ def geometry(result):
 
 
 def read(path: Path) -> dict[str, list]:
-    """Chunks of a recording by entity path ('/world/...'); a killed writer leaves no footer: fine."""
-    with warnings.catch_warnings():
-        warnings.filterwarnings("ignore", message=".*no footer.*")
-        store = RrdReader(path).stream().collect()
+    """Chunks of a recording by entity path ('/world/...'), read by the project's reader."""
+    store = recording.read_recording(path)
     chunks = defaultdict(list)
     for chunk in store.stream().to_chunks():
         chunks[chunk.entity_path].append(chunk)
@@ -425,3 +422,87 @@ def test_ready_arrow_columns_match_what_the_archetypes_build():
         (expected,) = list(theirs)
         assert ours.component_descriptor() == expected.component_descriptor()
         assert ours.as_arrow_array().equals(expected.as_arrow_array())
+
+
+def test_a_report_logged_after_the_trial_joins_its_notes_and_history(tmp_path, result):
+    """The browser logs a trial when it shows it and its perturbation-set report seconds later."""
+    path = tmp_path / "session.rrd"
+    with Recording(path) as rec:
+        assert rec.log_trial(result) == 1
+        rec.log_robustness(1, {"walked": 8, "total": 9, "worst": "kp×0.9"})
+        with pytest.raises(RecordingError, match=r"1\.\.1"):
+            rec.log_robustness(2, {"walked": 1, "total": 1})
+    chunks = read(path)
+    t, notes = column(chunks["/notes"], "TextDocument:text", timeline="trial")
+    assert list(t) == [1, 1] and "Robustness" not in notes[0][0]
+    later = notes[1][0]
+    assert later.index("### Verdict") < later.index("### Robustness") < later.index("### Parameters")
+    assert '"worst": "kp×0.9"' in later
+    _, walked = column(chunks["/history/robustness/walked"], "Scalars:scalars", timeline="trial")
+    assert walked == [[8.0]]
+
+
+def _session_of_two_trials(path: Path, result) -> int:
+    """Record two trials; the file's size once the first was flushed."""
+    with Recording(path) as rec:
+        rec.log_trial(result)
+        rec.flush()
+        first = path.stat().st_size
+        rec.log_trial(result)
+    return first
+
+
+def test_a_torn_session_is_read_up_to_the_tear(tmp_path, result):
+    """Issue 14: a session torn mid-write (kill -9 at a bad moment) must read up to the tear."""
+    path = tmp_path / "whole.rrd"
+    first = _session_of_two_trials(path, result)
+    data = path.read_bytes()
+    torn = tmp_path / "torn.rrd"
+    cuts = np.linspace(first, len(data) - 1, 27).astype(int)
+    for cut in cuts:
+        torn.write_bytes(data[:cut])
+        chunks = read(torn)  # never raises
+        assert "/world/trial_001" in lanes(chunks), cut
+        _, v = column(chunks["/plots/zmp_y/trial_001/cop"], "Scalars:scalars")
+        np.testing.assert_array_equal(np.array(v)[:, 0], result.cop[result.cop_valid, 1])
+
+
+def test_an_atomic_recording_is_written_whole_at_close_or_not_at_all(tmp_path, result, monkeypatch):
+    path = tmp_path / "one.rrd"
+    with Recording(path, atomic=True) as rec:
+        rec.log_trial(result)
+        rec.flush()
+        assert not path.exists(), "an atomic recording is written at close"
+    assert lanes(read(path)) == {"/world/trial_001"}
+
+    def full_disk(_path, _write):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(recording, "write_atomically", full_disk)
+    rec = Recording(tmp_path / "full.rrd", atomic=True)
+    rec.log_trial(result)
+    with pytest.raises(RecordingError, match=r"nothing was written\): No space left on device$"):
+        rec.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.rrd"]
+
+
+def test_simulate_record_on_a_full_disk_is_one_clear_error_and_no_file(tmp_path):
+    """Issue 14: a RuntimeError traceback and a partial, unreadable .rrd. A real short disk: the
+    file-size limit (RLIMIT_FSIZE) makes every write past 64 kB fail with EFBIG."""
+    out = tmp_path / "out" / "sim.rrd"
+    child = (
+        "import resource, signal, sys\n"
+        "signal.signal(signal.SIGXFSZ, signal.SIG_IGN)\n"
+        "resource.setrlimit(resource.RLIMIT_FSIZE, (65536, 65536))\n"
+        "from tuner.cli import main\n"
+        "sys.exit(main(['simulate', '--num-steps', '2', '--record', sys.argv[1]]))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(REPO), "PYTHONDONTWRITEBYTECODE": "1"}
+    run = subprocess.run(
+        [sys.executable, "-c", child, str(out)], capture_output=True, text=True, env=env, timeout=120
+    )
+    assert run.returncode == 2, run.stderr
+    assert run.stderr.strip().splitlines() == [
+        f"error: writing the recording {out} failed (nothing was written): File too large"
+    ]
+    assert list(out.parent.iterdir()) == []

@@ -14,6 +14,7 @@ import resource
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -814,11 +815,22 @@ class FakeRecording:
     def __init__(self) -> None:
         self.logged: list[tuple[float, dict | None]] = []
         self.accepted: list[tuple[int, str]] = []
+        self.shown: Callable[[], int | None] = lambda: None
+        """The index of the trial on screen (set by the test once the app exists)."""
+        self.flushed: list[tuple[int, int | None]] = []
+        """(trials logged, trial on screen) at each flush."""
 
     def log_trial(self, result, robustness=None) -> int:
-        count = None if robustness is None else {k: robustness[k] for k in ("walked", "total")}
-        self.logged.append((result.gait.params.stride_length, count))
+        assert robustness is None, "the browser logs a trial when it shows it, its report later"
+        self.logged.append((result.gait.params.stride_length, None))
         return len(self.logged)
+
+    def flush(self) -> None:
+        self.flushed.append((len(self.logged), self.shown()))
+
+    def log_robustness(self, trial: int, robustness: dict) -> None:
+        count = {k: robustness[k] for k in ("walked", "total")}
+        self.logged[trial - 1] = (self.logged[trial - 1][0], count)
 
     def mark_accepted(self, trial: int, name: str) -> None:
         self.accepted.append((trial, name))
@@ -828,6 +840,7 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
     counting = Counting(sim_delay=0.01)
     rec = FakeRecording()
     app = ui_app.TunerApp(server, tmp_path / "gaits", rec, pipeline=counting.pipeline())
+    rec.shown = lambda: None if app.current is None else app.current.index
     try:
         assert app.wait_idle(20)
         assert rec.logged == [(DEFAULT.stride_length, {"walked": 9, "total": 9})]
@@ -838,7 +851,12 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
         simulated = [t.params.stride_length for t in app.history.snapshot() if t.verdict is not None]
         assert [length for length, _ in rec.logged] == simulated, "each simulated trial once, in order"
         assert simulated[-1] == pytest.approx(0.062) and rec.logged[-1][1] == {"walked": 9, "total": 9}
-        assert [t.recording_index for t in app.history.snapshot()] == list(range(1, len(simulated) + 1))
+        history = app.history.snapshot()
+        assert [t.recording_index for t in history] == list(range(1, len(simulated) + 1))
+        # each trial was in the file before it was shown (a crash cannot lose the trial on screen)
+        index_of = {t.recording_index: t.index for t in history}
+        assert [n for n, _ in rec.flushed] == list(range(1, len(simulated) + 1))
+        assert all(on_screen is None or on_screen < index_of[n] for n, on_screen in rec.flushed[1:])
         path = app.accept("recorded")
         assert path is not None and rec.accepted == [(len(rec.logged), "recorded")]
     finally:

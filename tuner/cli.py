@@ -101,7 +101,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.record is not None:
         from tuner.recording import Recording
 
-        with Recording(args.record) as rec:
+        with Recording(args.record, atomic=True) as rec:  # a full disk leaves no partial file
             rec.log_trial(result, robustness=report.get("robustness"))
     if args.json:
         json.dump(report, sys.stdout, indent=2)

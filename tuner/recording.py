@@ -50,21 +50,26 @@ import functools
 import json
 import os
 import queue
+import struct
 import subprocess
 import sys
+import tempfile
 import threading
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, BinaryIO
 
 import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import ChunkStore, RrdReader
 
 from tuner import darwin, quaternion
 from tuner.errors import FileFormatError, TunerError
+from tuner.files import write_atomically
 
 if TYPE_CHECKING:
     from tuner.robot.deploy import DeployLog
@@ -333,10 +338,17 @@ class Recording:
     drains it. An existing file at ``path`` is replaced (:func:`session_path` never names an existing
     one). Thread-safe; uses its own ``rr.RecordingStream`` (not rerun's global one), so several can be
     open at once.
+
+    ``atomic=True`` is for a recording made in one go (``gait-tuner simulate --record``): it is kept
+    in memory and written whole at :meth:`close`, through a temporary file renamed into place, so a
+    full disk or a crash leaves no partial file — only the error. A session (``atomic=False``) is
+    streamed to its file instead, so a crash keeps every trial written before it; a torn tail is
+    read up to the tear.
     """
 
-    def __init__(self, path: Path | str | None) -> None:
+    def __init__(self, path: Path | str | None, *, atomic: bool = False) -> None:
         self.path = None if path is None else Path(path)
+        self._memory: rr.MemoryRecording | None = None
         self._lock = threading.Lock()
         self._trials = 0
         self._deployments = 0
@@ -353,10 +365,14 @@ class Recording:
         try:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             stream = rr.RecordingStream(APPLICATION_ID)
-            stream.save(self.path, default_blueprint=blueprint())
+            if atomic:
+                self._memory = stream.memory_recording()
+                stream.send_blueprint(blueprint())
+            else:
+                stream.save(self.path, default_blueprint=blueprint())
             stream.send_recording_name(self.path.stem)
         except (OSError, RuntimeError) as exc:
-            raise RecordingError(f"cannot write the recording {self.path}: {exc}") from exc
+            raise RecordingError(f"cannot write the recording {self.path}: {_reason(exc)}") from exc
         stream.set_log_tick_enabled(False)
         stream.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
         stream.flush()
@@ -393,12 +409,22 @@ class Recording:
             self._submit(lambda: self._write_trial(trial, result, robustness))
         return trial
 
+    def log_robustness(self, trial: int, robustness: dict[str, Any]) -> None:
+        """Add the perturbation-set report (``RobustnessReport.to_dict()``) to a trial logged without it.
+
+        The browser logs a trial when it shows it (so the trial on screen survives a crash) and its
+        report when the set has run, seconds later.
+        """
+        with self._lock:
+            self._check_usable()
+            self._check_logged(trial)
+            self._submit(lambda: self._write_robustness(trial, robustness))
+
     def mark_accepted(self, trial: int, name: str) -> None:
         """Mark a logged trial's gait as accepted (saved) under ``name``, on the ``trial`` timeline."""
         with self._lock:
             self._check_usable()
-            if not 1 <= trial <= self._trials:
-                raise RecordingError(f"trial {trial} was not logged; logged trials are 1..{self._trials}")
+            self._check_logged(trial)
             self._submit(lambda: self._write_accepted(trial, name))
 
     def log_deployment(self, log: DeployLog) -> int:
@@ -417,8 +443,8 @@ class Recording:
         self._raise_failure()
 
     def close(self) -> None:
-        """Write what is queued, then close the file (it stays readable without this, up to the last
-        trial the writer flushed)."""
+        """Write what is queued, then close the file (a streamed one stays readable without this, up
+        to the last trial the writer flushed; an atomic one is written now, or not at all)."""
         with self._lock:
             if self._closed:
                 return
@@ -426,8 +452,23 @@ class Recording:
         if self._stream is not None:
             self._jobs.put(None)
             self._writer.join()
-            self._stream.flush()
-            self._stream.disconnect()
+            data = b""
+            try:
+                self._stream.flush()
+                if self._memory is not None:
+                    data = self._memory.drain_as_bytes()
+                self._stream.disconnect()
+            except RuntimeError as exc:  # rerun's file writer stopped: a full disk, a removed folder
+                self._failure = self._failure or exc
+            if self._memory is not None and self._failure is None and self.path is not None:
+
+                def write(fh: BinaryIO) -> None:
+                    fh.write(data)
+
+                try:
+                    write_atomically(self.path, write)
+                except OSError as exc:
+                    self._failure = exc
         self._raise_failure()
 
     def _submit(self, job: Callable[[], None]) -> None:
@@ -440,10 +481,15 @@ class Recording:
             raise RecordingError(f"the recording {self.path} is closed; nothing more can be logged to it")
         self._raise_failure()
 
+    def _check_logged(self, trial: int) -> None:
+        if not 1 <= trial <= self._trials:
+            raise RecordingError(f"trial {trial} was not logged; logged trials are 1..{self._trials}")
+
     def _raise_failure(self) -> None:
         if self._failure is not None:
+            kept = "nothing was written" if self._memory is not None else "it is readable up to the failure"
             raise RecordingError(
-                f"writing the recording {self.path} failed: {self._failure}"
+                f"writing the recording {self.path} failed ({kept}): {_reason(self._failure)}"
             ) from self._failure
 
     @property
@@ -471,6 +517,13 @@ class Recording:
         if shapes is None:
             shapes = self._shapes[result.variant] = _robot_shapes(result.bodies)
         self._notes[trial] = _TrialWriter(self._open_stream, trial, shapes).write(result, robustness)
+
+    def _write_robustness(self, trial: int, robustness: dict[str, Any]) -> None:
+        self._notes[trial] = _with_robustness(self._notes[trial], robustness)
+        _log_notes(self._open_stream, trial, self._notes[trial])
+        _log_history(self._open_stream, trial, "robustness", robustness)
+        line = f"trial {trial}: robustness walked {robustness.get('walked')} of {robustness.get('total')}"
+        _log_line(self._open_stream, "session/log", trial, line)
 
     def _write_accepted(self, trial: int, name: str) -> None:
         stamp = _dt.datetime.now().isoformat(timespec="seconds")
@@ -607,9 +660,9 @@ class _TrialWriter:
         """The trial's notes (verdict, robustness, parameters) and its session log line; the notes' text."""
         verdict = result.verdict
         text = f"## Trial {self.trial}\n\n### Verdict\n\n```\n{verdict.describe()}\n```\n"
+        text += f"{_PARAMETERS}{_params_markdown(result.gait.params)}\n"
         if robustness is not None:
-            text += f"\n### Robustness\n\n```json\n{json.dumps(robustness, indent=2)}\n```\n"
-        text += f"\n### Parameters\n\n{_params_markdown(result.gait.params)}\n"
+            text = _with_robustness(text, robustness)
         _log_notes(self.stream, self.trial, text)
         headline = "; ".join(line.strip() for line in verdict.describe().splitlines()[:2])
         level = "INFO" if verdict.walked else "WARN"
@@ -617,14 +670,39 @@ class _TrialWriter:
         return text
 
     def _history(self, result: SimResult, robustness: dict[str, Any] | None) -> None:
-        index = [rr.TimeColumn("trial", sequence=[self.trial])]
         groups = [("params", result.gait.params.to_dict()), ("metrics", result.verdict.to_dict())]
         if robustness is not None:
             groups.append(("robustness", robustness))
         for group, values in groups:
-            for name, value in _numeric_items(values):
-                column = _column(_SCALARS, pa.array([value], pa.float64()))
-                self.stream.send_columns(f"history/{group}/{name}", indexes=index, columns=[column])
+            _log_history(self.stream, self.trial, group, values)
+
+
+_PARAMETERS = "\n### Parameters\n\n"
+
+
+def _with_robustness(notes: str, robustness: dict[str, Any]) -> str:
+    """A trial's notes with the robustness section before its parameters."""
+    head, sep, tail = notes.partition(_PARAMETERS)
+    report = json.dumps(robustness, indent=2, ensure_ascii=False)
+    return f"{head}\n### Robustness\n\n```json\n{report}\n```\n{sep}{tail}"
+
+
+def _log_history(stream: rr.RecordingStream, trial: int, group: str, values: dict[str, Any]) -> None:
+    """One scalar per numeric entry of ``values`` under ``history/<group>/`` at ``trial``."""
+    index = [rr.TimeColumn("trial", sequence=[trial])]
+    for name, value in _numeric_items(values):
+        column = _column(_SCALARS, pa.array([value], pa.float64()))
+        stream.send_columns(f"history/{group}/{name}", indexes=index, columns=[column])
+
+
+def _reason(exc: BaseException) -> str:
+    """An OS error as its reason (``No space left on device``), anything else as its message."""
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror
+    text = str(exc)
+    if "shut down prematurely" in text:  # how rerun's file writer reports a failed write
+        return f"{text} (is the disk full or the folder gone?)"
+    return text
 
 
 def _log_deployment(stream: rr.RecordingStream, index: int, trial: int, log: DeployLog) -> None:
@@ -679,6 +757,56 @@ def _log_deployment(stream: rr.RecordingStream, index: int, trial: int, log: Dep
         f"deployment {index}: {summary}",
         "WARN" if log.outcome == "fault" else "INFO",
     )
+
+
+_FILE_HEADER = 12
+"""Bytes before the first message of an ``.rrd`` (RRF2): magic, version, options."""
+_MESSAGE_HEADER = struct.Struct("<QQ")
+"""Each message of an ``.rrd``: kind (0 = end of stream, then the footer) and payload length."""
+
+
+def _whole_messages(data: bytes) -> int:
+    """The length of the longest prefix of an ``.rrd`` that ends on a whole message (before the end
+    marker): where a writer killed mid-message tore the file."""
+    end = offset = _FILE_HEADER
+    while offset + _MESSAGE_HEADER.size <= len(data):
+        kind, length = _MESSAGE_HEADER.unpack_from(data, offset)
+        offset += _MESSAGE_HEADER.size + length
+        if kind == 0 or offset > len(data):
+            break
+        end = offset
+    return end
+
+
+def read_recording(path: Path | str) -> ChunkStore:
+    """Every chunk of a recording, in memory (``store.stream().to_chunks()``); FileFormatError if
+    it is not one.
+
+    A session is streamed to its file, so a writer killed at a bad moment (kill -9, power loss) tears
+    the last message: rerun's reader refuses such a file whole. It is then read up to the tear — the
+    last whole message — which holds every trial flushed before it (issue 14).
+    """
+    path = Path(path)
+    try:
+        return _collect(path)
+    except (RuntimeError, ValueError) as exc:
+        data = path.read_bytes()
+        end = _whole_messages(data) if data.startswith(_RRD_MAGIC) else 0
+        if end <= _FILE_HEADER or end >= len(data):
+            raise FileFormatError(f"{path} is not a readable rerun recording: {exc}") from exc
+        with tempfile.TemporaryDirectory() as folder:
+            whole = Path(folder) / path.name
+            whole.write_bytes(data[:end])
+            try:
+                return _collect(whole)
+            except (RuntimeError, ValueError) as again:
+                raise FileFormatError(f"{path} is not a readable rerun recording: {again}") from exc
+
+
+def _collect(path: Path) -> ChunkStore:
+    with warnings.catch_warnings():  # a session killed before close has no footer: scanned instead
+        warnings.filterwarnings("ignore", message=".*no footer.*")
+        return RrdReader(path).stream().collect()
 
 
 def _has_display() -> bool:

@@ -4,11 +4,12 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
 
 * GUI callbacks only read controls and hand a :class:`~tuner.ui.trials.Request` to the worker.
 * The nominal worker (:class:`~tuner.ui.worker.LatestWorker`, debounced, newest wins) plans and
-  simulates (:meth:`tuner.evaluation.Evaluator.nominal`), shows the verdict, publishes the trial to the
-  presenter and hands it to the robustness worker, which runs the perturbation set
-  (:meth:`~tuner.evaluation.Evaluator.robustness`) in a low-priority child process
-  (:mod:`tuner.sim.variant_runner`; stopped when superseded) and then logs the trial to the session
-  recording, with its report if it finished — so every trial is recorded once, in order.
+  simulates (:meth:`tuner.evaluation.Evaluator.nominal`), logs the trial to the session recording and
+  waits until it is in the file (so the trial on screen survives a crash), shows the verdict,
+  publishes the trial to the presenter and hands it to the robustness worker, which runs the
+  perturbation set (:meth:`~tuner.evaluation.Evaluator.robustness`) in a low-priority child process
+  (:mod:`tuner.sim.variant_runner`; stopped when superseded) and adds the report to the trial's entry
+  in the recording when the set finished — so every shown trial is recorded once, in order.
 * The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scene and
   the charts, paced at 50 Hz while playing.
 * The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import functools
 import signal
 import threading
 import time
@@ -33,7 +35,8 @@ import viser
 
 from tuner.errors import TunerError
 from tuner.evaluation import EvaluationCancelled, Evaluator
-from tuner.gait import Gait
+from tuner.gait import Gait, GaitParams
+from tuner.recording import Recording
 from tuner.sim import BodyPoses, RobustnessReport
 from tuner.sim.model import BodyGeometry
 from tuner.ui import panels, scene, trials
@@ -97,14 +100,12 @@ class TunerApp:
         self,
         server: viser.ViserServer,
         gaits_dir: Path,
-        recording=None,
+        recording: Recording | None = None,
         *,
         pipeline: Pipeline | None = None,
-        initial_params=None,
+        initial_params: GaitParams | None = None,
         debounce: float = 0.15,
     ) -> None:
-        from tuner.gait import GaitParams
-
         self.server = server
         self.gaits_dir = Path(gaits_dir)
         self.recording = recording
@@ -112,10 +113,7 @@ class TunerApp:
         self.params_cls = GaitParams
         self.defaults = initial_params if initial_params is not None else GaitParams()
         self.history = TrialHistory()
-        self._recording_on = bool(getattr(recording, "enabled", False))
-        self._log_lock = threading.Lock()
-        self._unlogged: dict[int, Trial] = {}
-        self._recorded: dict[int, int] = {}
+        self._recording_on = recording is not None and recording.enabled
         self.current: Trial | None = None
         self._lock = threading.Lock()
         self._help = panels.load_help()
@@ -239,7 +237,7 @@ class TunerApp:
             gui.add_markdown(f"Recording: `{rec_path}`" if rec_path else "Recording: off")
             self.history_folder = gui.add_folder("History")
         self._history_buttons: list[viser.GuiButtonHandle] = []
-        self.accept_button.on_click(lambda _e: self.accept(self.gait_name.value))
+        self.accept_button.on_click(self._accept_clicked)
         self.load_button.on_click(lambda _e: self.load(self.saved.value))
 
     def _build_help(self) -> None:
@@ -289,6 +287,7 @@ class TunerApp:
         return Trial.of(self.history.next_index(), evaluation, planned, request.source)
 
     def _show_trial(self, _generation: int, _request: Request, trial: Trial) -> None:
+        trial, unrecorded = self._record(trial)
         self.history.add(trial)
         with self._lock:
             self.current = trial
@@ -296,7 +295,7 @@ class TunerApp:
         if trial.error:
             self._message(f"**Trial #{trial.index} failed:** {trial.error}")
         else:
-            self._message(None)
+            self._message(unrecorded)
         # the verdict goes out on its own first; the heavier scene and chart data follow a moment later,
         # so the browser renders the verdict without waiting for them (benchmarks/bench_ui.py)
         self.server.flush()
@@ -304,10 +303,20 @@ class TunerApp:
             self.presenter.publish(trial, delay=VERDICT_FIRST)
         self._add_history_button(trial)
         if trial.result is not None:
-            if self._recording_on:
-                with self._log_lock:
-                    self._unlogged[trial.index] = trial
             self.robust_worker.submit(trial)
+
+    def _record(self, trial: Trial) -> tuple[Trial, str | None]:
+        """Log a simulated trial to the session recording and wait until it is in the file, so the
+        trial on screen survives a crash (issue 14); the trial with its recording index, and the
+        message to show when it could not be recorded."""
+        if self.recording is None or not self._recording_on or trial.result is None:
+            return trial, None
+        try:
+            index = self.recording.log_trial(trial.result)
+            self.recording.flush()
+        except TunerError as exc:
+            return trial, f"**Not recorded:** {exc}"
+        return dataclasses.replace(trial, recording_index=index), None
 
     def _show_failure(self, _generation: int, request: Request, exc: BaseException) -> None:
         self._message(f"**Simulation failed:** {type(exc).__name__}: {exc}")
@@ -316,40 +325,28 @@ class TunerApp:
     def _robustness(self, trial: Trial, token: CancelToken) -> RobustnessReport | None:
         """Walked k of N over the perturbation set; None if a newer trial superseded it meanwhile.
 
-        The trial is logged to the recording here, with its robustness report when the set finished
-        (without it when superseded), so every trial is recorded once and in order.
+        A finished report is added to the trial's entry in the session recording.
         """
-        report = None
-        try:
-            if trial.gait is None or trial.verdict is None:
-                return None
-
-            def progress(k: int, n: int) -> None:
-                self.status.content = f"Running the perturbation set… {k}/{n}"
-
-            try:
-                report = self.pipeline.evaluator.robustness(
-                    trial.gait, trial.verdict, cancelled=token.stale, on_progress=progress
-                )
-            except EvaluationCancelled:
-                return None
-            return None if token.stale() else report
-        finally:
-            self._log(trial.index, None if report is None else report.to_dict())
-
-    def _log(self, index: int, robustness: dict | None = None) -> int | None:
-        """Log every not yet logged trial up to ``index`` (older ones without robustness), in order;
-        the recording's index of trial ``index`` (None when not recording or not simulated)."""
-        if not self._recording_on:
+        if trial.gait is None or trial.verdict is None:
             return None
-        with self._log_lock:
-            for k in sorted(k for k in self._unlogged if k <= index):
-                trial = self._unlogged.pop(k)
-                self._recorded[k] = self.recording.log_trial(
-                    trial.result, robustness=robustness if k == index else None
-                )
-                self.history.update(k, recording_index=self._recorded[k])
-            return self._recorded.get(index)
+
+        def progress(k: int, n: int) -> None:
+            self.status.content = f"Running the perturbation set… {k}/{n}"
+
+        try:
+            report = self.pipeline.evaluator.robustness(
+                trial.gait, trial.verdict, cancelled=token.stale, on_progress=progress
+            )
+        except EvaluationCancelled:
+            return None
+        if token.stale():
+            return None
+        if self.recording is not None and trial.recording_index is not None:
+            try:
+                self.recording.log_robustness(trial.recording_index, report.to_dict())
+            except TunerError as exc:
+                self._message(f"**Robustness of trial #{trial.index} not recorded:** {exc}")
+        return report
 
     def _show_robustness(self, _generation: int, trial: Trial, report: RobustnessReport | None) -> None:
         if report is None:
@@ -389,7 +386,7 @@ class TunerApp:
             button = self.server.gui.add_button(
                 trial.label(), order=-trial.index, hint="Restore this trial's parameters and replay it."
             )
-        button.on_click(lambda _e, index=trial.index: self.restore(index))
+        button.on_click(functools.partial(self._restore_clicked, trial.index))
         self._history_buttons.append(button)
         while len(self._history_buttons) > HISTORY_BUTTONS:
             self._history_buttons.pop(0).remove()
@@ -439,20 +436,29 @@ class TunerApp:
             kind = "" if isinstance(exc, TunerError) else f"{type(exc).__name__}: "
             self._message(f"**Not saved:** {kind}{exc}")
             return None
-        recorded = self._log(trial.index)
-        if recorded is not None:
-            self.recording.mark_accepted(recorded, path.stem)
+        note = ""
+        if self.recording is not None and trial.recording_index is not None:
+            try:
+                self.recording.mark_accepted(trial.recording_index, path.stem)
+            except TunerError as exc:
+                note = f" (not marked in the recording: {exc})"
         self.history.update(trial.index, accepted_as=path.stem)
         self._refresh_saved(path.stem)
-        self._message(f"Saved trial #{trial.index} to `{path}`.")
+        self._message(f"Saved trial #{trial.index} to `{path}`{note}.")
         return path
+
+    def _restore_clicked(self, index: int, _event: viser.GuiEvent) -> None:
+        self.restore(index)
+
+    def _accept_clicked(self, _event: viser.GuiEvent) -> None:
+        self.accept(self.gait_name.value)
 
     def _refresh_saved(self, select: str | None = None) -> None:
         names = trials.list_saved(self.gaits_dir)
         if not names:
             return
         self.saved.options = tuple(names)
-        self.saved.value = select if select in names else names[0]
+        self.saved.value = select if select in names else names[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         self.saved.disabled = False
         self.load_button.disabled = False
         self.deploy.refresh_gaits(select)
@@ -506,7 +512,7 @@ class TunerApp:
 
     def _apply(self, trial: Trial | None) -> None:
         """Presenter thread: install a trial's replays, static overlays and chart data."""
-        if trial is not None:
+        if trial is not None and trial.gait is not None:
             replays = {}
             if trial.result is not None:
                 replays["simulated"] = Replay(trial.gait, "simulated", result=trial.result)
@@ -533,7 +539,7 @@ class TunerApp:
         now = time.perf_counter()
         if not playing or now - self._last_scrub >= SCRUBBER_PERIOD:
             self._last_scrub = now
-            self.scrubber.value = round(t / 0.008) * 0.008
+            self.scrubber.value = round(t / 0.008) * 0.008  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def wait_idle(self, timeout: float = 60.0) -> bool:
@@ -554,8 +560,6 @@ class TunerApp:
         self.robust_worker.close()
         self.presenter.close()
         self.pipeline.evaluator.close()
-        if self._unlogged:
-            self._log(max(self._unlogged))
 
 
 def _recording_path(recording) -> Path | None:

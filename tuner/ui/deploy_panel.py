@@ -206,9 +206,12 @@ class DeployPanel:
         self.ports.on_update(self._port_picked)
         self.refresh_ports_button.on_click(lambda _e: self.refresh_ports())
         self.port.on_update(lambda _e: self._redraw())
-        self.connect_button.on_click(lambda _e: self.connect())
+        self.connect_button.on_click(self._connect_clicked)
         self.disconnect_button.on_click(lambda _e: self.disconnect())
         self.deploy_button.on_click(self._deploy_clicked)
+
+    def _connect_clicked(self, _event: viser.GuiEvent) -> None:
+        self.connect()
 
     # -- lists ---------------------------------------------------------------------------------------
     def refresh_ports(self) -> None:
@@ -219,20 +222,20 @@ class DeployPanel:
             found = []
             self._say(f"Could not list serial ports: {_problem(exc)}")
         self.ports.options = tuple(found) or (NO_PORTS,)
-        self.ports.value = self.ports.options[0]
+        self.ports.value = self.ports.options[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         if found and not self.port.value.strip():
-            self.port.value = found[0]
+            self.port.value = found[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         self._redraw()
 
     def _port_picked(self, event) -> None:
         if event.client_id is not None and self.ports.value != NO_PORTS:
-            self.port.value = self.ports.value
+            self.port.value = self.ports.value  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
 
     def refresh_gaits(self, select: str | None = None) -> None:
         """List the accepted gaits (newest first) and choose ``select`` or the newest."""
         names = trials.list_saved(self.gaits_dir)
         self.gait.options = tuple(names) or (NO_GAITS,)
-        self.gait.value = select if select in names else self.gait.options[0]
+        self.gait.value = select if select in names else self.gait.options[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         self._redraw()
 
     # -- connect / disconnect ------------------------------------------------------------------------
@@ -372,7 +375,7 @@ class DeployPanel:
             self._threads.append(monitor)
             monitor.start()
         self._say(None)
-        self.stream_progress.value = 0.0
+        self.stream_progress.value = 0.0  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         self.strip_status.content = f"**Deploying {deployment.frames.name}:** {deployment.status}"
         self._redraw()
         return True
@@ -389,7 +392,7 @@ class DeployPanel:
         """Monitor thread: mirror status and progress; at the end show the outcome and record it."""
         name = deployment.frames.name
         while not deployment.wait(POLL_PERIOD):
-            self.stream_progress.value = round(100.0 * deployment.progress, 1)
+            self.stream_progress.value = round(100.0 * deployment.progress, 1)  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
             self.strip_status.content = f"**Deploying {name}:** {deployment.status}"
         log = deployment.log
         logged = self._record(log)
@@ -425,7 +428,7 @@ class DeployPanel:
             self.stop_button.disabled = not streaming
             self.stream_progress.visible = streaming
             self.strip_status.visible = connected or streaming
-            if connected and not streaming:
+            if self.robot is not None and not streaming:
                 self.strip_status.content = (
                     f"Robot on `{self.robot.port}`, nothing streaming ({self._last_outcome})."
                 )

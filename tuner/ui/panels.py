@@ -320,9 +320,10 @@ class Controls:
             for name, handle in self.handles.items():
                 spec = self.specs[name]
                 value = spec.to_display(getattr(params, name))
-                if spec.is_slider:  # widen rather than clamp: the next change must not alter it
+                # a slider widens rather than clamps: the next change must not alter the value
+                if isinstance(handle, viser.GuiSliderHandle):
                     handle.min, handle.max = min(handle.min, value), max(handle.max, value)
-                handle.value = value
+                handle.value = value  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         finally:
             self._quiet.on = False
 

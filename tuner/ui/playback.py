@@ -15,6 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import numpy as np
 
@@ -200,7 +201,11 @@ class PlaybackClock:
         self.t = min(max(float(t), 0.0), self.duration)
 
 
-class Presenter:
+T = TypeVar("T")
+"""What the presenter installs (the UI's trials)."""
+
+
+class Presenter(Generic[T]):
     """The paced thread that draws: new trial → static overlays and plots; each tick → one frame.
 
     ``draw(t)`` draws the current replay at time t; ``apply(item)`` installs a published item (called in
@@ -212,7 +217,7 @@ class Presenter:
         self,
         clock: PlaybackClock,
         draw: Callable[[float], None],
-        apply: Callable[[object], None],
+        apply: Callable[[T], None],
         on_tick: Callable[[float, bool], None],
         rate: float = FRAME_RATE,
     ) -> None:
@@ -222,18 +227,18 @@ class Presenter:
         self.lock = threading.Lock()
         self._wake = threading.Event()
         self._stop = threading.Event()
-        self._pending: list[object] = []
+        self._pending: list[tuple[T, float]] = []
         self._dirty = True
         self.hold = False
         """Freeze the replay (no clock, no frames) — set while a new trial is computed, so the browser
         stops rendering and the simulation gets the CPU (2 cores: SwiftShader alone takes one)."""
-        self.sent = deque(maxlen=2000)
+        self.sent: deque[float] = deque(maxlen=2000)
         """perf_counter() of every frame drawn (for the cadence benchmark)."""
         self.errors: deque[str] = deque(maxlen=20)
         self._thread = threading.Thread(target=self._loop, name="presenter", daemon=True)
         self._thread.start()
 
-    def publish(self, item: object, delay: float = 0.0) -> None:
+    def publish(self, item: T, delay: float = 0.0) -> None:
         """Hand over an item for ``apply`` after ``delay`` seconds (the newest pending item wins)."""
         with self.lock:
             self._pending = [(item, time.perf_counter() + delay)]

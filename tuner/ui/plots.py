@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import threading
 import time
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import viser
@@ -21,6 +22,10 @@ import viser.uplot as uplot
 from tuner import darwin
 from tuner.ui.playback import measured_support_bounds, planned_support_bounds
 
+if TYPE_CHECKING:
+    from tuner.gait import Gait
+    from tuner.sim import SimResult
+
 MAX_POINTS = 500
 """Samples per chart (the walk is decimated to at most this many); count."""
 CURSOR_PERIOD = 0.3
@@ -28,14 +33,14 @@ CURSOR_PERIOD = 0.3
 DEFAULT_JOINT = "r_hip_roll"
 
 _PHASE = "phase"
-_HIDDEN_SCALE = {"auto": False, "range": (0.0, 1.0)}
-_X_SCALE = {"time": False, "auto": True}
+_HIDDEN_SCALE: uplot.Scale = {"auto": False, "range": (0.0, 1.0)}
+_X_SCALE: uplot.Scale = {"time": False, "auto": True}
 
 
 def _series(
-    label: str, stroke: str, width: float = 1.5, dash: tuple[float, ...] | None = None, **extra
+    label: str, stroke: str, width: float = 1.5, dash: tuple[float, ...] | None = None, scale: str = "y"
 ) -> uplot.Series:
-    s = uplot.Series(label=label, stroke=stroke, width=width, **extra)
+    s = uplot.Series(label=label, stroke=stroke, width=width, scale=scale)
     if dash is not None:
         s["dash"] = dash
     return s
@@ -69,7 +74,7 @@ class Plots:
         self._server = server
         ds, now = _phase_series()
         legend = uplot.Legend(live=False)
-        common = dict(
+        common: dict[str, Any] = dict(
             scales={"x": _X_SCALE, "y": {"auto": True}, _PHASE: _HIDDEN_SCALE}, height=190, legend=legend
         )
         empty1 = np.zeros(2)
@@ -133,7 +138,7 @@ class Plots:
         """The presenter thread and the joint dropdown's callback both write the charts."""
         self._t = np.zeros(0)
         self._base: dict[str, tuple[np.ndarray, ...]] = {}
-        self._trial = None
+        self._trial: tuple[Gait, SimResult, int] | None = None
         self._last_cursor = 0.0
         self._cursor_index = -1
 
