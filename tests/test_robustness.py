@@ -4,6 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 import sim_gaits
@@ -80,8 +86,6 @@ def test_a_nominal_run_of_another_variant_is_refused() -> None:
 
 
 def test_child_process_runner_matches_in_process_simulation_and_stops_when_cancelled() -> None:
-    import time
-
     from tuner.sim import simulate
     from tuner.sim.variant_runner import ChildProcessRunner
 
@@ -116,3 +120,46 @@ def test_pool_runner_stops_at_the_first_failure_and_reports_progress() -> None:
     assert PoolRunner(2)(gait, variants, cancelled=lambda: True) is None
     with pytest.raises(ParameterError):
         PoolRunner(0)
+
+
+def _state(pid: int) -> str:
+    """The process state letter (R, S, Z, …) of ``pid``, or "gone"."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            return next(line.split()[1] for line in fh if line.startswith("State:"))
+    except FileNotFoundError:
+        return "gone"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_parent_leaves_no_child_behind() -> None:
+    """Issue 14: after ``kill -9`` of serve the perturbation child kept simulating, orphaned."""
+    parent = (
+        "import dataclasses\n"
+        "from tuner.gait import GaitParams, plan\n"
+        "from tuner.sim import perturbation_set\n"
+        "from tuner.sim.variant_runner import ChildProcessRunner\n"
+        "gait = plan(dataclasses.replace(GaitParams(), num_steps=6))\n"
+        "runner = ChildProcessRunner()\n"
+        "runner.start()\n"
+        "print(runner._proc.pid, flush=True)\n"
+        "runner(gait, list(perturbation_set()[1:]) * 3)\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True, env=env)
+    child = int(proc.stdout.readline())
+    try:
+        deadline = time.monotonic() + 20
+        while _state(child) != "R" and time.monotonic() < deadline:  # simulating, not waiting
+            time.sleep(0.02)
+        time.sleep(0.3)
+        assert _state(child) in ("R", "S")
+        proc.kill()  # SIGKILL: the parent cannot tell the child anything
+        proc.wait()
+        deadline = time.monotonic() + 2.0
+        while _state(child) not in ("gone", "Z") and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert _state(child) in ("gone", "Z"), "the child outlived its parent"
+    finally:
+        if _state(child) not in ("gone", "Z"):
+            os.kill(child, signal.SIGKILL)

@@ -147,14 +147,28 @@ class ChildProcessRunner:
                 proc.wait()
 
 
+def _exit_when_orphaned(fd: int) -> None:
+    """Watchdog thread of the child: end the process when the parent's end of the request pipe ``fd``
+    closes (the parent exited or was killed). Waiting for the next read instead would let an orphan
+    finish its simulation first (seconds at the lowest priority) and die on a broken pipe."""
+    poller = select.poll()
+    poller.register(fd, select.POLLHUP | select.POLLERR)
+    while True:
+        for _fd, events in poller.poll():  # blocks, without the interpreter lock, until a hangup
+            if events & (select.POLLHUP | select.POLLERR | select.POLLNVAL):
+                os._exit(0)
+
+
 def _child() -> None:
     """The child: read (gait, variant, planned torque peak) frames, answer ("ok", verdict) or ("error", text).
 
     It ignores Ctrl-C (the terminal sends it to the whole process group) and exits when the parent
-    closes the pipe — or dies, which closes it too.
+    closes the pipe — or dies, which closes it too: at once, even in the middle of a simulation
+    (:func:`_exit_when_orphaned`), so a ``kill -9`` of the server leaves no child behind.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.nice(19)
+    threading.Thread(target=_exit_when_orphaned, args=(0,), name="orphan-watch", daemon=True).start()
     from tuner.sim import load_model, simulate
     from tuner.sim.model import ModelVariant
 
