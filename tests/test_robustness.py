@@ -17,7 +17,7 @@ import sim_gaits
 from tuner.errors import ParameterError
 from tuner.gait import GaitParams, plan
 from tuner.sim.model import ModelVariant
-from tuner.sim.robustness import PoolRunner, evaluate_robustness, perturbation_set
+from tuner.sim.robustness import PoolRunner, evaluate_robustness, perturbation_set, run_variants
 
 
 def test_default_perturbation_set_is_nominal_plus_eight_combinations() -> None:
@@ -93,12 +93,12 @@ def test_child_process_runner_matches_in_process_simulation_and_stops_when_cance
     variant = perturbation_set()[1]
     runner = ChildProcessRunner()
     try:
-        verdicts = runner(gait, [variant])
+        verdicts = run_variants(runner, gait, [variant])
         assert verdicts == [simulate(gait, variant).verdict]
         t0 = time.monotonic()
-        assert runner(gait, [variant] * 4, cancelled=lambda: time.monotonic() - t0 > 0.05) is None
-        assert runner.restarts == 1
-        assert runner(gait, [variant]) == verdicts, "a fresh child takes over"
+        late = run_variants(runner, gait, [variant] * 4, cancelled=lambda: time.monotonic() - t0 > 0.05)
+        assert late is None and runner.restarts == 1
+        assert run_variants(runner, gait, [variant]) == verdicts, "a fresh child takes over"
     finally:
         runner.close()
     assert runner._proc is None
@@ -112,12 +112,16 @@ def test_pool_runner_stops_at_the_first_failure_and_reports_progress() -> None:
     seen: list[tuple[int, int]] = []
     for workers in (1, 2):
         seen.clear()
-        verdicts = PoolRunner(workers)(
-            gait, variants, stop_at_first_failure=True, on_progress=lambda k, n: seen.append((k, n))
+        verdicts = run_variants(
+            PoolRunner(workers),
+            gait,
+            variants,
+            stop_at_first_failure=True,
+            on_progress=lambda k, n: seen.append((k, n)),
         )
         assert verdicts is not None and len(verdicts) == 1 and not verdicts[0].walked
         assert seen == [(1, 3)]
-    assert PoolRunner(2)(gait, variants, cancelled=lambda: True) is None
+    assert run_variants(PoolRunner(2), gait, variants, cancelled=lambda: True) is None
     with pytest.raises(ParameterError):
         PoolRunner(0)
 
@@ -143,7 +147,7 @@ def test_a_killed_parent_leaves_no_child_behind() -> None:
         "runner = ChildProcessRunner()\n"
         "runner.start()\n"
         "print(runner._proc.pid, flush=True)\n"
-        "runner(gait, list(perturbation_set()[1:]) * 3)\n"
+        "list(runner.verdicts(gait, list(perturbation_set()[1:]) * 3, None, lambda: False))\n"
     )
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True, env=env)

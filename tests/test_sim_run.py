@@ -204,21 +204,14 @@ def test_simulated_time_is_the_planned_time_for_every_sample_time(ts) -> None:
 
 
 def _sliced(gait, rows: slice):
-    arrays = {name: getattr(gait, name)[rows] for name in _SAMPLE_FIELDS}
+    """``gait`` with only ``rows`` of every per-sample array (the (n, …) ones, not the footprints)."""
+    n = len(gait.t)
+    arrays = {
+        f.name: getattr(gait, f.name)[rows]
+        for f in dataclasses.fields(gait)
+        if isinstance(getattr(gait, f.name), np.ndarray) and len(getattr(gait, f.name)) == n
+    }
     return dataclasses.replace(gait, **arrays)
-
-
-_SAMPLE_FIELDS = (
-    "t",
-    "q",
-    "com",
-    "zmp_ref",
-    "zmp_plan",
-    "left_ankle",
-    "right_ankle",
-    "stance",
-    "double_support",
-)
 
 
 def _not_gaits():

@@ -201,16 +201,12 @@ class Counting:
             return fake_plan(p, self.plan_delay)
 
         class Runner:
-            def __call__(self, g, variants, *, cancelled=None, on_progress=None, **_ignored):
-                verdicts = []
+            def verdicts(self, g, variants, _planned_torque_peak, cancelled):
                 for _variant in variants:
-                    if cancelled is not None and cancelled():
-                        return None
+                    if cancelled():
+                        return
                     counting.robust += 1
-                    verdicts.append(fake_simulate(g, counting.sim_delay).verdict)
-                    if on_progress is not None:
-                        on_progress(len(verdicts), len(variants))
-                return verdicts
+                    yield fake_simulate(g, counting.sim_delay).verdict
 
             def start(self) -> None:
                 pass

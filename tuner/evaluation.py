@@ -36,6 +36,7 @@ from tuner.sim.robustness import (
     RobustnessReport,
     VariantRunner,
     perturbation_set,
+    run_variants,
 )
 from tuner.sim.run import SimResult
 
@@ -163,7 +164,8 @@ class Evaluator:
         """
         variants = self.perturbation_set(self.variant)
         rest = variants[1:]
-        verdicts = self.runner(
+        verdicts = run_variants(
+            self.runner,
             gait,
             rest,
             planned_torque_peak=nominal.peak_torque_frac_planned,

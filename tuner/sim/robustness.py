@@ -13,7 +13,7 @@ from __future__ import annotations
 import itertools
 import multiprocessing
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Generator, Sequence
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -142,30 +142,63 @@ POLL = 0.05
 
 
 class VariantRunner(Protocol):
-    """Runs one gait on model variants: ``runner(gait, variants, ...)`` -> their verdicts in order.
+    """Runs one gait on model variants, one verdict at a time (:func:`run_variants` drives it).
 
-    Returns None once ``cancelled()`` is true (nothing partial). With ``stop_at_first_failure`` it
-    returns the verdicts up to and including the first that did not walk (a prefix of ``variants``).
     Two implementations: :class:`PoolRunner` (this process and forked workers: the CLI, tools) and
     :class:`tuner.sim.variant_runner.ChildProcessRunner` (a low-priority child: the web server).
     """
 
-    def __call__(
+    def verdicts(
         self,
         gait: Gait,
         variants: Sequence[ModelVariant],
-        *,
-        planned_torque_peak: float | None = None,
-        cancelled: Cancelled | None = None,
-        on_progress: Progress | None = None,
-        stop_at_first_failure: bool = False,
-    ) -> list[Verdict] | None: ...
+        planned_torque_peak: float | None,
+        cancelled: Cancelled,
+    ) -> Generator[Verdict, None, None]:
+        """The verdicts of ``gait`` on ``variants``, in order; ends early once ``cancelled()``. Closing
+        the generator stops the work in flight (the consumer stops after a failure)."""
+        ...
 
     def start(self) -> None:
         """Start background resources early (a no-op where there are none)."""
 
     def close(self) -> None:
         """Release background resources."""
+
+
+def run_variants(
+    runner: VariantRunner,
+    gait: Gait,
+    variants: Sequence[ModelVariant],
+    *,
+    planned_torque_peak: float | None = None,
+    cancelled: Cancelled | None = None,
+    on_progress: Progress | None = None,
+    stop_at_first_failure: bool = False,
+) -> list[Verdict] | None:
+    """The verdicts of ``gait`` on ``variants`` in order, or None once ``cancelled()`` (nothing partial).
+
+    ``on_progress(done, total)`` after each run; with ``stop_at_first_failure`` the verdicts end with
+    the first that did not walk (a prefix of ``variants``). ``planned_torque_peak`` is the nominal
+    run's (it hardly depends on the variant, and costs an inverse dynamics pass per run).
+    """
+    cancelled = cancelled or _never
+    verdicts: list[Verdict] = []
+    stream = runner.verdicts(gait, variants, planned_torque_peak, cancelled)
+    try:
+        for verdict in stream:
+            verdicts.append(verdict)
+            if on_progress is not None:
+                on_progress(len(verdicts), len(variants))
+            if stop_at_first_failure and not verdict.walked:
+                break
+    finally:
+        stream.close()
+    return None if cancelled() else verdicts
+
+
+def _never() -> bool:
+    return False
 
 
 def _verdict(job: tuple[Gait, ModelVariant, float | None]) -> Verdict:
@@ -197,30 +230,21 @@ class PoolRunner:
     def close(self) -> None:
         """Nothing to release."""
 
-    def __call__(
+    def verdicts(
         self,
         gait: Gait,
         variants: Sequence[ModelVariant],
-        *,
-        planned_torque_peak: float | None = None,
-        cancelled: Cancelled | None = None,
-        on_progress: Progress | None = None,
-        stop_at_first_failure: bool = False,
-    ) -> list[Verdict] | None:
-        cancelled = cancelled or (lambda: False)
+        planned_torque_peak: float | None,
+        cancelled: Cancelled,
+    ) -> Generator[Verdict, None, None]:
         jobs = [(gait, v, planned_torque_peak) for v in variants]
         n_workers = min(self.workers or os.cpu_count() or 1, len(jobs))
-        verdicts: list[Verdict] = []
         if n_workers <= 1 or not gait.buildable:
             for job in jobs:
                 if cancelled():
-                    return None
-                verdicts.append(_verdict(job))
-                if on_progress is not None:
-                    on_progress(len(verdicts), len(jobs))
-                if stop_at_first_failure and not verdicts[-1].walked:
-                    break
-            return None if cancelled() else verdicts
+                    return
+                yield _verdict(job)
+            return
         for variant in variants:
             robot_for(variant)
         pool = multiprocessing.get_context("fork").Pool(n_workers)
@@ -229,17 +253,12 @@ class PoolRunner:
             for result in pending:
                 while not result.ready():
                     if cancelled():
-                        return None
+                        return
                     result.wait(POLL)
-                verdicts.append(result.get())
-                if on_progress is not None:
-                    on_progress(len(verdicts), len(jobs))
-                if stop_at_first_failure and not verdicts[-1].walked:
-                    break
+                yield result.get()
         finally:
             pool.terminate()
             pool.join()
-        return None if cancelled() else verdicts
 
 
 def evaluate_robustness(
@@ -267,6 +286,7 @@ def evaluate_robustness(
     first = nominal if nominal is not None else simulate(gait, variants[0])
     if on_nominal is not None:
         on_nominal(first)
-    others = runner(gait, variants[1:], planned_torque_peak=first.verdict.peak_torque_frac_planned)
+    peak = first.verdict.peak_torque_frac_planned
+    others = run_variants(runner, gait, variants[1:], planned_torque_peak=peak)
     assert others is not None  # never cancelled
     return RobustnessReport(variants=tuple(variants), verdicts=(first.verdict, *others))

@@ -23,11 +23,11 @@ import struct
 import subprocess
 import sys
 import threading
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from tuner.sim.robustness import POLL, Cancelled, Progress
+from tuner.sim.robustness import POLL, Cancelled
 
 if TYPE_CHECKING:
     from tuner.gait import Gait
@@ -87,21 +87,16 @@ class ChildProcessRunner:
                     bufsize=0,
                 )
 
-    def __call__(
+    def verdicts(
         self,
         gait: Gait,
         variants: Sequence[ModelVariant],
-        *,
-        planned_torque_peak: float | None = None,
-        cancelled: Cancelled | None = None,
-        on_progress: Progress | None = None,
-        stop_at_first_failure: bool = False,
-    ) -> list[Verdict] | None:
-        cancelled = cancelled or (lambda: False)
-        verdicts: list[Verdict] = []
+        planned_torque_peak: float | None,
+        cancelled: Cancelled,
+    ) -> Generator[Verdict, None, None]:
         for variant in variants:
             if cancelled():
-                return None
+                return
             self.start()
             proc = self._proc
             assert proc is not None and proc.stdin is not None and proc.stdout is not None
@@ -110,7 +105,7 @@ class ChildProcessRunner:
                 while not select.select([proc.stdout], [], [], POLL)[0]:
                     if cancelled():
                         self._kill(proc)
-                        return None
+                        return
                     if proc.poll() is not None:
                         break
                 status, value = _read(proc.stdout)
@@ -119,12 +114,7 @@ class ChildProcessRunner:
                 raise RobustnessChildError(f"the robustness process died ({exc})") from exc
             if status != "ok":
                 raise RobustnessChildError(value)
-            verdicts.append(value)
-            if on_progress is not None:
-                on_progress(len(verdicts), len(variants))
-            if stop_at_first_failure and not value.walked:
-                break
-        return verdicts
+            yield value
 
     def _kill(self, proc: subprocess.Popen[bytes]) -> None:
         """Kill a child whose work was superseded; the next run starts a fresh one (not now: the new
