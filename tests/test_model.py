@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import math
 import subprocess
 import sys
@@ -12,8 +13,9 @@ import pytest
 
 from tuner import darwin
 from tuner.errors import ParameterError
+from tuner.profile import LATERAL_IDS, SAGITTAL_IDS, RobotProfile
 from tuner.sim import model as sim_model
-from tuner.sim.model import ModelVariant, ServoParams, body_geometry, load_model
+from tuner.sim.model import ModelVariant, body_geometry, load_model
 
 G = 9.81
 
@@ -93,17 +95,35 @@ def test_robot_file_loads_alone() -> None:
     assert robot.nu == darwin.NUM_JOINTS
 
 
-def test_xml_servo_figures_are_the_nominal_servo_params() -> None:
-    """The viewer (raw XML) and the simulation (load_model) see the same nominal servo."""
+def test_xml_servo_figures_are_the_shipped_profile() -> None:
+    """The viewer (raw XML) and the simulation (load_model of the default profile) see the same servos."""
     raw = mujoco.MjModel.from_xml_path(str(sim_model.SCENE_XML))
-    servo = ServoParams()
+    servo = RobotProfile.default().servo_arrays()
     dofs = sim_model.joint_dof_adr(raw)
-    np.testing.assert_allclose(raw.actuator_gainprm[:, 0], servo.kp)
-    np.testing.assert_allclose(raw.actuator_biasprm[:, 1], -servo.kp)
-    np.testing.assert_allclose(raw.actuator_forcerange, [[-servo.force_limit, servo.force_limit]] * 20)
-    np.testing.assert_allclose(raw.dof_damping[dofs], servo.damping)
-    np.testing.assert_allclose(raw.dof_armature[dofs], servo.armature)
-    np.testing.assert_allclose(raw.dof_frictionloss[dofs], servo.frictionloss)
+    close = {"rtol": 1e-3}
+    np.testing.assert_allclose(raw.actuator_gainprm[:, 0], servo["kp"], **close)
+    np.testing.assert_allclose(raw.actuator_biasprm[:, 1], -servo["kp"], **close)
+    np.testing.assert_allclose(raw.actuator_forcerange[:, 1], servo["force_limit"], **close)
+    np.testing.assert_allclose(raw.actuator_forcerange[:, 0], -servo["force_limit"], **close)
+    np.testing.assert_allclose(raw.dof_damping[dofs], servo["damping"], **close)
+    np.testing.assert_allclose(raw.dof_armature[dofs], servo["armature"], **close)
+    np.testing.assert_allclose(raw.dof_frictionloss[dofs], servo["frictionloss"], **close)
+    torso = raw.body(darwin.TORSO_BODY).id
+    np.testing.assert_allclose(raw.body_ipos[torso], RobotProfile.default().torso_com(), atol=1e-9)
+
+
+def test_the_model_is_the_profile(model: mujoco.MjModel) -> None:
+    """load_model writes every servo figure from the profile, per joint (arms at P = 8 included)."""
+    profile = RobotProfile.default()
+    dofs = sim_model.joint_dof_adr(model)
+    for k, servo_id in enumerate(darwin.JOINT_IDS):
+        assert model.actuator_gainprm[k, 0] == pytest.approx(profile.stiffness(servo_id).value)
+        assert model.actuator_forcerange[k, 1] == pytest.approx(profile.torque_limit().value)
+        assert model.dof_damping[dofs[k]] == pytest.approx(profile.damping(servo_id).value)
+        assert model.dof_frictionloss[dofs[k]] == pytest.approx(profile.coulomb_friction(servo_id).value)
+        assert model.dof_armature[dofs[k]] == pytest.approx(profile.armature(servo_id).value)
+    arm, leg = profile.stiffness(1).value, profile.stiffness(11).value
+    assert arm == pytest.approx(leg * 8 / 32)
 
 
 # --- mass and dimensions --------------------------------------------------------------------
@@ -342,8 +362,10 @@ def test_imu_reads_gravity_at_rest(model: mujoco.MjModel, stood) -> None:
 
 def test_no_load_speed_of_a_saturated_knee() -> None:
     """A 2 rad step on a knee, robot held, no gravity: speed levels off at (clip − friction)/damping."""
-    servo = ServoParams()
-    model = load_model(ModelVariant(servo=servo))
+    model = load_model()
+    servo = RobotProfile.default()
+    knee_id = darwin.JOINTS[darwin.JOINT_INDEX["r_knee"]].id
+    force_limit = servo.torque_limit().value
     model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_GRAVITY
     data = _data_at(model, darwin.HOME_KEY)
     held = data.qpos[:7].copy()
@@ -359,33 +381,75 @@ def test_no_load_speed_of_a_saturated_knee() -> None:
         speeds.append(data.qvel[dof])
     peak = max(speeds)
     assert 5.0 < peak < 7.0
-    assert peak == pytest.approx((servo.force_limit - servo.frictionloss) / servo.damping, rel=0.03)
-    assert data.actuator_force[knee] == pytest.approx(servo.force_limit)  # still saturated
+    friction, damping = servo.coulomb_friction(knee_id).value, servo.damping(knee_id).value
+    assert peak == pytest.approx((force_limit - friction) / damping, rel=0.03)
+    assert peak == pytest.approx(darwin.NO_LOAD_SPEED, rel=0.1)  # the datasheet's 5.76 rad/s at 12 V
+    assert data.actuator_force[knee] == pytest.approx(force_limit)  # still saturated
 
 
 # --- variants -------------------------------------------------------------------------------
 
 
 def test_variant_changes_the_servos_and_contacts(model: mujoco.MjModel) -> None:
-    servo = ServoParams(kp=20.0, force_limit=3.0, damping=0.5, armature=0.01, frictionloss=0.05)
     variant = ModelVariant(
-        servo=servo, stiffness_scale=1.1, floor_friction=0.7, torso_com_offset=(0.005, 0, -0.002)
+        stiffness_scale=1.1,
+        sagittal_stiffness_scale=0.8,
+        lateral_stiffness_scale=1.5,
+        floor_friction=0.7,
+        torso_com_offset=(0.005, 0, -0.002),
     )
     changed = load_model(variant)
+    nominal = RobotProfile.default().servo_arrays()["kp"]
+    scale = np.full(20, 1.1)
+    scale[[i - 1 for i in SAGITTAL_IDS]] *= 0.8
+    scale[[i - 1 for i in LATERAL_IDS]] *= 1.5
+    np.testing.assert_allclose(changed.actuator_gainprm[:, 0], nominal * scale)
+    np.testing.assert_allclose(changed.actuator_biasprm[:, 1], -nominal * scale)
     dofs = sim_model.joint_dof_adr(changed)
-    np.testing.assert_allclose(changed.actuator_gainprm[:, 0], 22.0)
-    np.testing.assert_allclose(changed.actuator_biasprm[:, :3], [[0.0, -22.0, 0.0]] * 20)
-    np.testing.assert_allclose(changed.actuator_forcerange, [[-3.0, 3.0]] * 20)
-    np.testing.assert_allclose(changed.dof_damping[dofs], 0.5)
-    np.testing.assert_allclose(changed.dof_armature[dofs], 0.01)
-    np.testing.assert_allclose(changed.dof_frictionloss[dofs], 0.05)
+    np.testing.assert_allclose(changed.dof_damping[dofs], model.dof_damping[dofs])
     assert np.all(changed.dof_damping[:6] == 0) and np.all(changed.dof_armature[:6] == 0)
     for name in (darwin.FLOOR_GEOM, *darwin.SOLE_GEOMS.values()):
         assert changed.geom(name).friction[0] == pytest.approx(0.7)
     torso = model.body(darwin.TORSO_BODY).id
     np.testing.assert_allclose(changed.body_ipos[torso] - model.body_ipos[torso], [0.005, 0, -0.002])
     # The cached compiled model is untouched.
-    assert load_model().actuator_gainprm[0, 0] == pytest.approx(ServoParams().kp)
+    np.testing.assert_allclose(load_model().actuator_gainprm[:, 0], nominal)
+
+
+def test_a_profile_with_other_gains_changes_the_stiffness() -> None:
+    """The stiffness follows the P gain the profile sets: P = 64 on a knee doubles it."""
+    profile = RobotProfile.default().with_gains(13, p=64)
+    knee = darwin.JOINT_INDEX["r_knee"]
+    stiff = load_model(ModelVariant(profile=profile))
+    assert stiff.actuator_gainprm[knee, 0] == pytest.approx(2 * load_model().actuator_gainprm[knee, 0])
+
+
+def _effective_stiffness(model: mujoco.MjModel, joint: str, torque: float) -> float:
+    """Held robot, no gravity, a small torque on one joint: torque / settled deflection; N·m/rad."""
+    model = copy.copy(model)
+    model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_GRAVITY
+    model.dof_frictionloss[:] = 0.0  # friction only hides the P term at small deflections
+    data = _data_at(model, darwin.HOME_KEY)
+    data.qpos[2] += 0.1  # off the floor
+    held = data.qpos[:7].copy()
+    k = darwin.JOINT_INDEX[joint]
+    dof = sim_model.joint_dof_adr(model)[k]
+    data.qfrc_applied[dof] = torque
+    for _ in range(1500):  # 3 s: settles
+        mujoco.mj_step(model, data)
+        data.qpos[:7], data.qvel[:6] = held, 0.0
+    return torque / float(data.qpos[sim_model.joint_qpos_adr(model)[k]] - data.ctrl[k])
+
+
+def test_the_arm_joints_effective_stiffness_follows_their_p_gain(model: mujoco.MjModel) -> None:
+    """Issue 9: arms at P = 8, legs at P = 32 -> measured stiffness a quarter of the legs'."""
+    profile = RobotProfile.default()
+    assert profile.gains(3).p == 8 and profile.gains(11).p == 32
+    arm = _effective_stiffness(model, "r_shoulder_roll", 0.3)
+    leg = _effective_stiffness(model, "r_hip_pitch", 0.3)
+    assert arm == pytest.approx(profile.stiffness(3).value, rel=0.02)
+    assert leg == pytest.approx(profile.stiffness(11).value, rel=0.02)
+    assert arm / leg == pytest.approx(8 / 32, rel=0.03)
 
 
 def test_torso_com_offset_moves_the_whole_body_com(model: mujoco.MjModel) -> None:
@@ -415,21 +479,13 @@ def test_stiffer_servos_sag_less(model: mujoco.MjModel) -> None:
         ({"torso_com_offset": (0.0, 0.0)}, "torso_com_offset"),
         ({"torso_com_offset": (0.1, 0.0, 0.0)}, "torso_com_offset"),
         ({"stiffness_scale": math.nan}, "stiffness_scale"),
+        ({"lateral_stiffness_scale": -1.0}, "lateral_stiffness_scale"),
+        ({"extra_delay_ticks": -1}, "extra_delay_ticks"),
     ],
 )
 def test_variant_rejects_bad_values(kwargs: dict, field: str) -> None:
     with pytest.raises(ParameterError, match=field):
         ModelVariant(**kwargs)
-
-
-@pytest.mark.parametrize("field", ["kp", "force_limit", "damping", "armature", "frictionloss"])
-def test_servo_params_reject_negative_values(field: str) -> None:
-    with pytest.raises(ParameterError, match=field):
-        ServoParams(**{field: -1.0})
-
-
-def test_servo_no_load_speed_is_near_the_datasheet() -> None:
-    assert ServoParams().no_load_speed == pytest.approx(darwin.NO_LOAD_SPEED, rel=0.1)
 
 
 # --- geometry for the UI --------------------------------------------------------------------

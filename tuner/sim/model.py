@@ -25,6 +25,7 @@ import numpy as np
 
 from tuner import darwin
 from tuner.errors import ParameterError, TunerError
+from tuner.profile import LATERAL_IDS, SAGITTAL_IDS, RobotProfile
 
 MODEL_DIR = Path(__file__).resolve().parents[1] / "models" / "darwin_op"
 """Folder of the MJCF files and the model card."""
@@ -65,70 +66,90 @@ class ModelError(TunerError):
 
 
 @dataclass(frozen=True)
-class ServoParams:
-    """An MX-28 at P = 32 as a MuJoCo position servo (model card, "Servo model"); all estimates.
+class Push:
+    """A shove on the torso during the walk: a constant force for a short time (``xfrc_applied``)."""
 
-    The servo's P term acts on the motor's duty cycle, which saturates: a position actuator
-    ``tau = kp (q_goal - q)`` clipped at ``±force_limit``. The motor's back-EMF opposes speed at any
-    duty, so it is joint damping outside the clip: the no-load speed is ``force_limit / damping``.
-    """
-
-    kp: float = 12.6
-    """Stiffness of the P term (BAM duty gain × kt·V/R at P = 32, facts §4.1); N·m/rad."""
-    force_limit: float = 2.5
-    """Clip on the P term: the 12 V stall torque (EM-2); N·m."""
-    damping: float = 0.4
-    """Back-EMF damping kt²/R ≈ 0.37–0.43 (facts §4.1); gives 2.5 / 0.4 ≈ 6.2 rad/s no-load; N·m·s/rad."""
-    armature: float = 0.004
-    """Reflected rotor inertia, ~1e-7 kg·m² × 193² (facts §4.1, an assumption); kg·m²."""
-    frictionloss: float = 0.03
-    """Dry friction of the gear train (low end of facts §4.1's 0.03–0.09); N·m."""
+    time: float
+    """Gait time at which the push starts; s."""
+    force: tuple[float, float, float]
+    """Force on the torso's centre of mass, world frame (x forward, y left, z up); N."""
+    duration: float
+    """How long the force acts; s. The impulse is ``force × duration`` (N·s)."""
 
     def __post_init__(self) -> None:
-        for name in ("kp", "force_limit"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ParameterError(name, value, "a finite value > 0")
-        for name in ("damping", "armature", "frictionloss"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ParameterError(name, value, "a finite value >= 0")
-
-    @property
-    def no_load_speed(self) -> float:
-        """Speed at which back-EMF damping eats the whole clipped torque (ignores friction); rad/s."""
-        return math.inf if self.damping == 0 else self.force_limit / self.damping
+        force = tuple(float(v) for v in self.force)
+        if len(force) != 3 or not all(math.isfinite(v) for v in force):
+            raise ParameterError("push.force", self.force, "3 finite values (N)")
+        if not (math.isfinite(self.time) and math.isfinite(self.duration) and self.duration > 0):
+            raise ParameterError("push", (self.time, self.duration), "a finite time and a duration > 0 (s)")
+        object.__setattr__(self, "force", force)
 
 
 @dataclass(frozen=True)
 class ModelVariant:
-    """One plausible robot: the servo estimates plus the perturbations a robustness check varies."""
+    """One plausible robot (a profile, scaled within its ranges) and what happens to it during a run.
 
-    servo: ServoParams = field(default_factory=ServoParams)
-    """The servo model applied to all 20 joints."""
+    The servo figures come from ``profile`` (:class:`~tuner.profile.RobotProfile`: per joint, derived
+    from the P gain the robot runs at); the scales and offsets here are the perturbations a
+    robustness check draws from the profile's ranges (:func:`tuner.sim.robustness.perturbation_set`).
+    """
+
+    profile: RobotProfile = field(default_factory=RobotProfile.default)
+    """The robot: gains and servo, mass and bus figures."""
     stiffness_scale: float = 1.0
-    """Multiplies ``servo.kp`` (e.g. 0.9 / 1.1 for ±10 %); dimensionless."""
-    floor_friction: float = 1.0
-    """Sliding friction coefficient of every contact (floor, soles, links); dimensionless."""
+    """Multiplies every joint's stiffness; dimensionless."""
+    sagittal_stiffness_scale: float = 1.0
+    """Further multiplies the leg pitch joints' stiffness (hip pitch, knee, ankle pitch); dimensionless."""
+    lateral_stiffness_scale: float = 1.0
+    """Further multiplies the leg roll joints' stiffness (hip roll, ankle roll); dimensionless."""
+    floor_friction: float | None = None
+    """Sliding friction coefficient of every contact; None = the profile's nominal; dimensionless."""
     torso_com_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """Shift of the torso's centre of mass in the torso frame (x fwd, y left, z up); m."""
+    """Shift of the torso's centre of mass from the profile's, torso frame (x fwd, y left, z up); m."""
+    extra_delay_ticks: int = 0
+    """Control ticks of bus delay on top of the profile's; count."""
+    push: Push | None = None
+    """A shove on the torso during the walk, if any."""
     name: str = "nominal"
     """Label for reports."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.stiffness_scale) and self.stiffness_scale > 0):
-            raise ParameterError("stiffness_scale", self.stiffness_scale, "a finite value > 0")
-        if not (math.isfinite(self.floor_friction) and self.floor_friction > 0):
-            raise ParameterError("floor_friction", self.floor_friction, "a finite value > 0")
+        for name in ("stiffness_scale", "sagittal_stiffness_scale", "lateral_stiffness_scale"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+                raise ParameterError(name, value, "a finite value > 0")
+        if self.floor_friction is not None and not (
+            math.isfinite(self.floor_friction) and self.floor_friction > 0
+        ):
+            raise ParameterError("floor_friction", self.floor_friction, "a finite value > 0, or None")
         offset = tuple(float(v) for v in self.torso_com_offset)
         if len(offset) != 3 or not all(math.isfinite(v) and abs(v) <= 0.05 for v in offset):
             raise ParameterError("torso_com_offset", self.torso_com_offset, "3 finite values within ±0.05 m")
         object.__setattr__(self, "torso_com_offset", offset)
+        if not (isinstance(self.extra_delay_ticks, int) and 0 <= self.extra_delay_ticks <= 10):
+            raise ParameterError("extra_delay_ticks", self.extra_delay_ticks, "an int within 0..10")
 
     @property
-    def kp(self) -> float:
-        """The effective stiffness, ``servo.kp × stiffness_scale``; N·m/rad."""
-        return self.servo.kp * self.stiffness_scale
+    def friction(self) -> float:
+        """The floor friction this run uses; dimensionless."""
+        return self.profile.floor.friction.value if self.floor_friction is None else self.floor_friction
+
+    @property
+    def delay_ticks(self) -> int:
+        """Control ticks between a goal and the servo acting on it (profile + extra); count."""
+        return round(self.profile.bus.delay_ticks.value) + self.extra_delay_ticks
+
+    @property
+    def kp(self) -> np.ndarray:
+        """(20,) stiffness of each joint's P term in ID order, with the scales applied; N·m/rad."""
+        kp = self.profile.servo_arrays()["kp"] * self.stiffness_scale
+        kp[_indices(SAGITTAL_IDS)] *= self.sagittal_stiffness_scale
+        kp[_indices(LATERAL_IDS)] *= self.lateral_stiffness_scale
+        return kp
+
+
+def _indices(servo_ids: tuple[int, ...]) -> list[int]:
+    return [i - 1 for i in servo_ids]
 
 
 @dataclass(frozen=True)
@@ -185,21 +206,21 @@ def load_model(variant: ModelVariant | None = None, path: Path = SCENE_XML) -> m
     """
     variant = ModelVariant() if variant is None else variant
     model = copy.copy(_compiled(Path(path)))
-    servo = variant.servo
+    servo = variant.profile.servo_arrays()
     kp = variant.kp
     actuators = joint_actuator_ids(model)
     model.actuator_gainprm[actuators, 0] = kp
-    model.actuator_biasprm[actuators, :3] = (0.0, -kp, 0.0)
+    model.actuator_biasprm[actuators, :3] = np.stack([np.zeros_like(kp), -kp, np.zeros_like(kp)], axis=1)
     model.actuator_forcelimited[actuators] = 1
-    model.actuator_forcerange[actuators] = (-servo.force_limit, servo.force_limit)
+    model.actuator_forcerange[actuators] = np.stack([-servo["force_limit"], servo["force_limit"]], axis=1)
     dofs = joint_dof_adr(model)
-    model.dof_damping[dofs] = servo.damping
-    model.dof_armature[dofs] = servo.armature
-    model.dof_frictionloss[dofs] = servo.frictionloss
+    model.dof_damping[dofs] = servo["damping"]
+    model.dof_armature[dofs] = servo["armature"]
+    model.dof_frictionloss[dofs] = servo["frictionloss"]
     colliding = (model.geom_contype != 0) | (model.geom_conaffinity != 0)
-    model.geom_friction[colliding, 0] = variant.floor_friction
+    model.geom_friction[colliding, 0] = variant.friction
     torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, darwin.TORSO_BODY)
-    model.body_ipos[torso] += np.asarray(variant.torso_com_offset)
+    model.body_ipos[torso] = variant.profile.torso_com() + np.asarray(variant.torso_com_offset)
     # Armature and inertia feed the constraint scaling (dof_invweight0, ...): recompute those.
     mujoco.mj_setConst(model, mujoco.MjData(model))
     return model

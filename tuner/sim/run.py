@@ -141,7 +141,7 @@ class LoadedRobot:
     """(2,) body ids of the (left, right) feet; index."""
 
 
-@functools.lru_cache(maxsize=16)
+@functools.lru_cache(maxsize=64)
 def robot_for(variant: ModelVariant) -> LoadedRobot:
     """The loaded model of ``variant`` and its index tables, cached per process (loading costs ~10 ms)."""
     model = load_model(variant)
@@ -230,11 +230,11 @@ def simulate(
     n_gait = len(t_gait)
     n_hold = round(HOLD_TIME / ts)
     k_max = n_gait + n_hold
-    targets = np.asarray(gait.q, dtype=float)
+    commands = servo_commands(gait.q, k_max, variant.delay_ticks)
 
     data = mujoco.MjData(model)
     data.qpos[:] = _initial_qpos(robot, gait)
-    data.ctrl[:] = targets[0]
+    data.ctrl[:] = commands[0]
     mujoco.mj_forward(model, data)
     mujoco.mj_step(model, data, nstep=max(1, round(SETTLE_TIME / model.opt.timestep)))
 
@@ -259,7 +259,8 @@ def simulate(
     subtree_angmom = data.subtree_angmom[torso]
     qpos, qvel, actuator_force, ctrl = data.qpos, data.qvel, data.actuator_force, data.ctrl
     step, subtree_vel, record_contacts = mujoco.mj_step, mujoco.mj_subtreeVel, contacts.record
-    tick_targets = targets[np.minimum(np.arange(k_max), n_gait - 1)]
+    push_from, push_to, push_force = _push_ticks(variant, float(t_gait[0]), ts)
+    xfrc_torso = data.xfrc_applied[torso, :3]
     stop_at = k_max
     fell_at = None
     k = 0
@@ -277,7 +278,11 @@ def simulate(
         if fell_at is None and (xpos[torso, 2] < low or xmat[torso, 8] < cos_tilt):
             fell_at = k
             stop_at = min(k_max, k + 1 + round(AFTER_FALL / ts))
-        ctrl[:] = tick_targets[k]
+        ctrl[:] = commands[k]
+        if k == push_from:
+            xfrc_torso[:] = push_force
+        elif k == push_to:
+            xfrc_torso[:] = 0.0
         step(model, data, nstep)
         k += 1
 
@@ -342,6 +347,27 @@ def simulate(
         body_quat=body_quat,
         verdict=judge(gait, measurements),
     )
+
+
+def servo_commands(targets: np.ndarray, n_ticks: int, delay_ticks: int) -> np.ndarray:
+    """(n_ticks, 20) what the servos act on at each tick: the goals (the last one held after the gait)
+    quantised to the MX-28's 12-bit ticks and delayed by the bus (model card, "Servo model").
+
+    The goal sent at tick k reaches the motor ``delay_ticks`` ticks later (the first goal is held
+    until then, as the robot stands in it before the walk); the goal register holds whole ticks.
+    """
+    targets = np.asarray(targets, dtype=float)
+    rows = np.clip(np.arange(n_ticks) - delay_ticks, 0, len(targets) - 1)
+    return darwin.ticks_to_angle(darwin.angle_to_ticks(targets))[rows]
+
+
+def _push_ticks(variant: ModelVariant, t0: float, ts: float) -> tuple[int, int, np.ndarray]:
+    """(first tick, tick after the last, force (3,)) of the variant's push; (-1, -1, 0) if none."""
+    push = variant.push
+    if push is None:
+        return -1, -1, np.zeros(3)
+    start = max(0, round((push.time - t0) / ts))
+    return start, start + max(1, round(push.duration / ts)), np.asarray(push.force)
 
 
 def kinematic_playback(gait: Gait, variant: ModelVariant | None = None) -> BodyPoses:

@@ -18,10 +18,16 @@
   <default>
     <default class="darwin">
       <default class="mx28">
-        <!-- MX-28 at P = 32 (estimates, README "Servo model"): the P term clipped at the stall
-             torque, back-EMF as joint damping, reflected rotor inertia as armature. -->
-        <joint type="hinge" damping="0.4" armature="0.004" frictionloss="0.03"/>
-        <position kp="12.6" forcerange="-2.5 2.5" inheritrange="1"/>
+        <!-- MX-28 at P = 32 (tuner/models/darwin_op/profile.toml, the one source; the code rewrites
+             these from it and tests/test_model.py keeps them equal): the P term kt·V·H·P/R clipped at
+             the full-duty stall torque kt·V·max_duty/R, back-EMF kt·ke/R + viscous friction as joint
+             damping, gear-train Coulomb friction as frictionloss, reflected rotor inertia as armature. -->
+        <joint type="hinge" damping="0.4391" armature="0.004" frictionloss="0.05"/>
+        <position kp="12.644" forcerange="-2.407 2.407" inheritrange="1"/>
+        <default class="mx28_arm">
+          <!-- The arms run at P = 8 (the ROBOTIS walking engine's soft arms): a quarter of the stiffness. -->
+          <position kp="3.161"/>
+        </default>
       </default>
       <default class="visual">
         <geom contype="0" conaffinity="0" group="2" density="0"/>
@@ -253,12 +259,12 @@
 
   <actuator>
     <!-- One MX-28 per joint, Dynamixel ID order 1..20; ctrl = goal servo angle (rad). -->
-    <position name="r_shoulder_pitch" class="mx28" joint="r_shoulder_pitch"/>
-    <position name="l_shoulder_pitch" class="mx28" joint="l_shoulder_pitch"/>
-    <position name="r_shoulder_roll" class="mx28" joint="r_shoulder_roll"/>
-    <position name="l_shoulder_roll" class="mx28" joint="l_shoulder_roll"/>
-    <position name="r_elbow" class="mx28" joint="r_elbow"/>
-    <position name="l_elbow" class="mx28" joint="l_elbow"/>
+    <position name="r_shoulder_pitch" class="mx28_arm" joint="r_shoulder_pitch"/>
+    <position name="l_shoulder_pitch" class="mx28_arm" joint="l_shoulder_pitch"/>
+    <position name="r_shoulder_roll" class="mx28_arm" joint="r_shoulder_roll"/>
+    <position name="l_shoulder_roll" class="mx28_arm" joint="l_shoulder_roll"/>
+    <position name="r_elbow" class="mx28_arm" joint="r_elbow"/>
+    <position name="l_elbow" class="mx28_arm" joint="l_elbow"/>
     <position name="r_hip_yaw" class="mx28" joint="r_hip_yaw"/>
     <position name="l_hip_yaw" class="mx28" joint="l_hip_yaw"/>
     <position name="r_hip_roll" class="mx28" joint="r_hip_roll"/>
