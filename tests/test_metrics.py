@@ -130,7 +130,8 @@ def test_sinking_below_half_height_is_a_fall() -> None:
     assert v.fell and v.fall_time == pytest.approx(150 * TS)
 
 
-def test_a_dragging_swing_foot_is_not_walking() -> None:
+def test_a_scuffing_swing_foot_is_graded_not_failed() -> None:
+    """Issue 9 / thesis §4.2: a scuffing swing foot that still reaches its footprint walks."""
     g = _walk_gait()
     m = _measure(g)
     load = m.foot_load.copy()
@@ -139,9 +140,42 @@ def test_a_dragging_swing_foot_is_not_walking() -> None:
     rows = np.flatnonzero(single)
     load[rows, swing[rows]] = 0.3 * WEIGHT  # the swing foot keeps 30 % of the weight all through the swing
     v = metrics.judge(g, _measure(g, foot_load=load))
-    assert not v.walked and not v.fell
+    assert v.walked, v.reasons
     assert v.swing_load_max == pytest.approx(0.3) and v.swing_drag_fraction == pytest.approx(1.0)
-    assert any("dragged" in r for r in v.reasons)
+    assert "scuff: swing foot loaded 100 % of a single support" in v.describe()
+    assert v.footprint_error_max == pytest.approx(0.0) and v.footprints_missed == 0
+
+
+def test_a_swing_foot_short_of_its_footprint_is_not_walking() -> None:
+    """The swing foot stopped 40 mm short of where it should land (relative to the other foot)."""
+    g = _walk_gait()
+    m = _measure(g)
+    ankle = m.ankle.copy()
+    land = int(round(g.footprints[3, 3] / TS))  # the second step (left foot, side +1)
+    ankle[land:, 0, 0] = -0.04
+    v = metrics.judge(g, _measure(g, ankle=ankle))
+    assert not v.walked and v.footprints_missed >= 1
+    assert v.footprint_error_max == pytest.approx(0.04)
+    assert any("missed the footprint" in r for r in v.reasons)
+
+
+def test_footprint_error_ignores_the_walks_own_drift() -> None:
+    """Both feet 50 mm to the side (the whole walk drifted): every step still on its footprint."""
+    g = _walk_gait()
+    m = _measure(g)
+    v = metrics.judge(g, _measure(g, ankle=m.ankle + np.array([0.0, 0.05, 0.0])))
+    assert v.footprint_error_max == pytest.approx(0.0) and v.walked
+
+
+def test_leaving_the_corridor_is_not_walking() -> None:
+    g = _walk_gait()
+    m = _measure(g)
+    com = m.com.copy()
+    com[:, 1] = np.linspace(0.0, 0.2, len(com))  # strays 0.2 m to the left by the end
+    v = metrics.judge(g, _measure(g, com=com))
+    assert not v.walked
+    assert v.corridor_deviation_max == pytest.approx(0.2 * (len(g.t) - 1) / (len(com) - 1))
+    assert any("left the corridor" in r for r in v.reasons)
 
 
 def test_an_early_touchdown_is_tolerated() -> None:

@@ -33,10 +33,20 @@ SWING_LOAD_FRACTION = 0.15
 """A swing foot carrying more than this fraction of the weight in single support is loaded; dimensionless."""
 SWING_LOAD_WINDOW = 5
 """Ticks over which a swing load must persist to count (5 × 8 ms = 40 ms, longer than a touchdown bounce)."""
-MAX_DRAG_FRACTION = 0.25
-"""Not walking if, in any single-support phase, the swing foot is loaded for more than this fraction of
-the phase: a touchdown a little early (servo sag) is tolerated, a foot scraping the floor is not;
-dimensionless."""
+FOOTPRINT_TOLERANCE = 0.03
+"""A step fails when the swing foot lands farther than this from its footprint (relative to the other
+foot, in the walk's heading): the thesis' robot scuffed and grazed its stance foot yet walked two
+tracks (§4.2), so a scuff only fails a walk when "the swing foot never reached its proper goal".
+30 mm is about the sole's inner half-width plus the planned stride's IK reach margin (≈ 10–15 mm):
+a foot that far off lands with its inner edge under the other foot's path, and the next step's
+plan no longer matches where the robot stands; m."""
+FOOTPRINT_SETTLE = 0.04
+"""Where the foot landed is read this long after its planned touchdown (5 ticks: past the landing
+bounce, still in the double support); s."""
+CORRIDOR_HALF_WIDTH = 0.15
+"""A walk fails when its CoM strays farther sideways than this from the planned CoM path: leaving a
+0.3 m lane, about 1.5 robot widths (shoulders 0.164 m apart, facts §1.2), i.e. walking off a track
+or into its neighbour's. The thesis gives no track width; its failures were falls, not drift; m."""
 MAX_FOOT_FOOT_EVENTS = 1
 """More foot–foot collisions than this ("repeatedly") and it is not walking; count."""
 STAND_LOAD_FRACTION = 0.1
@@ -54,8 +64,9 @@ class Verdict:
     """Walked or not, and why; ``None`` marks a number that does not exist for this run (never NaN)."""
 
     walked: bool
-    """No fall, walk completed, ≥ 80 % of the planned distance, no dragging, no repeated foot–foot
-    contact, standing at the end."""
+    """No fall, ≥ 80 % of the planned distance (no stall), inside the corridor, every swing foot on
+    its footprint, no repeated foot–foot contact, standing at the end. Scuffing (the swing foot
+    loaded in single support) is graded (``swing_drag_fraction``), not a failure by itself."""
     fell: bool
     """Torso below half its settled height or tilted past 45°."""
     fall_time: float | None
@@ -107,7 +118,8 @@ class Verdict:
     swing_load_max: float
     """Largest swing-foot load in single support, sustained over 40 ms, / the weight; dimensionless."""
     swing_drag_fraction: float
-    """Largest fraction of a single-support phase during which the swing foot was loaded; dimensionless."""
+    """Scuff: largest fraction of a single-support phase during which the swing foot was loaded (a
+    quality figure; it fails the walk only through a missed footprint); dimensionless."""
     foot_foot_contact: int
     """Number of separate foot/leg-to-leg collisions; count."""
     torso_roll_per_step: tuple[float, ...]
@@ -120,6 +132,13 @@ class Verdict:
     """The planned gait's IK reach margin (Gait.reach_margin); m."""
     reasons: tuple[str, ...] = field(default=())
     """Why ``walked`` is False (empty when it walked)."""
+    footprint_error_max: float | None = None
+    """Largest distance between a landed swing foot and its planned footprint, relative to the other
+    foot in the walk's heading (:data:`FOOTPRINT_TOLERANCE`); None when no step landed; m."""
+    footprints_missed: int = 0
+    """Steps that landed farther than :data:`FOOTPRINT_TOLERANCE` from their footprint; count."""
+    corridor_deviation_max: float = 0.0
+    """Largest sideways distance of the CoM from the planned CoM path during the walk; m."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict (floats, ints, bools, strings, lists, None; never NaN)."""
@@ -149,9 +168,12 @@ class Verdict:
             f"  peak torque {pct(self.peak_torque_frac)} of stall"
             f" (planned {pct(self.peak_torque_frac_planned)}), peak speed {pct(self.peak_speed_frac)}"
             f" of no-load (planned {pct(self.peak_speed_frac_planned)})",
-            f"  foot slip {mm(self.foot_slip)}, swing load max {pct(self.swing_load_max)} of weight"
-            f" (loaded {pct(self.swing_drag_fraction)} of a single support),"
-            f" foot–foot contacts {self.foot_foot_contact}",
+            f"  scuff: swing foot loaded {pct(self.swing_drag_fraction)} of a single support"
+            f" (max load {pct(self.swing_load_max)} of weight); footprints: worst"
+            f" {mm(self.footprint_error_max)} off, {self.footprints_missed} missed"
+            f" (> {_fmt(1000 * FOOTPRINT_TOLERANCE, 0)} mm)",
+            f"  foot slip {mm(self.foot_slip)}, foot–foot contacts {self.foot_foot_contact},"
+            f" corridor: {mm(self.corridor_deviation_max)} off the planned path",
             f"  torso roll per step: max {_fmt(roll, 1)}°,"
             f" standing at end: {'yes' if self.standing_at_end else 'no'},"
             f" IK reach margin {mm(self.reach_margin)}",
@@ -347,6 +369,32 @@ def _swing_load(gait: Gait, m: Measurements, end: int) -> tuple[float, float]:
     return sustained, drag
 
 
+def _footprint_errors(gait: Gait, m: Measurements, end: int) -> np.ndarray:
+    """(steps,) distance of each landed swing foot from its footprint, read :data:`FOOTPRINT_SETTLE`
+    after the planned touchdown: the landed ankle relative to the other ankle, turned back by the
+    torso's yaw drift, against the planned ankles' relative position at that tick; m."""
+    prints = np.asarray(gait.footprints)
+    t = np.asarray(m.t[:end])
+    if not len(prints) or not len(t):
+        return np.zeros(0)
+    t_read = prints[:, 3] + FOOTPRINT_SETTLE
+    steps = prints[(prints[:, 3] > float(gait.t[0]) + 1e-9) & (t_read <= t[-1])]
+    if not len(steps):
+        return np.zeros(0)
+    k = np.minimum(np.searchsorted(t, steps[:, 3] + FOOTPRINT_SETTLE), end - 1)
+    swing = np.where(steps[:, 2] > 0, 0, 1)  # ankle columns: 0 left, 1 right
+    planned = np.stack([np.asarray(gait.left_ankle), np.asarray(gait.right_ankle)], axis=1)
+    kp = np.minimum(k, len(gait.t) - 1)
+    planned_rel = planned[kp, swing, :2] - planned[kp, 1 - swing, :2]
+    measured_rel = m.ankle[k, swing, :2] - m.ankle[k, 1 - swing, :2]
+    drift = _yaw(m.base_rot[k]) - _yaw(m.base_rot[0])
+    c, s = np.cos(-drift), np.sin(-drift)
+    unturned = np.stack(
+        [c * measured_rel[:, 0] - s * measured_rel[:, 1], s * measured_rel[:, 0] + c * measured_rel[:, 1]], axis=1
+    )
+    return np.linalg.norm(unturned - planned_rel, axis=1)
+
+
 def _support_point(gait: Gait, end: int):
     """A map (k, 2, 3) ankles -> (k, 2) point of support: stance ankle in single support, else midpoint."""
     stance = np.asarray(gait.stance[:end])
@@ -408,6 +456,11 @@ def judge(gait: Gait, m: Measurements) -> Verdict:
     loaded = m.foot_load / m.weight > LOADED_FRACTION
     slip = _foot_slip(m.sole_centre[window], loaded[window])
     swing_max, drag = _swing_load(gait, m, end)
+    footprint = _footprint_errors(gait, m, end)
+    footprint_max = float(footprint.max()) if footprint.size else None
+    missed = int(np.count_nonzero(footprint > FOOTPRINT_TOLERANCE))
+    planned_y = np.asarray(gait.com)[np.minimum(np.arange(end), len(gait.t) - 1), 1]
+    corridor = float(np.abs(m.com[window, 1] - planned_y).max()) if end else 0.0
     touching = m.foot_foot[window]
     ff_events = int(np.count_nonzero(np.diff(np.concatenate([[False], touching]).astype(np.int8)) == 1))
 
@@ -442,10 +495,16 @@ def judge(gait: Gait, m: Measurements) -> Verdict:
             f"covered {distance:.3f} m, less than {MIN_DISTANCE_FRACTION:.0%}"
             f" of the planned {planned_distance:.3f} m"
         )
-    if drag > MAX_DRAG_FRACTION:
+    if corridor > CORRIDOR_HALF_WIDTH:
         reasons.append(
-            f"the swing foot dragged: loaded (> {SWING_LOAD_FRACTION:.0%} of weight)"
-            f" for {drag:.0%} of a single support"
+            f"left the corridor: {1000 * corridor:.0f} mm sideways off the planned path"
+            f" (allowed {1000 * CORRIDOR_HALF_WIDTH:.0f} mm)"
+        )
+    if missed:
+        reasons.append(
+            f"{missed} step(s) missed the footprint by more than {1000 * FOOTPRINT_TOLERANCE:.0f} mm"
+            f" (worst {1000 * (footprint_max or 0.0):.0f} mm"
+            + (f"; the swing foot scuffed, loaded {drag:.0%} of a single support)" if drag > 0 else ")")
         )
     if ff_events > MAX_FOOT_FOOT_EVENTS:
         reasons.append(f"the legs collided {ff_events} times")
@@ -487,4 +546,7 @@ def judge(gait: Gait, m: Measurements) -> Verdict:
         standing_at_end=standing,
         reach_margin=_finite_or_none(gait.reach_margin),
         reasons=tuple(reasons),
+        footprint_error_max=footprint_max,
+        footprints_missed=missed,
+        corridor_deviation_max=corridor,
     )

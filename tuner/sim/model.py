@@ -69,10 +69,10 @@ class ModelError(TunerError):
 class Push:
     """A shove on the torso during the walk: a constant force for a short time (``xfrc_applied``)."""
 
-    time: float
-    """Gait time at which the push starts; s."""
+    at: float
+    """When it starts, as a fraction of the gait's duration (0.5 = mid-walk); dimensionless."""
     force: tuple[float, float, float]
-    """Force on the torso's centre of mass, world frame (x forward, y left, z up); N."""
+    """Force at the torso's centre of mass, world frame (x forward, y left, z up); N."""
     duration: float
     """How long the force acts; s. The impulse is ``force × duration`` (N·s)."""
 
@@ -80,8 +80,10 @@ class Push:
         force = tuple(float(v) for v in self.force)
         if len(force) != 3 or not all(math.isfinite(v) for v in force):
             raise ParameterError("push.force", self.force, "3 finite values (N)")
-        if not (math.isfinite(self.time) and math.isfinite(self.duration) and self.duration > 0):
-            raise ParameterError("push", (self.time, self.duration), "a finite time and a duration > 0 (s)")
+        if not (math.isfinite(self.at) and 0.0 <= self.at <= 1.0):
+            raise ParameterError("push.at", self.at, "a fraction of the gait's duration within [0, 1]")
+        if not (math.isfinite(self.duration) and self.duration > 0):
+            raise ParameterError("push.duration", self.duration, "a duration > 0 (s)")
         object.__setattr__(self, "force", force)
 
 

@@ -259,7 +259,7 @@ def simulate(
     subtree_angmom = data.subtree_angmom[torso]
     qpos, qvel, actuator_force, ctrl = data.qpos, data.qvel, data.actuator_force, data.ctrl
     step, subtree_vel, record_contacts = mujoco.mj_step, mujoco.mj_subtreeVel, contacts.record
-    push_from, push_to, push_force = _push_ticks(variant, float(t_gait[0]), ts)
+    push_from, push_to, push_force = _push_ticks(variant, n_gait, ts)
     xfrc_torso = data.xfrc_applied[torso, :3]
     stop_at = k_max
     fell_at = None
@@ -361,12 +361,12 @@ def servo_commands(targets: np.ndarray, n_ticks: int, delay_ticks: int) -> np.nd
     return darwin.ticks_to_angle(darwin.angle_to_ticks(targets))[rows]
 
 
-def _push_ticks(variant: ModelVariant, t0: float, ts: float) -> tuple[int, int, np.ndarray]:
+def _push_ticks(variant: ModelVariant, n_gait: int, ts: float) -> tuple[int, int, np.ndarray]:
     """(first tick, tick after the last, force (3,)) of the variant's push; (-1, -1, 0) if none."""
     push = variant.push
     if push is None:
         return -1, -1, np.zeros(3)
-    start = max(0, round((push.time - t0) / ts))
+    start = round(push.at * (n_gait - 1))
     return start, start + max(1, round(push.duration / ts)), np.asarray(push.force)
 
 
