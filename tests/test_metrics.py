@@ -151,7 +151,7 @@ def test_a_swing_foot_short_of_its_footprint_is_not_walking() -> None:
     g = _walk_gait()
     m = _measure(g)
     ankle = m.ankle.copy()
-    land = int(round(g.footprints[3, 3] / TS))  # the second step (left foot, side +1)
+    land = round(float(g.footprints[3, 3]) / TS)  # the second step (left foot, side +1)
     ankle[land:, 0, 0] = -0.04
     v = metrics.judge(g, _measure(g, ankle=ankle))
     assert not v.walked and v.footprints_missed >= 1

@@ -388,10 +388,9 @@ def _footprint_errors(gait: Gait, m: Measurements, end: int) -> np.ndarray:
     planned_rel = planned[kp, swing, :2] - planned[kp, 1 - swing, :2]
     measured_rel = m.ankle[k, swing, :2] - m.ankle[k, 1 - swing, :2]
     drift = _yaw(m.base_rot[k]) - _yaw(m.base_rot[0])
-    c, s = np.cos(-drift), np.sin(-drift)
-    unturned = np.stack(
-        [c * measured_rel[:, 0] - s * measured_rel[:, 1], s * measured_rel[:, 0] + c * measured_rel[:, 1]], axis=1
-    )
+    c, s = np.cos(drift), np.sin(drift)
+    x, y = measured_rel[:, 0], measured_rel[:, 1]
+    unturned = np.stack([c * x + s * y, c * y - s * x], axis=1)  # rotated by -drift
     return np.linalg.norm(unturned - planned_rel, axis=1)
 
 
