@@ -398,13 +398,14 @@ def _parse(doc: dict[str, Any], origin: str) -> RobotProfile:
         prefix = f"servo.{servo_id}."
         table = _table(servo_tables, str(servo_id), "servo.", origin)
         _no_unknown(table, {*_GAINS, *_figure_keys(_SERVO_FIGURES)}, prefix, origin)
-        gains = {}
         for key in _GAINS:
             if key not in table:
                 raise ProfileError(f"{origin}: {prefix}{key} is missing: expected an integer 0..{MAX_GAIN}")
-            gains[key] = _check_gain(table[key], prefix + key, origin)
-        figures = {key: _figure(table, key, prefix, origin, required=False) for key in _SERVO_FIGURES}
-        servos.append(Servo(**gains, **figures))
+        p, i, d = (_check_gain(table[key], prefix + key, origin) for key in _GAINS)
+        stiffness, damping, coulomb, armature = (
+            _figure(table, key, prefix, origin, required=False) for key in _SERVO_FIGURES
+        )
+        servos.append(Servo(p, i, d, stiffness, damping, coulomb, armature))
     profile = RobotProfile(name=name, servos=tuple(servos), **groups)
     if profile.bus.delay_ticks.value != round(profile.bus.delay_ticks.value):
         raise _bad(origin, "bus.delay_ticks", profile.bus.delay_ticks.value, "must be a whole tick count")
