@@ -175,3 +175,27 @@ def test_with_gains_checks_the_range(profile: RobotProfile) -> None:
         profile.with_gains(1, p=300)
     with pytest.raises(ProfileError, match="servo_id=21"):
         profile.gains(21)
+
+
+# --- --robot on the command line -----------------------------------------------------------------
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "tuner.cli", *args], capture_output=True, text=True, timeout=120
+    )
+
+
+@pytest.mark.slow
+def test_simulate_uses_the_robot_profile(profile: RobotProfile, tmp_path: Path) -> None:
+    """``simulate --robot`` simulates that robot: a profile that names itself is reported, a bad one is
+    refused with one line and exit code 2."""
+    path = tmp_path / "mine.toml"
+    replace(profile, name="my robot").save(path)
+    done = _cli("simulate", "--robot", str(path), "--num-steps", "2", "--json")
+    assert done.returncode in (0, 1), done.stderr
+    assert '"robot_profile": "my robot"' in done.stdout
+    path.write_text(profile.to_toml().replace("p_gain = 32", "p_gain = 300", 1), encoding="utf-8")
+    done = _cli("simulate", "--robot", str(path), "--num-steps", "2")
+    assert done.returncode == 2
+    assert done.stderr.strip().count("\n") == 0 and "p_gain=300" in done.stderr

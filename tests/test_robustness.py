@@ -102,9 +102,7 @@ def test_worst_case_is_the_earliest_fall() -> None:
     import math
 
     gait = sim_gaits.topple(lean_start=0.3, duration=2.0, lean=math.radians(25.0))
-    report = evaluate_robustness(
-        gait, variants=perturbation_set(runs=4), workers=1
-    )
+    report = evaluate_robustness(gait, variants=perturbation_set(runs=4), workers=1)
     assert report.walked == 0
     falls = [v.fall_time for v in report.verdicts]
     assert report.verdicts[report.worst_index].fall_time == min(falls)

@@ -87,12 +87,20 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robot(args: argparse.Namespace):
+    """The ``--robot`` profile (default: the shipped one)."""
+    from tuner.profile import RobotProfile
+
+    return RobotProfile.default() if args.robot is None else RobotProfile.load(args.robot)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from tuner.sim import evaluate_robustness, simulate
+    from tuner.sim import ModelVariant, evaluate_robustness, simulate
 
     gait = _gait_from_args(args)
-    result = simulate(gait)
-    report = {"verdict": result.verdict.to_dict()}
+    profile = _robot(args)
+    result = simulate(gait, ModelVariant(profile=profile))
+    report = {"robot_profile": profile.name, "verdict": result.verdict.to_dict()}
     if args.robust:
         robustness = evaluate_robustness(gait, nominal=result)
         report["robustness"] = robustness.to_dict()
@@ -108,6 +116,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print()
     else:
         print(gait.summary())
+        print(f"robot profile: {profile.name}")
         print(result.verdict.describe())
         if args.robust:
             print(robustness.describe())
@@ -147,6 +156,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         gaits_dir=args.gaits,
         recording=None if args.no_record else (args.record or args.sessions),
+        profile=_robot(args),
     )
     return 0
 
@@ -192,6 +202,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
     p.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
     p.add_argument("--no-record", action="store_true", help="do not record the session")
+    p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("plan", help="plan a gait and print its summary")
@@ -206,6 +217,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         _add_param_flags(p)
     p.add_argument("--json", action="store_true", help="print the verdict and metrics as JSON")
     p.add_argument("--robust", action="store_true", help="also run the perturbation set")
+    p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.add_argument("--record", type=Path, help="record the trial to this .rrd file")
     p.add_argument(
         "-o", "--output", type=Path, help="save the gait with its simulated verdict (what deploy needs)"

@@ -144,6 +144,8 @@ class TunerApp:
         with gui.add_folder("Verdict", order=0):
             self.progress = gui.add_progress_bar(100.0, animated=True, visible=True)
             self.status = gui.add_markdown("Planning and simulating the default gait…")
+            if self.pipeline.profile_name:  # which robot the verdicts are for (--robot)
+                gui.add_markdown(f"Robot profile: {self.pipeline.profile_name}")
             self.verdict = gui.add_html("<i>no trial yet</i>")
             self.message = gui.add_markdown("", visible=False)
 
@@ -527,8 +529,11 @@ def _recording_path(recording) -> Path | None:
     return session_path(path)
 
 
-def serve(host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gaits"), recording=None) -> None:
-    """Run the tuner until Ctrl-C; ``recording`` is a .rrd path, a sessions folder, or None."""
+def serve(
+    host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gaits"), recording=None, profile=None
+) -> None:
+    """Run the tuner until Ctrl-C; ``recording`` is a .rrd path, a sessions folder, or None; ``profile``
+    a RobotProfile the simulations use (default: the shipped one)."""
     from tuner.recording import Recording
 
     server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -537,7 +542,7 @@ def serve(host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gai
         signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         with Recording(_recording_path(recording)) as rec:
-            app = TunerApp(server, gaits_dir, rec)
+            app = TunerApp(server, gaits_dir, rec, pipeline=Pipeline.default(profile))
             app.worker.wait_idle(60.0)  # the page opens on the default gait planned and simulated
             shown = "localhost" if host in ("127.0.0.1", "::1") else host
             print(f"DARwIn-OP gait tuner: http://{shown}:{server.get_port()}/", flush=True)

@@ -12,6 +12,7 @@ robustness report: the deploy path reads the verdict to refuse gaits that fell i
 
 from __future__ import annotations
 
+import functools
 import json
 import re
 import threading
@@ -19,11 +20,15 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from tuner.errors import FileFormatError, TunerError
 from tuner.gait.trajectory import ROBUSTNESS_KEY, VERDICT_KEY
+
+if TYPE_CHECKING:
+    from tuner.profile import RobotProfile
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
 
@@ -113,11 +118,16 @@ class Pipeline:
     """(variants, verdicts) -> RobustnessReport."""
     geometry: Callable
     """() -> the robot's BodyGeometry tuple (what the 3D view draws)."""
+    profile_name: str = ""
+    """The robot profile the simulations use (shown in the verdict panel)."""
 
     @classmethod
-    def default(cls) -> Pipeline:
+    def default(cls, profile: RobotProfile | None = None) -> Pipeline:
+        """tuner.gait / tuner.sim on ``profile`` (default: the shipped one; ``--robot``)."""
         from tuner.gait import plan
+        from tuner.profile import RobotProfile
         from tuner.sim import (
+            ModelVariant,
             RobustnessReport,
             body_geometry,
             kinematic_playback,
@@ -127,14 +137,17 @@ class Pipeline:
         )
         from tuner.ui.robust import VariantRunner
 
+        profile = RobotProfile.default() if profile is None else profile
+        nominal = ModelVariant(profile=profile)
         return cls(
             plan=plan,
-            simulate=simulate,
+            simulate=functools.partial(simulate, variant=nominal),
             kinematic_playback=kinematic_playback,
-            perturbation_set=perturbation_set,
+            perturbation_set=functools.partial(perturbation_set, profile),
             run_variants=VariantRunner(),
             robustness_report=lambda variants, verdicts: RobustnessReport(tuple(variants), tuple(verdicts)),
             geometry=lambda: body_geometry(load_model()),
+            profile_name=profile.name,
         )
 
     def start(self) -> None:
