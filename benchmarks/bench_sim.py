@@ -4,8 +4,9 @@ Prints, for the 20-step default walk: simulated seconds per wall second of ``sim
 per-tick measurement and the verdict, beside the bare ``mj_step`` rate of the same model replaying
 the same targets (no measurements) — both on one core; the median CPU time of ``simulate`` against
 the browser tuner's budget (:data:`SIMULATE_BUDGET`), with the part of it spent inside ``mj_step``
-(interleaved runs); then the wall time of the 9-run perturbation set (``evaluate_robustness``) using
-both cores. The machine is shared: the one-core figures use this process's CPU time
+(interleaved runs); then the wall time of the 18-run perturbation set (``evaluate_robustness``) using
+both cores; and the cost of the MX-28 servo model (issue 9) as a ratio to a bare position servo.
+The machine is shared: the one-core figures use this process's CPU time
 (``time.process_time``), so other processes distort the ratio less; the two-core figure is wall time
 (printed with the load average). Each is the best of a few repeats, except the budget line (median).
 Run: ``PYTHONPATH=. python benchmarks/bench_sim.py ['{"stride_length": 0.09, ...}']`` (an optional
@@ -14,6 +15,7 @@ JSON dict of GaitParams overrides; a gait that falls early makes short, flatteri
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import sys
@@ -70,23 +72,37 @@ def _median_with_physics(fn) -> tuple[float, float]:
     return float(np.median(totals)), float(np.median(physics))
 
 
-def _bare_replay(gait, robot) -> float:
+def _replay(gait, model, robot, commands) -> float:
     """The same settle + walk + hold as simulate(), only ctrl writes and mj_step; returns simulated s."""
-    model = robot.model
     data = mujoco.MjData(model)
     data.qpos[:] = run._initial_qpos(robot, gait)
-    data.ctrl[:] = gait.q[0]
+    data.ctrl[:] = commands[0]
     mujoco.mj_forward(model, data)
     settle = round(run.SETTLE_TIME / model.opt.timestep)
     mujoco.mj_step(model, data, nstep=settle)
     nstep = round(gait.params.sample_time / model.opt.timestep)
-    targets = np.concatenate(
-        [gait.q, np.repeat(gait.q[-1:], round(run.HOLD_TIME / gait.params.sample_time), 0)]
-    )
-    for q in targets:
+    for q in commands:
         data.ctrl[:] = q
         mujoco.mj_step(model, data, nstep=nstep)
-    return (settle + nstep * len(targets)) * model.opt.timestep
+    return (settle + nstep * len(commands)) * model.opt.timestep
+
+
+def _servo_vs_bare(gait, robot) -> tuple[float, float, float]:
+    """(simulated s, CPU s of the MX-28 model, CPU s of a bare position servo) replaying the walk.
+
+    The MX-28 model: per-joint P terms clipped at the full-duty torque, back-EMF damping, Coulomb
+    friction (frictionloss: extra constraint rows), armature, goals quantised to ticks and delayed one
+    bus tick (:func:`tuner.sim.run.servo_commands`, precomputed). The bare servo: the same model without
+    friction, fed the raw goals — what a plain ``<position>`` actuator and ``mj_step`` cost."""
+    n = len(gait.q) + round(run.HOLD_TIME / gait.params.sample_time)
+    commands = run.servo_commands(gait.q, n, ModelVariant().delay_ticks)
+    raw = np.asarray(gait.q)[np.minimum(np.arange(n), len(gait.q) - 1)]
+    bare = copy.copy(robot.model)
+    bare.dof_frictionloss[:] = 0.0
+    simulated = _replay(gait, robot.model, robot, commands)
+    servo = _best(lambda: _replay(gait, robot.model, robot, commands))
+    plain = _best(lambda: _replay(gait, bare, robot, raw))
+    return simulated, servo, plain
 
 
 def main() -> None:
@@ -102,12 +118,15 @@ def main() -> None:
     wall_full = _best(lambda: run.simulate(gait))
     wall_plan_free = _best(lambda: run.simulate(gait, planned_torque_peak=0.0))
     wall_inverse = _best(lambda: run.planned_torque(gait))
-    bare_sim = _bare_replay(gait, robot)
-    wall_bare = _best(lambda: _bare_replay(gait, robot))
+    bare_sim, wall_bare, wall_plain = _servo_vs_bare(gait, robot)
     steps = bare_sim / robot.model.opt.timestep
     print(
-        f"  bare mj_step replay:                {bare_sim / wall_bare:6.1f}x real time "
+        f"  mj_step replay, MX-28 servo model:  {bare_sim / wall_bare:6.1f}x real time "
         f"({steps / wall_bare:,.0f} steps/s at {1000 * robot.model.opt.timestep:g} ms)"
+    )
+    print(
+        f"  MX-28 servo model / bare position servo (mj_step, no friction, raw goals): "
+        f"{wall_bare / wall_plain:.2f}x (target <= 1.3x)"
     )
     print(
         f"  simulate, all per-tick measurements: {simulated / wall_plan_free:6.1f}x real time "

@@ -783,11 +783,11 @@ def test_real_pipeline_end_to_end_on_a_short_walk(server, tmp_path):
         assert "Trial #1" in app.verdict.content
         assert wait_for(lambda: app.replay is not None and app.clock.duration > 1.0, timeout=10)
         assert wait_for(lambda: app.current.robustness is not None, timeout=90), app.message.content
-        assert app.current.robustness.total == 9 and " of 9" in app.verdict.content
+        assert app.current.robustness.total == 18 and " of 18" in app.verdict.content
         path = app.accept("short-walk")
         saved = trials.load_gait(path)
         assert saved.verdict["walked"] == trial.result.verdict.walked
-        assert saved.robustness["total"] == 9
+        assert saved.robustness["total"] == 18
         np.testing.assert_allclose(saved.gait.q, trial.gait.q)
         assert darwin.NUM_JOINTS == saved.gait.q.shape[1]
     except TunerError as exc:
