@@ -111,7 +111,7 @@ def test_worst_case_is_the_earliest_fall() -> None:
 @pytest.mark.slow
 @pytest.mark.xfail(
     strict=True,
-    reason="issue 9: on the profile's real ranges the default gait walks 14 of 18; a new default gait "
+    reason="issue 9: on the profile's real ranges the default gait walks 16 of 18; a new default gait "
     "is due (not retuned by hand here) — remove this mark when it walks every run",
 )
 def test_the_default_gait_walks_in_every_perturbation_run() -> None:

@@ -1,10 +1,11 @@
 """The DARwIn-OP MuJoCo model: load it with a servo/contact variant, place it, describe its shapes.
 
 ``tuner/models/darwin_op/scene.xml`` is the one model (README.md there is its card). Its servo figures
-(stiffness, torque clip, back-EMF damping, armature, friction) and the torso's centre of mass are
-estimates, and a gait's verdict depends on them (DESIGN.md §4), so :func:`load_model` rewrites them
-from a :class:`ModelVariant` after compiling: the simulation can vary them per run without touching
-the XML. :func:`body_geometry` hands the UI and the recording plain numpy shapes so they never touch
+(stiffness, torque clip, back-EMF damping, armature, friction, per joint) and the torso's centre of
+mass come from a robot profile (:mod:`tuner.profile`, derived from each servo's P gain and the
+MX-28's motor and firmware), and a gait's verdict depends on them (DESIGN.md §4), so
+:func:`load_model` rewrites them from a :class:`ModelVariant` (a profile and its perturbations) after
+compiling: the simulation can vary them per run without touching the XML. :func:`body_geometry` hands the UI and the recording plain numpy shapes so they never touch
 an ``MjModel``.
 
 Joint order: the actuators are in Dynamixel ID order 1..20 (``ctrl = q``), but ``qpos`` cannot be
@@ -203,7 +204,7 @@ def _compiled(path: Path) -> mujoco.MjModel:
 def load_model(variant: ModelVariant | None = None, path: Path = SCENE_XML) -> mujoco.MjModel:
     """A fresh ``MjModel`` of the scene with ``variant`` applied to the servo and contact figures.
 
-    The XML's own figures are the nominal :class:`ServoParams` (a test keeps them equal); the variant
+    The XML's own figures are the shipped profile's nominal ones (a test keeps them equal); the variant
     is written into the compiled arrays, so each call costs a model copy (~3 ms), not a compile.
     """
     variant = ModelVariant() if variant is None else variant
