@@ -74,9 +74,9 @@ class Figure:
     source: str
     """What the figure rests on (a fact tag, a derivation, a fit)."""
 
-    def scaled(self, factor_low: float, factor: float, factor_high: float, source: str) -> Figure:
-        """This figure's range and value each multiplied by their factor (for derivations)."""
-        return Figure(self.value * factor, self.low * factor_low, self.high * factor_high, source)
+    def scaled(self, factor: float, source: str) -> Figure:
+        """This figure (value and range) times ``factor`` >= 0, with a new ``source``."""
+        return Figure(self.value * factor, self.low * factor, self.high * factor, source)
 
 
 class Gains(NamedTuple):
@@ -239,7 +239,7 @@ class RobotProfile:
         m = self.motor
         numerator = (m.torque_constant, m.voltage, m.duty_per_p)
         per_p = _product(numerator, (m.resistance,), "kt·V·H/R (firmware duty ∝ P·error)")
-        return per_p.scaled(s.p_gain, s.p_gain, s.p_gain, f"P = {s.p_gain} × {per_p.source}")
+        return per_p.scaled(s.p_gain, f"P = {s.p_gain} × {per_p.source}")
 
     def torque_limit(self) -> Figure:
         """Clip on the P term: the stall torque at the firmware's full duty, ``kt·V·max_duty/R``; N·m."""
