@@ -5,8 +5,8 @@
 mass come from a robot profile (:mod:`tuner.profile`, derived from each servo's P gain and the
 MX-28's motor and firmware), and a gait's verdict depends on them (DESIGN.md §4), so
 :func:`load_model` rewrites them from a :class:`ModelVariant` (a profile and its perturbations) after
-compiling: the simulation can vary them per run without touching the XML. :func:`body_geometry` hands the UI and the recording plain numpy shapes so they never touch
-an ``MjModel``.
+compiling: the simulation can vary them per run without touching the XML. :func:`body_geometry`
+hands the UI and the recording plain numpy shapes so they never touch an ``MjModel``.
 
 Joint order: the actuators are in Dynamixel ID order 1..20 (``ctrl = q``), but ``qpos`` cannot be
 — a kinematic tree lists each limb's joints together — so use :func:`joint_qpos_adr` /
