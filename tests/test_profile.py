@@ -162,7 +162,7 @@ def test_bad_profiles_are_refused_with_one_line(text: str, match: str) -> None:
         RobotProfile.from_toml(text, origin="bad.toml")
     message = str(err.value)
     assert isinstance(err.value, TunerError)
-    assert "\n" not in message.split(": ", 1)[0] and message.startswith("bad.toml")
+    assert "\n" not in message and message.startswith("bad.toml")
 
 
 def test_an_unreadable_file_is_one_line(tmp_path: Path) -> None:
