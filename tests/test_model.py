@@ -511,3 +511,21 @@ def test_body_geometry_mirrors_the_visual_geoms(model: mujoco.MjModel) -> None:
         p.kind == "box" and np.allclose(p.size, sole.size) and np.allclose(p.pos, sole.pos)
         for p in foot.geoms
     )
+
+
+# --- what the servos act on (tuner.sim.run.servo_commands) ---------------------------------------
+
+
+def test_servo_commands_are_whole_ticks_delayed_by_the_bus() -> None:
+    """12-bit goals (EM-2) reaching the motor one 8 ms tick late (bus facts §4), the last one held."""
+    from tuner.sim.run import servo_commands
+
+    rng = np.random.default_rng(1)
+    goals = rng.uniform(-1.0, 1.0, (5, darwin.NUM_JOINTS))
+    commands = servo_commands(goals, 8, delay_ticks=1)
+    ticks = commands / darwin.RAD_PER_TICK
+    np.testing.assert_allclose(ticks, np.round(ticks), atol=1e-9)
+    assert np.abs(commands[1:6] - goals).max() <= darwin.RAD_PER_TICK / 2 + 1e-12
+    np.testing.assert_array_equal(commands[0], commands[1])  # the first goal until the bus delivers
+    np.testing.assert_array_equal(commands[6:], commands[5][None].repeat(2, axis=0))  # last goal held
+    assert ModelVariant().delay_ticks == 1 and ModelVariant(extra_delay_ticks=1).delay_ticks == 2
