@@ -15,8 +15,8 @@ from tuner.gait import GaitParams, plan
 from tuner.sim import simulate
 from tuner.sim.robustness import PoolRunner, perturbation_set
 
-SMALL_SET = perturbation_set(stiffness=(0.9, 1.1), friction=(0.7,), torso_com_mm=(5.0,))
-"""Nominal + 2 variants: enough to tell the stages apart, cheap enough for every run."""
+SMALL_SET = perturbation_set(runs=3)
+"""Nominal + the 2 pushes: enough to tell the stages apart, cheap enough for every run."""
 
 
 def small(runner: PoolRunner | None = None) -> Evaluator:

@@ -5,9 +5,9 @@ double support, ZMP offset δ, body pitch θbp, CoM offset ν, swing height and 
 stride) and those that set the swing leg's joint speed (swing fraction α, knee flexion θkf). A
 candidate whose planned peak joint speed exceeds :data:`MAX_SPEED_FRACTION` of the MX-28 no-load
 speed is rejected before any simulation: the deploy path refuses it. The rest are first screened
-on three variants (nominal and the two corners that fail first: soft servos with the torso CoM 5 mm
-back on the slippery floor, stiff servos with it 5 mm forward); survivors are judged over the default
-9-run set — both through :mod:`tuner.evaluation`, the path the CLI and the tuner judge gaits on.
+on three variants (nominal, the lateral push and the last draw of the set); survivors are judged
+over the default set (18 runs) — both through :mod:`tuner.evaluation`, the path the CLI and the
+tuner judge gaits on.
 Ranked by runs walked, then by the worst run's swing drag (the share of a single support with the
 swing foot loaded; the sim fails a run above 25 %, and within the speed limit this is what fails
 first), then by the worst run's torso roll, then by the worst run's distance. Prints every
@@ -15,7 +15,7 @@ candidate and the best parameter set as a ``GaitParams`` override dict.
 
 Run: ``PYTHONPATH=. python tools/search_default_gait.py [candidates] [seed]`` (~1–3 s per candidate
 on 2 cores, ~10 s for one that reaches the 9-run set), or ``... verify`` to check :data:`PROPOSAL`:
-planned peak speed per joint, the default set, the nominal run, a wider set, and each of its numbers
+planned peak speed per joint, the default set, the nominal run, a larger set, and each of its numbers
 moved by ±10 % (runs walked, worst drag, peak speed against the limit).
 """
 
@@ -142,7 +142,7 @@ def speed_report(gait: Gait) -> str:
 
 
 def verify(overrides: dict) -> None:
-    """The proposal on the default set, on a wider set, and with each number moved ±10 %."""
+    """The proposal on the default set, on a larger set, and with each number moved ±10 %."""
     gait = plan(dataclasses.replace(GaitParams(), **overrides))
     print(gait.summary())
     print(speed_report(gait))
@@ -150,12 +150,8 @@ def verify(overrides: dict) -> None:
     print(_report(judged.robustness, judged.error).describe())
     assert judged.verdict is not None
     print(judged.verdict.describe())
-    wide = Evaluator(
-        perturbation_set=lambda base: perturbation_set(
-            stiffness=(0.85, 1.15), friction=(0.6, 1.0), torso_com_mm=(-8.0, 8.0), base=base
-        )
-    )
-    print("wider set (kp ±15 %, μ 0.6, torso CoM ±8 mm):")
+    wide = Evaluator(perturbation_set=lambda base: perturbation_set(runs=36, seed=1, base=base))
+    print("a larger set (36 runs, other draws from the profile's ranges):")
     wider = wide.evaluate(gait, robust=True)
     print(_report(wider.robustness, wider.error).describe())
     limit = MAX_SPEED_FRACTION * NO_LOAD_SPEED

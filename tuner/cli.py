@@ -87,15 +87,24 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robot(args: argparse.Namespace):
+    """The ``--robot`` profile (default: the shipped one)."""
+    from tuner.profile import RobotProfile
+
+    return RobotProfile.default() if args.robot is None else RobotProfile.load(args.robot)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tuner.evaluation import evaluate
+    from tuner.sim import ModelVariant
 
     gait = _gait_from_args(args)
-    evaluation = evaluate(gait, robust=args.robust)
+    profile = _robot(args)
+    evaluation = evaluate(gait, robust=args.robust, variant=ModelVariant(profile=profile))
     result, verdict, robustness = evaluation.result, evaluation.verdict, evaluation.robustness
     if result is None or verdict is None:
         raise TunerError(evaluation.error or "the gait could not be simulated")
-    report = evaluation.to_dict()
+    report = {"robot_profile": profile.name, **evaluation.to_dict()}
     if args.output is not None:
         gait.save(args.output, verdict=verdict.to_dict(), robustness=report.get("robustness"))
     if args.record is not None:
@@ -108,6 +117,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         print()
     else:
         print(gait.summary())
+        print(f"robot profile: {profile.name}")
         print(verdict.describe())
         if robustness is not None:
             print(robustness.describe())
@@ -147,6 +157,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         gaits_dir=args.gaits,
         recording=None if args.no_record else (args.record or args.sessions),
+        profile=_robot(args),
     )
     return 0
 
@@ -192,6 +203,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
     p.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
     p.add_argument("--no-record", action="store_true", help="do not record the session")
+    p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.set_defaults(func=_cmd_serve)
 
     p = sub.add_parser("plan", help="plan a gait and print its summary")
@@ -206,6 +218,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         _add_param_flags(p)
     p.add_argument("--json", action="store_true", help="print the verdict and metrics as JSON")
     p.add_argument("--robust", action="store_true", help="also run the perturbation set")
+    p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.add_argument("--record", type=Path, help="record the trial to this .rrd file")
     p.add_argument(
         "-o", "--output", type=Path, help="save the gait with its simulated verdict (what deploy needs)"

@@ -163,7 +163,7 @@ def physics_step(sample_time: float, model_step: float) -> float:
     return sample_time / math.ceil(sample_time / model_step - 1e-9)
 
 
-@functools.lru_cache(maxsize=32)
+@functools.lru_cache(maxsize=64)
 def robot_for(variant: ModelVariant, timestep: float | None = None) -> LoadedRobot:
     """The loaded model of ``variant`` (with its physics step set to ``timestep``, s, when given) and
     its index tables, cached per process (loading costs ~10 ms)."""
@@ -261,11 +261,11 @@ def simulate(
     n_gait = len(t_gait)
     n_hold = round(HOLD_TIME / ts)
     k_max = n_gait + n_hold
-    targets = np.asarray(gait.q, dtype=float)
+    commands = servo_commands(gait.q, k_max, variant.delay_ticks)
 
     data = mujoco.MjData(model)
     data.qpos[:] = _initial_qpos(robot, gait)
-    data.ctrl[:] = targets[0]
+    data.ctrl[:] = commands[0]
     mujoco.mj_forward(model, data)
     mujoco.mj_step(model, data, nstep=max(1, round(SETTLE_TIME / step)))
 
@@ -291,7 +291,8 @@ def simulate(
     subtree_angmom = data.subtree_angmom[torso]
     qpos, qvel, actuator_force, ctrl = data.qpos, data.qvel, data.actuator_force, data.ctrl
     step, subtree_vel, record_contacts = mujoco.mj_step, mujoco.mj_subtreeVel, contacts.record
-    tick_targets = targets[np.minimum(np.arange(k_max), n_gait - 1)]
+    push_from, push_to, push_force = _push_ticks(variant, n_gait, ts)
+    xfrc_torso = data.xfrc_applied[torso, :3]
     stop_at = k_max
     fell_at = None
     k = 0
@@ -310,7 +311,11 @@ def simulate(
         if fell_at is None and (xpos[torso, 2] < low or xmat[torso, 8] < cos_tilt):
             fell_at = k
             stop_at = min(k_max, k + 1 + round(AFTER_FALL / ts))
-        ctrl[:] = tick_targets[k]
+        ctrl[:] = commands[k]
+        if k == push_from:
+            xfrc_torso[:] = push_force
+        elif k == push_to:
+            xfrc_torso[:] = 0.0
         step(model, data, nstep)
         k += 1
 
@@ -376,6 +381,27 @@ def simulate(
         bodies=robot.bodies,
         verdict=judge(gait, measurements),
     )
+
+
+def servo_commands(targets: np.ndarray, n_ticks: int, delay_ticks: int) -> np.ndarray:
+    """(n_ticks, 20) what the servos act on at each tick: the goals (the last one held after the gait)
+    quantised to the MX-28's 12-bit ticks and delayed by the bus (model card, "Servo model").
+
+    The goal sent at tick k reaches the motor ``delay_ticks`` ticks later (the first goal is held
+    until then, as the robot stands in it before the walk); the goal register holds whole ticks.
+    """
+    targets = np.asarray(targets, dtype=float)
+    rows = np.clip(np.arange(n_ticks) - delay_ticks, 0, len(targets) - 1)
+    return darwin.ticks_to_angle(darwin.angle_to_ticks(targets))[rows]
+
+
+def _push_ticks(variant: ModelVariant, n_gait: int, ts: float) -> tuple[int, int, np.ndarray]:
+    """(first tick, tick after the last, force (3,)) of the variant's push; (-1, -1, 0) if none."""
+    push = variant.push
+    if push is None:
+        return -1, -1, np.zeros(3)
+    start = round(push.at * (n_gait - 1))
+    return start, start + max(1, round(push.duration / ts)), np.asarray(push.force)
 
 
 def kinematic_playback(gait: Gait, variant: ModelVariant | None = None) -> BodyPoses:

@@ -36,6 +36,7 @@ import viser
 from tuner.errors import TunerError
 from tuner.evaluation import EvaluationCancelled, Evaluator
 from tuner.gait import Gait, GaitParams
+from tuner.profile import RobotProfile
 from tuner.recording import Recording
 from tuner.sim import BodyPoses, RobustnessReport
 from tuner.sim.model import BodyGeometry
@@ -80,16 +81,21 @@ class Pipeline:
     """Gait -> the plan's body poses (the "planned" playback)."""
     geometry: Callable[[], tuple[BodyGeometry, ...]]
     """() -> the robot's bodies (what the 3D view draws)."""
+    profile_name: str = ""
+    """The robot profile the simulations use (shown in the verdict panel)."""
 
     @classmethod
-    def default(cls) -> Pipeline:
-        from tuner.sim import body_geometry, kinematic_playback, load_model
+    def default(cls, profile: RobotProfile | None = None) -> Pipeline:
+        """tuner.evaluation on ``profile`` (default: the shipped one; ``--robot``)."""
+        from tuner.sim import ModelVariant, body_geometry, kinematic_playback, load_model
         from tuner.sim.variant_runner import ChildProcessRunner
 
+        profile = RobotProfile.default() if profile is None else profile
         return cls(
-            evaluator=Evaluator(runner=ChildProcessRunner()),
+            evaluator=Evaluator(variant=ModelVariant(profile=profile), runner=ChildProcessRunner()),
             kinematic_playback=kinematic_playback,
             geometry=lambda: body_geometry(load_model()),
+            profile_name=profile.name,
         )
 
 
@@ -175,6 +181,8 @@ class TunerApp:
         with gui.add_folder("Verdict", order=0):
             self.progress = gui.add_progress_bar(100.0, animated=True, visible=True)
             self.status = gui.add_markdown("Planning and simulating the default gait…")
+            if self.pipeline.profile_name:  # which robot the verdicts are for (--robot)
+                gui.add_markdown(f"Robot profile: {self.pipeline.profile_name}")
             self.verdict = gui.add_html("<i>no trial yet</i>")
             self.message = gui.add_markdown("", visible=False)
 
@@ -573,8 +581,15 @@ def _recording_path(recording) -> Path | None:
     return session_path(path)
 
 
-def serve(host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gaits"), recording=None) -> None:
-    """Run the tuner until Ctrl-C; ``recording`` is a .rrd path, a sessions folder, or None."""
+def serve(
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    gaits_dir: Path = Path("gaits"),
+    recording: Path | str | None = None,
+    profile: RobotProfile | None = None,
+) -> None:
+    """Run the tuner until Ctrl-C; ``recording`` is a .rrd path, a sessions folder, or None; ``profile``
+    a RobotProfile the simulations use (default: the shipped one)."""
     from tuner.recording import Recording
 
     server = viser.ViserServer(host=host, port=port, verbose=False)
@@ -583,7 +598,7 @@ def serve(host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gai
         signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         with Recording(_recording_path(recording)) as rec:
-            app = TunerApp(server, gaits_dir, rec)
+            app = TunerApp(server, gaits_dir, rec, pipeline=Pipeline.default(profile))
             app.worker.wait_idle(60.0)  # the page opens on the default gait planned and simulated
             shown = "localhost" if host in ("127.0.0.1", "::1") else host
             print(f"DARwIn-OP gait tuner: http://{shown}:{server.get_port()}/", flush=True)
