@@ -41,34 +41,8 @@ DEFAULT = GaitParams()
 NBODY = len(GEOMETRY)
 
 
-@dataclasses.dataclass(frozen=True)
-class FakeGait:
-    params: GaitParams
-    t: np.ndarray
-    q: np.ndarray
-    com: np.ndarray
-    zmp_ref: np.ndarray
-    zmp_plan: np.ndarray
-    left_ankle: np.ndarray
-    right_ankle: np.ndarray
-    stance: np.ndarray
-    double_support: np.ndarray
-    footprints: np.ndarray
-    violations: tuple = ()
-    reach_margin: float = 0.01
-
-    @property
-    def buildable(self) -> bool:
-        return True
-
-    def save(self, path: Path, *, verdict: dict | None = None, robustness: dict | None = None) -> None:
-        notes = {VERDICT_KEY: verdict, ROBUSTNESS_KEY: robustness}
-        notes = {k: np.array(json.dumps(v)) for k, v in notes.items() if v is not None}
-        with open(path, "wb") as fh:  # Gait.save writes the exact path, not path + ".npz"
-            np.savez(fh, t=self.t, q=self.q, params_json=np.array(json.dumps(self.params.to_dict())), **notes)
-
-
-def fake_plan(params: GaitParams, delay: float = 0.0) -> FakeGait:
+def fake_plan(params: GaitParams, delay: float = 0.0) -> Gait:
+    """A real Gait of made-up, cheap trajectories (no preview control, no IK)."""
     if delay:
         time.sleep(delay)
     n = 100
@@ -83,12 +57,12 @@ def fake_plan(params: GaitParams, delay: float = 0.0) -> FakeGait:
     ds = (t % params.step_period) < 0.1 * params.step_period
     feet = np.array([[0.0, 0.037, 1, 0.0], [0.05, -0.037, -1, 0.4], [0.1, 0.037, 1, 0.8]])
     q = np.tile(np.linspace(-0.1, 0.1, 20), (n, 1)) + params.body_pitch
-    return FakeGait(params, t, q, com, zmp, zmp * 0.99, left, right, stance, ds, feet)
+    return Gait(params, t, q, com, zmp, zmp * 0.99, left, right, stance, ds, feet, reach_margin=0.01)
 
 
 @dataclasses.dataclass(frozen=True)
 class FakeResult:
-    gait: FakeGait
+    gait: Gait
     t: np.ndarray
     com: np.ndarray
     cop: np.ndarray
@@ -134,7 +108,7 @@ def make_verdict(speed: float, walked: bool = True) -> Verdict:
     )
 
 
-def fake_simulate(gait: FakeGait, delay: float = 0.0) -> FakeResult:
+def fake_simulate(gait: Gait, delay: float = 0.0) -> FakeResult:
     if delay:
         time.sleep(delay)
     n = len(gait.t)
@@ -158,7 +132,7 @@ def fake_simulate(gait: FakeGait, delay: float = 0.0) -> FakeResult:
     )
 
 
-def fake_playback(gait: FakeGait):
+def fake_playback(gait: Gait):
     n = len(gait.t)
     return playback_poses(
         np.repeat(gait.com[:, None, :], NBODY, axis=1), np.tile([1.0, 0, 0, 0], (n, NBODY, 1))
