@@ -83,3 +83,14 @@ def topple(lean_start: float, duration: float, lean: float) -> Gait:
         j = darwin.JOINT_INDEX[name]
         q[start:, j] -= lean * darwin.JOINTS[j].axis[1]
     return held_gait(q)
+
+
+def sliced(gait: Gait, rows: slice) -> Gait:
+    """``gait`` with only ``rows`` of every per-sample array (its (n, …) fields, not the footprints)."""
+    n = len(gait.t)
+    arrays = {
+        f.name: getattr(gait, f.name)[rows]
+        for f in dataclasses.fields(gait)
+        if isinstance(getattr(gait, f.name), np.ndarray) and len(getattr(gait, f.name)) == n
+    }
+    return dataclasses.replace(gait, **arrays)

@@ -89,3 +89,14 @@ def test_what_is_not_a_gait_is_an_error_never_a_walk() -> None:
     evaluation = evaluate(broken, robust=True)
     assert evaluation.verdict is None and evaluation.robustness is None and not evaluation.walked
     assert evaluation.error is not None and evaluation.error.startswith("not a gait: footprints")
+
+
+def test_simulate_refuses_a_saved_one_sample_gait_in_one_line(tmp_path, capsys) -> None:
+    """Issue 14: ``simulate`` said WALKED (rc 0) for a 1-sample gait file."""
+    from tuner.cli import main
+
+    path = tmp_path / "one.npz"
+    sim_gaits.sliced(sim_gaits.standing(0.3), slice(0, 1)).save(path)
+    assert main(["simulate", str(path)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error:") and "t must be (n,) with n >= 2" in err[0], err

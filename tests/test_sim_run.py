@@ -203,17 +203,6 @@ def test_simulated_time_is_the_planned_time_for_every_sample_time(ts) -> None:
     assert np.sqrt(np.mean(residual**2)) < 0.15 * amplitude
 
 
-def _sliced(gait, rows: slice):
-    """``gait`` with only ``rows`` of every per-sample array (the (n, …) ones, not the footprints)."""
-    n = len(gait.t)
-    arrays = {
-        f.name: getattr(gait, f.name)[rows]
-        for f in dataclasses.fields(gait)
-        if isinstance(getattr(gait, f.name), np.ndarray) and len(getattr(gait, f.name)) == n
-    }
-    return dataclasses.replace(gait, **arrays)
-
-
 def _not_gaits():
     g = sim_gaits.standing(0.3)
     nan_t = g.t.copy()
@@ -222,8 +211,8 @@ def _not_gaits():
     nan_q[3, 4] = np.inf
     return {
         "t with NaN": dataclasses.replace(g, t=nan_t),
-        "one sample": _sliced(g, slice(0, 1)),
-        "empty arrays": _sliced(g, slice(0, 0)),
+        "one sample": sim_gaits.sliced(g, slice(0, 1)),
+        "empty arrays": sim_gaits.sliced(g, slice(0, 0)),
         "2-D t": dataclasses.replace(g, t=np.column_stack([g.t, g.t])),
         "huge t": dataclasses.replace(g, t=g.t * 1e300),
         "t not from 0": dataclasses.replace(g, t=g.t + 1e6),
