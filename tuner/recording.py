@@ -39,7 +39,9 @@ timeline each lane shows where its robot ended. Why subtrees rather than one ``w
 t, so a shared entity would mix the last-logged trial with the tail of any longer earlier one, and a
 shared plot line would zig-zag between trials. Everything is bulk-logged with ``send_columns`` on a
 background writer that flushes the file after each trial, so a crash or a killed server keeps every
-trial logged more than a few tens of milliseconds before it.
+trial logged more than a few tens of milliseconds before it (the browser waits for that flush before
+it shows a trial, and adds the trial's perturbation-set report later with :meth:`Recording.log_robustness`);
+a file torn by a kill in the middle of a write is read up to the tear by :func:`read_recording`.
 """
 
 from __future__ import annotations
