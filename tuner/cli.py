@@ -163,7 +163,13 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from tuner.robot.emulator import emulate_cli
 
-    return emulate_cli(wire_time=args.wire_time, faults=args.fault)
+    return emulate_cli(
+        wire_time=args.wire_time,
+        faults=args.fault,
+        physics=args.physics,
+        hang=args.hang,
+        lockstep=args.lockstep,
+    )
 
 
 def _cmd_review(args: argparse.Namespace) -> int:
@@ -236,6 +242,17 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     )
     p.add_argument("--wire-time", action="store_true", help="delay replies by their 1 Mbps wire time")
     p.add_argument("--fault", action="append", default=[], help="inject a fault (grammar below)")
+    p.add_argument(
+        "--physics", action="store_true", help="the servos and IMU are the MuJoCo robot, stepped in real time"
+    )
+    p.add_argument(
+        "--hang", action="store_true", help="with --physics: the robot hangs by its torso, feet free"
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="with --physics: the physics clock follows the bus (8 ms per goal SYNC_WRITE), deterministic",
+    )
     p.set_defaults(func=_cmd_emulate)
 
     p = sub.add_parser("review", help="open a session recording in the rerun viewer")

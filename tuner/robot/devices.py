@@ -134,6 +134,13 @@ def gyro_counts_to_dps(counts: np.ndarray | int) -> np.ndarray:
     return (np.asarray(counts, dtype=float) - SENSOR_CENTRE) / GYRO_COUNTS_PER_DPS
 
 
+def gyro_dps_to_counts(dps: np.ndarray | float) -> np.ndarray:
+    """Angular rate in °/s -> the counts the CM-730 reports (clipped to 10 bits)."""
+    return np.clip(
+        np.rint(SENSOR_CENTRE + np.asarray(dps, dtype=float) * GYRO_COUNTS_PER_DPS), 0, 1023
+    ).astype(int)
+
+
 def voltage_from_register(value: int) -> float:
     """Voltage register (V × 10) -> V."""
     return value / 10.0

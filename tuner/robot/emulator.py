@@ -23,8 +23,9 @@ import select
 import threading
 import time
 import tty
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -39,6 +40,7 @@ from tuner.robot.devices import (
     MX28_MODEL,
     SERVO_IDS,
     accel_g_to_counts,
+    gyro_dps_to_counts,
     word,
     word_bytes,
 )
@@ -125,8 +127,39 @@ def parse_fault(text: str) -> Fault:
     return Fault(kind, value, at)
 
 
+class ServoBackend(Protocol):
+    """What moves the servos and what the CM-730's gyro and accelerometer feel.
+
+    The default (no backend) is the first-order kinematic lag of :class:`EmulatedServo` with a still
+    IMU; ``tuner.sim.physical_robot.PhysicalRobot`` is the MuJoCo robot. The serving thread calls
+    these; the backend reads the servos' command registers itself (goal, P gain, torque enable,
+    torque limit), so the bus side knows nothing of its model.
+    """
+
+    def start(self) -> None:
+        """Begin (the emulator is about to serve)."""
+
+    def stop(self) -> None:
+        """End (the emulator stopped serving)."""
+
+    def command(self, now: float, servos: Mapping[int, EmulatedServo], tick: bool) -> None:
+        """Command registers of ``servos`` may have changed at ``now`` (perf_counter s); ``tick``: it
+        was a SYNC_WRITE of goal positions, the framework's 8 ms control tick."""
+
+    def servo_state(self, servo_id: int, now: float) -> tuple[float, float, float]:
+        """Present position (ticks), speed (ticks/s) and load (fraction of max torque, CCW positive)."""
+        ...
+
+    def imu(self, now: float) -> tuple[np.ndarray, np.ndarray]:
+        """(3,) angular rate, °/s, and (3,) specific force, g, in the CM-730 frame (x fwd, y left, z up)."""
+        ...
+
+
 class EmulatedDevice:
     """A control table with write checks: ``ranges`` maps address -> (size, lo, hi)."""
+
+    backend: ServoBackend | None = None
+    """Where the live registers come from (None: the kinematic servo, a still IMU)."""
 
     def __init__(self, size: int, readonly: Iterable[int], ranges: dict[int, tuple[int, int, int]]) -> None:
         self.table = bytearray(size)
@@ -224,7 +257,10 @@ class EmulatedServo(EmulatedDevice):
         elapsed = dt = now - self._last
         self._last = now
         goal = word(t, MX28.GOAL_POSITION)
-        if t[MX28.TORQUE_ENABLE] and dt > 0:
+        load = 0.0
+        if self.backend is not None:
+            self.position, self._velocity, load = self.backend.servo_state(self.id, now)
+        elif t[MX28.TORQUE_ENABLE] and dt > 0:
             limit = word(t, MX28.MOVING_SPEED) * _MOVING_SPEED_UNIT or SERVO_MAX_SPEED
             limit = min(limit, SERVO_MAX_SPEED)
             start = self.position
@@ -244,6 +280,8 @@ class EmulatedServo(EmulatedDevice):
         t[MX28.PRESENT_SPEED : MX28.PRESENT_SPEED + 2] = word_bytes(
             speed | (0x400 if self._velocity < 0 else 0)
         )
+        load_units = min(1023, round(abs(load) * 1000))
+        t[MX28.PRESENT_LOAD : MX28.PRESENT_LOAD + 2] = word_bytes(load_units | (0x400 if load < 0 else 0))
         t[MX28.PRESENT_VOLTAGE] = round(self._supply[0] * 10)
         t[MX28.MOVING] = int(abs(goal - self.position) > 1)
 
@@ -299,6 +337,10 @@ class EmulatedCM730(EmulatedDevice):
         return bool(self.table[CM730.DXL_POWER])
 
     def refresh(self, now: float) -> None:
+        if self.backend is not None:
+            gyro, self.accel = self.backend.imu(now)
+            for axis, address in enumerate((CM730.GYRO_X, CM730.GYRO_Y, CM730.GYRO_Z)):
+                self.table[address : address + 2] = word_bytes(int(gyro_dps_to_counts(gyro[axis])))
         for axis, address in enumerate((CM730.ACCEL_X, CM730.ACCEL_Y, CM730.ACCEL_Z)):
             self.table[address : address + 2] = word_bytes(int(accel_g_to_counts(self.accel[axis])))
         self.table[CM730.VOLTAGE] = round(self._supply[0] * 10)
@@ -320,8 +362,10 @@ class Emulator:
         faults: Sequence[Fault | str] = (),
         seed: int = 0,
         realtime_priority: int = 0,
+        backend: ServoBackend | None = None,
     ) -> None:
-        """``realtime_priority`` > 0 serves under SCHED_RR (as hardware would answer: promptly)."""
+        """``realtime_priority`` > 0 serves under SCHED_RR (as hardware would answer: promptly);
+        ``backend`` moves the servos and feeds the IMU (None: the kinematic lag, a still IMU)."""
         self.wire_time = wire_time
         self.realtime_priority = realtime_priority
         self.scheduling = "not started"
@@ -330,6 +374,14 @@ class Emulator:
         self._supply = [SUPPLY_VOLTAGE]
         self.servos = {i: EmulatedServo(i, self._supply) for i in SERVO_IDS}
         self.cm730 = EmulatedCM730(self._supply, list(self.servos.values()))
+        self.backend = backend
+        if backend is not None:
+            if any(f.kind == "fall" for f in self.faults):
+                raise ParameterError(
+                    "--fault", "fall", "no fall fault with a physics backend (its robot falls by itself)"
+                )
+            for device in (self.cm730, *self.servos.values()):
+                device.backend = backend
         self.goal_log: list[tuple[float, np.ndarray]] = []
         """After every SYNC_WRITE that sets goals: (perf_counter s, the 20 goal registers in ID order)."""
         self.closed_by_fault = threading.Event()
@@ -349,6 +401,8 @@ class Emulator:
         tty.setraw(self._master)
         tty.setraw(self._slave)  # the emulator holds the slave open so the master never sees EIO
         self.port = os.ttyname(self._slave)
+        if self.backend is not None:
+            self.backend.start()
         self._running.set()
         self._thread = threading.Thread(target=self._serve, name="dxl-emulator", daemon=True)
         self._thread.start()
@@ -360,6 +414,8 @@ class Emulator:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
+        if self.backend is not None:
+            self.backend.stop()
         self._close_fds()
 
     def __enter__(self) -> Emulator:
@@ -466,6 +522,7 @@ class Emulator:
                 self._reply(device, ERROR_RANGE if data is None else 0, data or b"")
         elif p.code == WRITE and len(p.params) >= 2:
             error = device.write(p.params[0], p.params[1:])
+            self._commanded(arrived)
             if device.status_return_level >= 2:
                 self._reply(device, error)
         elif device.status_return_level >= 2:
@@ -482,9 +539,11 @@ class Emulator:
                 if device is not None:
                     device.refresh(now)
                     device.write(address, body[k + 1 : k + 1 + length])
-            if address <= MX28.GOAL_POSITION < address + length:
+            sets_goals = address <= MX28.GOAL_POSITION < address + length
+            if sets_goals:
                 goals = [word(self.servos[i].table, MX28.GOAL_POSITION) for i in SERVO_IDS]
                 self.goal_log.append((now, np.array(goals)))
+            self._commanded(now, tick=sets_goals)
         elif p.code == BULK_READ and len(p.params) % 3 == 1:
             served: set[int] = set()
             for k in range(1, len(p.params), 3):
@@ -503,6 +562,12 @@ class Emulator:
                 device = self._device(device_id, now)
                 if device is not None:
                     device.write(p.params[0], p.params[1:])
+            self._commanded(now)
+
+    def _commanded(self, now: float, tick: bool = False) -> None:
+        """Tell the backend that command registers may have changed (see :meth:`ServoBackend.command`)."""
+        if self.backend is not None:
+            self.backend.command(now, self.servos, tick)
 
     def _reply(self, device: EmulatedDevice, error: int, data: bytes = b"") -> None:
         reply = encode(device.id, error | device.error_bits(), data)
@@ -520,11 +585,32 @@ class Emulator:
             pass  # the client went away mid-reply; the next read will notice
 
 
-def emulate_cli(wire_time: bool, faults: list[str]) -> int:
-    """``gait-tuner emulate``: serve the fake bus until Ctrl-C (or a ``close`` fault); prints the port."""
-    emulator = Emulator(wire_time=wire_time, faults=faults, realtime_priority=CLI_PRIORITY).start()
+def emulate_cli(
+    wire_time: bool, faults: list[str], physics: bool = False, hang: bool = False, lockstep: bool = False
+) -> int:
+    """``gait-tuner emulate``: serve the fake bus until Ctrl-C (or a ``close`` fault); prints the port.
+
+    ``physics``: the servos and the IMU are the MuJoCo robot (tuner.sim.physical_robot, imported only
+    then), on the floor or ``hang``-ing by the torso, on the wall clock or in ``lockstep`` with the bus.
+    """
+    if not physics and (hang or lockstep):
+        raise ParameterError("--hang/--lockstep", "without --physics", "only with --physics")
+    physical = None
+    if physics:
+        from tuner.sim.physical_robot import PhysicalRobot
+
+        physical = PhysicalRobot.for_variant(hang=hang, lockstep=lockstep, realtime_priority=CLI_PRIORITY)
+    emulator = Emulator(
+        wire_time=wire_time, faults=faults, realtime_priority=CLI_PRIORITY, backend=physical
+    ).start()
     try:
         print(f"Emulated CM-730 (ID {CM730_ID}) + 20 MX-28 (IDs 1..20) on {emulator.port}", flush=True)
+        if physical is not None:
+            support = "hung by the torso" if hang else "standing on the floor"
+            clock = (
+                "in lockstep with the bus (one 8 ms tick per goal SYNC_WRITE)" if lockstep else "in real time"
+            )
+            print(f"  servos and IMU: the MuJoCo robot, {support}, {clock}", flush=True)
         for f in emulator.faults:
             at = f" from {f.at:g} s after motion start" if math.isfinite(f.at) else ""
             print(f"  fault: {f.kind} {f.value:g}{at}", flush=True)
@@ -538,3 +624,5 @@ def emulate_cli(wire_time: bool, faults: list[str]) -> int:
         return 0
     finally:
         emulator.stop()
+        if physical is not None:
+            print(physical.report().describe(), flush=True)
