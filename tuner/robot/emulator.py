@@ -625,4 +625,5 @@ def emulate_cli(
     finally:
         emulator.stop()
         if physical is not None:
+            print(physical.describe_robot(), flush=True)
             print(physical.report().describe(), flush=True)

@@ -69,6 +69,7 @@ from tuner import darwin
 from tuner.errors import ParameterError
 from tuner.robot.bus import raise_thread_priority
 from tuner.robot.devices import MX28, SERVO_IDS, word
+from tuner.sim.metrics import FALL_TILT
 from tuner.sim.model import (
     MODEL_DIR,
     SCENE_XML,
@@ -230,6 +231,8 @@ class PhysicalRobot:
         self._batches = self._late = 0
         self._readings = self._read()
         self._live = self._live_state(0.0)
+        self._origin = self._live
+        """The state at motion start (before it: the settled start pose)."""
 
     @classmethod
     def for_variant(
@@ -277,6 +280,7 @@ class PhysicalRobot:
             if not enabled.all():
                 return  # the robot is still held: the registers are read again at the next write
             self._t0 = now
+            self._origin = self._live
             self._started.set()
         elif self.lockstep and tick:
             self._advance(self._steps_per_period, lag=0.0)
@@ -322,6 +326,17 @@ class PhysicalRobot:
     def live(self) -> LiveState:
         """The latest state."""
         return self._live
+
+    def describe_robot(self) -> str:
+        """Where the robot went since motion start and whether it is still up, for a person."""
+        moved = self._live.com - self._origin.com
+        x, y = self._live.qpos[4:6]
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, 1 - 2 * (x * x + y * y)))))
+        state = "fallen" if tilt > math.degrees(FALL_TILT) else "upright"
+        return (
+            f"robot: centre of mass moved {moved[0]:+.3f} m forward, {moved[1]:+.3f} m left since motion "
+            f"start; {state} (torso tilted {tilt:.0f}°)"
+        )
 
     def report(self) -> RealtimeReport:
         """How the physics has kept up so far."""
