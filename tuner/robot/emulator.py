@@ -8,7 +8,9 @@ BULK_READ replies come in list order and stop at the first device that is silent
 waits for the one before it), and bad checksums, out-of-range values and goals outside the
 CW/CCW limits set their error bits. A servo's present position follows its goal with a
 first-order lag (20 ms) capped at the MX-28 no-load speed, so ramps can be watched. The servos
-answer only while the CM-730 powers the bus (address 24 = 1), as on the robot.
+answer only while the CM-730 powers the bus (address 24 = 1), as on the robot. A
+:class:`ServoBackend` replaces that lag and the still IMU with something that moves: the MuJoCo
+robot of ``tuner.sim.physical_robot`` (``gait-tuner emulate --physics``, imported only then).
 
 Fault injection (``FAULT_HELP``) makes the failures a deploy must survive happen on purpose.
 Fault times count from the first SYNC_WRITE, i.e. from when the robot starts moving.
