@@ -39,10 +39,10 @@ PERIOD = darwin.CONTROL_PERIOD
 
 
 def _deploy(
-    physical: PhysicalRobot, gait, tmp_path: Path, force: bool = False
-) -> tuple[DeployLog, list[LiveState]]:
-    """Save ``gait`` with its simulated verdict, deploy it to ``physical`` over a pty; the log and the
-    live states the backend published."""
+    physical: PhysicalRobot, gait: Gait, tmp_path: Path, force: bool = False
+) -> tuple[DeployLog, list[LiveState], np.ndarray]:
+    """Save ``gait`` with its simulated verdict, deploy it to ``physical`` over a pty; the log, the
+    live states the backend published, and the simulated time at which each row was sent."""
     path = tmp_path / "gait.npz"
     gait.save(path, verdict=simulate(gait).verdict.to_dict())
     states: list[LiveState] = []
@@ -53,17 +53,21 @@ def _deploy(
             deployment = Deployment(robot, load_gait(path), force=force, config=CONFIG)
             deployment.start()
             assert deployment.wait(60.0)
-            return deployment.log, states
         finally:
             robot.close()
+        if physical.lockstep:  # the clock starts at torque-on, between rows 0 and 1; a row = a period
+            sent = np.arange(len(emu.goal_log)) * PERIOD
+        else:
+            assert physical.motion_start is not None
+            sent = np.array([t for t, _ in emu.goal_log]) - physical.motion_start
+    return deployment.log, states, sent
 
 
-def _state_at_row(states: list[LiveState], row: int) -> LiveState:
-    """Lockstep: the state when deploy row ``row`` was sent (the clock starts at torque-on, between
-    rows 0 and 1, and each row advances it one period), i.e. before that row acts."""
-    t = np.array([s.t for s in states])
-    k = int(np.argmin(np.abs(t - row * PERIOD)))
-    assert abs(t[k] - row * PERIOD) < 1e-9, "no published state at that row"
+def _state_when(states: list[LiveState], t: float) -> LiveState:
+    """The published state nearest simulated time ``t`` (lockstep: exactly at it)."""
+    times = np.array([s.t for s in states])
+    k = int(np.argmin(np.abs(times - t)))
+    assert abs(times[k] - t) < 0.005, f"no state near t={t:.3f} s"
     return states[k]
 
 
@@ -166,7 +170,7 @@ def test_a_fall_of_the_simulated_robot_trips_deploys_fall_check(
     gait = _lean(direction)
     verdict = simulate(gait).verdict
     assert verdict.fell and verdict.fall_direction == way
-    log, _ = _deploy(PhysicalRobot.for_variant(lockstep=True), gait, tmp_path, force=True)
+    log, _, _ = _deploy(PhysicalRobot.for_variant(lockstep=True), gait, tmp_path, force=True)
     # Deploy's direction word is not checked: it comes from the accelerometer, which reads ~0 g while
     # the robot tumbles (free fall), so a backward fall can be named "forward".
     assert log.outcome == "fault" and "fall: tilted" in log.reason, log.reason
@@ -180,29 +184,33 @@ def test_a_fall_of_the_simulated_robot_trips_deploys_fall_check(
 
 
 @pytest.mark.slow
-def test_same_gait_same_variant_simulate_and_the_physics_emulator_agree(tmp_path: Path) -> None:
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "real-time"])
+def test_same_gait_same_variant_simulate_and_the_physics_emulator_agree(
+    lockstep: bool, tmp_path: Path
+) -> None:
     """Walked/fell agree, and the distance walked is within 10 % (measured as simulate does: the
-    whole-body CoM's x from the gait's first tick to its last)."""
+    whole-body CoM's x from the gait's first tick to its last). Lockstep is exact; on the wall clock
+    a late deploy row holds the previous goal longer, which has moved the result by < 1 % here."""
     gait = plan(GaitParams(num_steps=4))
     verdict = simulate(gait).verdict
     assert verdict.walked and verdict.distance > 0.1  # a gait worth comparing
-    log, states = _deploy(PhysicalRobot.for_variant(lockstep=True), gait, tmp_path)
+    physical = PhysicalRobot.for_variant(lockstep=lockstep, realtime_priority=PRIORITY)
+    log, states, sent = _deploy(physical, gait, tmp_path)
     assert log.outcome == "completed", log.reason
-    first = _state_at_row(states, log.gait_start)
-    last = _state_at_row(states, log.gait_start + len(gait.t) - 1)
+    first = _state_when(states, sent[log.gait_start])
+    last = _state_when(states, sent[log.gait_start + len(gait.t) - 1])
     distance = last.com[0] - first.com[0]
     assert distance == pytest.approx(verdict.distance, rel=0.10)
     assert abs(last.com[1] - first.com[1]) < 0.05  # and walked straight ahead
-    upright = np.array([s.qpos[3:7] for s in states])
-    assert np.all(
-        1 - 2 * (upright[:, 1] ** 2 + upright[:, 2] ** 2) > math.cos(math.radians(45))
-    )  # never fell
+    quat = np.array([s.qpos[3:7] for s in states])
+    upright = 1 - 2 * (quat[:, 1] ** 2 + quat[:, 2] ** 2)  # cosine of the torso's tilt
+    assert np.all(upright > math.cos(math.radians(45)))  # never fell
 
 
 def test_realtime_physics_keeps_up_with_the_wall_clock(tmp_path: Path) -> None:
     """Real time: a 1 s stand streamed through deploy; the physics clock matches the wall clock."""
     physical = PhysicalRobot.for_variant(realtime_priority=PRIORITY)
-    log, states = _deploy(physical, sim_gaits.standing(1.0), tmp_path)
+    log, states, _ = _deploy(physical, sim_gaits.standing(1.0), tmp_path)
     assert log.outcome == "completed", log.reason
     report = physical.report()
     # Loose bounds: this is a loaded 2-core machine; the figures themselves are in docs/robot.md.

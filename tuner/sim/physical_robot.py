@@ -221,8 +221,8 @@ class PhysicalRobot:
         self._lock = threading.Lock()
         self._pending: collections.deque[_Command] = collections.deque()
         self._listeners: list[Callable[[LiveState], None]] = []
-        self._t0: float | None = None
-        """perf_counter time of motion start (real time)."""
+        self.motion_start: float | None = None
+        """perf_counter time when all 20 servos first had torque on: simulated time 0 (None: not yet)."""
         self._steps = 0
         self._started = threading.Event()
         self._running = threading.Event()
@@ -279,7 +279,7 @@ class PhysicalRobot:
         if not self._started.is_set():
             if not enabled.all():
                 return  # the robot is still held: the registers are read again at the next write
-            self._t0 = now
+            self.motion_start = now
             self._origin = self._live
             self._started.set()
         elif self.lockstep and tick:
@@ -287,7 +287,7 @@ class PhysicalRobot:
         goal = np.array([word(t, MX28.GOAL_POSITION) for t in tables], dtype=float)
         p_gain = np.array([t[MX28.P_GAIN] for t in tables], dtype=float)
         limit = np.array([word(t, MX28.TORQUE_LIMIT) for t in tables], dtype=float)
-        at = self._steps * self._dt if self.lockstep else now - (self._t0 or now)
+        at = self._steps * self._dt if self.lockstep else now - (self.motion_start or now)
         with self._lock:
             self._pending.append(
                 _Command(
@@ -341,10 +341,10 @@ class PhysicalRobot:
     def report(self) -> RealtimeReport:
         """How the physics has kept up so far."""
         simulated = self._steps * self._dt
-        if self.lockstep or self._t0 is None:
+        if self.lockstep or self.motion_start is None:
             wall = simulated
         else:
-            wall = time.perf_counter() - self._t0
+            wall = time.perf_counter() - self.motion_start
         return RealtimeReport(simulated, wall, self._busy, self._max_lag, self._late, self._batches)
 
     # -- stepping --------------------------------------------------------------------------------
@@ -354,11 +354,11 @@ class PhysicalRobot:
         self._started.wait()
         max_batch = max(1, round(MAX_BATCH / self._dt))
         while self._running.is_set():
-            assert self._t0 is not None
-            due = time.perf_counter() - self._t0
+            assert self.motion_start is not None
+            due = time.perf_counter() - self.motion_start
             behind = math.floor(due / self._dt) - self._steps
             if behind <= 0:
-                time.sleep(max(0.0, self._t0 + (self._steps + 1) * self._dt - time.perf_counter()))
+                time.sleep(max(0.0, self.motion_start + (self._steps + 1) * self._dt - time.perf_counter()))
                 continue
             lag = due - (self._steps + 1) * self._dt
             self._advance(min(behind, max_batch), lag)
