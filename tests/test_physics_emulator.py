@@ -12,6 +12,7 @@ import os
 import signal
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import mujoco
@@ -39,7 +40,7 @@ PERIOD = darwin.CONTROL_PERIOD
 
 
 def _deploy(
-    physical: PhysicalRobot, gait: Gait, tmp_path: Path, force: bool = False
+    physical: PhysicalRobot, gait: Gait, tmp_path: Path, force: bool = False, config: DeployConfig = CONFIG
 ) -> tuple[DeployLog, list[LiveState], np.ndarray]:
     """Save ``gait`` with its simulated verdict, deploy it to ``physical`` over a pty; the log, the
     live states the backend published, and the simulated time at which each row was sent."""
@@ -48,9 +49,9 @@ def _deploy(
     states: list[LiveState] = []
     physical.subscribe(states.append)
     with Emulator(backend=physical, realtime_priority=PRIORITY) as emu:
-        robot = connect(emu.port, CONFIG)
+        robot = connect(emu.port, config)
         try:
-            deployment = Deployment(robot, load_gait(path), force=force, config=CONFIG)
+            deployment = Deployment(robot, load_gait(path), force=force, config=config)
             deployment.start()
             assert deployment.wait(60.0)
         finally:
@@ -189,13 +190,16 @@ def test_same_gait_same_variant_simulate_and_the_physics_emulator_agree(
     lockstep: bool, tmp_path: Path
 ) -> None:
     """Walked/fell agree, and the distance walked is within 10 % (measured as simulate does: the
-    whole-body CoM's x from the gait's first tick to its last). Lockstep is exact; on the wall clock
-    a late deploy row holds the previous goal longer, which has moved the result by < 1 % here."""
+    whole-body CoM's x from the gait's first tick to its last). Deploy's own 2 s ramp: torque-on
+    holds the present (sagged) pose as the goal, the robot sags further and needs about a second to
+    settle again, as simulate lets it (a 0.2 s ramp walks 4 % further). Lockstep is exact; on the
+    wall clock a late deploy row holds the previous goal longer, which has moved the result by < 1 %
+    here."""
     gait = plan(GaitParams(num_steps=4))
     verdict = simulate(gait).verdict
     assert verdict.walked and verdict.distance > 0.1  # a gait worth comparing
     physical = PhysicalRobot.for_variant(lockstep=lockstep, realtime_priority=PRIORITY)
-    log, states, sent = _deploy(physical, gait, tmp_path)
+    log, states, sent = _deploy(physical, gait, tmp_path, config=replace(CONFIG, ramp_min_duration=2.0))
     assert log.outcome == "completed", log.reason
     first = _state_when(states, sent[log.gait_start])
     last = _state_when(states, sent[log.gait_start + len(gait.t) - 1])
