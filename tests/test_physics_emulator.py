@@ -101,10 +101,10 @@ def _stream(bus: Bus, goals: np.ndarray, p_gain: np.ndarray) -> None:
     )
 
 
-def _step_response(p_gain: int, ticks: int = 40) -> tuple[np.ndarray, list[ServoState]]:
+def _step_response(p_gain: int, latency: float = 0.0, ticks: int = 40) -> tuple[int, list[ServoState]]:
     """Hung, lockstep: head pan (vertical axis, no gravity torque) commanded +0.3 rad at P ``p_gain``;
-    the goal and the servo's state after each of ``ticks`` 8 ms ticks."""
-    physical = PhysicalRobot.for_variant(hang=True, lockstep=True)
+    the step in ticks and the servo's state after each of ``ticks`` 8 ms ticks."""
+    physical = PhysicalRobot.for_variant(hang=True, lockstep=True, latency=latency)
     pan = darwin.JOINT_INDEX["head_pan"]
     with Emulator(backend=physical) as emu, Bus(emu.port, usb_allowance=PATIENT) as bus:
         bus.write(200, 24, b"\x01")
@@ -149,6 +149,11 @@ def test_present_position_tracks_the_goal_with_the_servo_lag_and_p_gain() -> Non
     # A quarter of the stiffness: slower to the goal.
     t_stiff, t_soft = (int(np.argmax(f > 0.63 * f[-1])) for f in (fraction, soft_fraction))
     assert t_soft >= 1.5 * t_stiff
+    # A latency of two ticks: the same response, two ticks later.
+    _, late = _step_response(32, latency=2 * PERIOD)
+    late_positions = np.array([s.position for s in late])
+    np.testing.assert_array_equal(late_positions[:3], positions[0])
+    assert np.abs(late_positions[2:-2] - positions[:-4]).max() <= 2
 
 
 def _lean(direction: float, duration: float = 2.5) -> Gait:

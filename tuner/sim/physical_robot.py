@@ -77,6 +77,7 @@ from tuner.sim.model import (
     joint_actuator_ids,
     joint_dof_adr,
     joint_qpos_adr,
+    load_model,
 )
 from tuner.sim.run import SETTLE_TIME
 
@@ -173,7 +174,10 @@ class PhysicalRobot:
 
     ``model`` is what :func:`~tuner.sim.model.load_model` built for the robot (scene or hang), owned
     from now on: its actuator gains are rewritten as P gains and torque limits arrive.
-    ``reference_p_gain`` is the P gain its actuator figures stand for, per ID or for all.
+    ``reference_p_gain`` is the P gain its actuator figures stand for, per ID or for all;
+    ``latency`` delays every command from its arrival on the bus to the actuators (0: the next
+    physics step, as simulate applies a tick's targets at once); a latency is a servo figure to
+    identify, and the perturbation set's "one tick of extra latency" is ``latency=0.008``.
     """
 
     def __init__(
@@ -184,9 +188,13 @@ class PhysicalRobot:
         lockstep: bool = False,
         reference_p_gain: int | np.ndarray = REFERENCE_P_GAIN,
         period: float = darwin.CONTROL_PERIOD,
+        latency: float = 0.0,
         realtime_priority: int = 0,
     ) -> None:
+        if not (math.isfinite(latency) and 0.0 <= latency <= 1.0):
+            raise ParameterError("latency", latency, "0..1 s")
         self.model = model
+        self.latency = latency
         self.hang = hang
         self.lockstep = lockstep
         self.realtime_priority = realtime_priority
@@ -241,13 +249,12 @@ class PhysicalRobot:
         *,
         hang: bool = False,
         lockstep: bool = False,
+        latency: float = 0.0,
         realtime_priority: int = 0,
     ) -> PhysicalRobot:
         """The robot of ``variant`` (nominal by default), on the floor or hung."""
-        from tuner.sim.model import load_model
-
         model = load_model(variant, HANG_XML if hang else SCENE_XML)
-        return cls(model, hang=hang, lockstep=lockstep, realtime_priority=realtime_priority)
+        return cls(model, hang=hang, lockstep=lockstep, latency=latency, realtime_priority=realtime_priority)
 
     def _sensor_adr(self, name: str) -> int:
         sensor = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SENSOR, name)
@@ -287,7 +294,7 @@ class PhysicalRobot:
         goal = np.array([word(t, MX28.GOAL_POSITION) for t in tables], dtype=float)
         p_gain = np.array([t[MX28.P_GAIN] for t in tables], dtype=float)
         limit = np.array([word(t, MX28.TORQUE_LIMIT) for t in tables], dtype=float)
-        at = self._steps * self._dt if self.lockstep else now - (self.motion_start or now)
+        at = self.latency + (self._steps * self._dt if self.lockstep else now - (self.motion_start or now))
         with self._lock:
             self._pending.append(
                 _Command(
