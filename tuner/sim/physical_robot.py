@@ -153,15 +153,25 @@ class RealtimeReport:
 
 @dataclass(frozen=True, eq=False)
 class _Command:
+    """What the 20 servos' registers ask of the actuators from simulated time ``t`` on (ID order)."""
+
     t: float
     """Simulated time it takes effect; s."""
     ctrl: np.ndarray
+    """(20,) goal angles; rad."""
     kp: np.ndarray
+    """(20,) stiffness (0 with torque off); N·m/rad."""
+    kv: np.ndarray
+    """(20,) actuator damping, if the model has any (0 with torque off); N·m·s/rad."""
     force: np.ndarray
+    """(20,) torque clip (stall torque × torque limit, 0 with torque off); N·m."""
 
 
 @dataclass(frozen=True, eq=False)
 class _Readings:
+    """The servos' and the IMU's view of one physics state (ID order): rad, rad/s, fraction of the
+    stall torque, °/s, g."""
+
     q: np.ndarray
     qd: np.ndarray
     load: np.ndarray
@@ -208,7 +218,9 @@ class PhysicalRobot:
         p_ref = np.broadcast_to(np.asarray(reference_p_gain, dtype=float), (darwin.NUM_JOINTS,))
         if not np.all(p_ref > 0):
             raise ParameterError("reference_p_gain", reference_p_gain, "P gains > 0 (1..254)")
+        # A position actuator: force = kp (ctrl - q) - kv q̇, i.e. gain kp, bias (0, -kp, -kv).
         self._kp_per_p = model.actuator_gainprm[self._act, 0] / p_ref
+        self._kv = -model.actuator_biasprm[self._act, 2].copy()
         self._stall = model.actuator_forcerange[self._act, 1].copy()
         self._torso = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, darwin.TORSO_BODY)
         self._gyro = self._sensor_adr(darwin.GYRO_SENSOR)
@@ -301,6 +313,7 @@ class PhysicalRobot:
                     t=at,
                     ctrl=(goal - darwin.TICK_CENTRE) * darwin.RAD_PER_TICK,
                     kp=self._kp_per_p * p_gain * enabled,
+                    kv=self._kv * enabled,
                     force=self._stall
                     * np.minimum(limit, MAX_TORQUE_REGISTER)
                     / MAX_TORQUE_REGISTER
@@ -399,6 +412,7 @@ class PhysicalRobot:
         self.data.ctrl[act] = c.ctrl
         self.model.actuator_gainprm[act, 0] = c.kp
         self.model.actuator_biasprm[act, 1] = -c.kp
+        self.model.actuator_biasprm[act, 2] = -c.kv
         self.model.actuator_forcerange[act, 0] = -c.force
         self.model.actuator_forcerange[act, 1] = c.force
 
