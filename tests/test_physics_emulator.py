@@ -32,8 +32,15 @@ from tuner.sim.physical_robot import HANG_LIFT, LiveState, PhysicalRobot
 from tuner.sim.run import simulate
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = DeployConfig(ramp_min_duration=0.2, power_wait=0.0, usb_allowance=PATIENT, sensor_timeout=0.5)
-"""Deploy's defaults (gains included: arms at P 8) but a short ramp and patient timeouts."""
+CONFIG = DeployConfig(
+    ramp_min_duration=0.2,
+    power_wait=0.0,
+    usb_allowance=PATIENT,
+    sensor_timeout=1.0,
+    max_servo_read_failures=5,
+)
+"""Deploy's defaults (gains included: arms at P 8) but a short ramp and patient reads: a loaded
+machine deschedules the emulator, and deploy's fault handling is test_deploy's subject, not this file's."""
 PRIORITY = 30
 """SCHED_RR for the emulator's threads where allowed, as in test_deploy."""
 PERIOD = darwin.CONTROL_PERIOD
@@ -75,7 +82,7 @@ def _state_when(states: list[LiveState], t: float) -> LiveState:
 def test_standing_robot_reports_its_pose_and_one_g_up() -> None:
     """Real time. Before motion starts it stands settled in the walk_ready pose and says so."""
     physical = PhysicalRobot.for_variant()
-    with Emulator(backend=physical) as emu:
+    with Emulator(backend=physical, realtime_priority=PRIORITY) as emu:
         robot = connect(emu.port, CONFIG)
         try:
             present = robot.present_ticks()
@@ -106,7 +113,10 @@ def _step_response(p_gain: int, latency: float = 0.0, ticks: int = 40) -> tuple[
     the step in ticks and the servo's state after each of ``ticks`` 8 ms ticks."""
     physical = PhysicalRobot.for_variant(hang=True, lockstep=True, latency=latency)
     pan = darwin.JOINT_INDEX["head_pan"]
-    with Emulator(backend=physical) as emu, Bus(emu.port, usb_allowance=PATIENT) as bus:
+    with (
+        Emulator(backend=physical, realtime_priority=PRIORITY) as emu,
+        Bus(emu.port, usb_allowance=PATIENT) as bus,
+    ):
         bus.write(200, 24, b"\x01")
         start = np.array(
             [
