@@ -208,8 +208,8 @@ def test_same_gait_same_variant_simulate_and_the_physics_emulator_agree(
     whole-body CoM's x from the gait's first tick to its last). Deploy's own 2 s ramp: torque-on
     holds the present (sagged) pose as the goal, the robot sags further and needs about a second to
     settle again, as simulate lets it (a 0.2 s ramp walks 4 % further). Lockstep is exact; on the
-    wall clock a late deploy row holds the previous goal longer, which has moved the result by < 1 %
-    here."""
+    wall clock a late deploy row holds the previous goal longer, which has moved the result by up
+    to 3 % at load average 16 on the 2-core VM."""
     gait = plan(GaitParams(num_steps=4))
     verdict = simulate(gait).verdict
     assert verdict.walked and verdict.distance > 0.1  # a gait worth comparing
