@@ -316,7 +316,7 @@ def test_review_finds_the_newest_recording_or_says_why_not(tmp_path, monkeypatch
 
 def test_a_deployment_is_logged_on_deploy_time(tmp_path):
     from tuner.darwin import JOINT_INDEX
-    from tuner.robot.deploy import DeployLog
+    from tuner.robot.log import DeployLog
 
     k = 60
     t = np.arange(k) * 0.008

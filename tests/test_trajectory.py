@@ -72,7 +72,7 @@ def test_corrupt_and_foreign_files_are_refused(gait, tmp_path):
         (dict(q=data["q"][:, :19]), "q has shape"),
         (dict(com=np.full_like(data["com"], np.nan)), "finite"),
         (dict(params=np.array('{"stride_length": 9.0}')), "stride_length"),
-        (dict(params=np.array("{not json")), "cannot read"),
+        (dict(params=np.array("{not json")), "params is not JSON"),
     ):
         broken = tmp_path / "broken.npz"
         np.savez(broken, **{**data, **change})

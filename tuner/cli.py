@@ -151,13 +151,90 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_deploy(args: argparse.Namespace) -> int:
-    from tuner.robot.deploy import default_log_path, deploy_cli
+DEPLOY_COMPLETED, DEPLOY_MOVED, DEPLOY_NOT_MOVED, DEPLOY_LOG_LOST = 0, 1, 2, 3
+"""``gait-tuner deploy`` exit codes: the whole gait ran; the robot moved but the stream ended early
+(fault, stop, Ctrl-C); nothing moved (bad input, a check refused, connect failed, the answer was
+no); the robot moved but its log could not be kept whole (a full disk; the message says how the
+stream ended). docs/robot.md, "Exit codes"."""
 
+
+def _cmd_deploy(args: argparse.Namespace) -> int:
+    """Check, connect, ask, stream; the log is journaled as it streams and kept as .npz at the end."""
+    from tuner.robot.calibration import load_offsets
+    from tuner.robot.checks import DeployConfig, DeployRefused, GaitFrames, check_gait
+    from tuner.robot.connect import connect
+    from tuner.robot.log import default_log_path, open_journal
+    from tuner.robot.stream import Deployment
+
+    config = DeployConfig()
     log = None if args.no_log else args.log or default_log_path(args.gait)
-    return deploy_cli(
-        gait_path=args.gait, port=args.port, offsets=args.offsets, yes=args.yes, force=args.force, log=log
-    )
+    frames = GaitFrames.read(args.gait)
+    offsets = load_offsets(args.offsets) if args.offsets is not None else None
+    goals = check_gait(frames, offsets, force=args.force, config=config).goals  # refuses before connecting
+    print(f"{args.gait}: {len(goals)} frames, {len(goals) * config.period:.2f} s, checks passed")
+    journal = open_journal(log, args.port, frames.name) if log is not None else None
+    started = False
+    try:
+        robot = connect(args.port, config)
+        try:
+            print(robot.describe())
+            deployment = Deployment(
+                robot, frames, offsets=offsets, force=args.force, config=config, journal=journal
+            )
+            if deployment.warning:
+                print(f"WARNING: {deployment.warning}")
+            if not args.yes:
+                if not sys.stdin or not sys.stdin.isatty():
+                    raise DeployRefused(
+                        "cannot ask before moving: stdin is not a terminal (pass --yes to skip asking)"
+                    )
+                if input("Move the robot? [y/N] ").strip().lower() not in ("y", "yes"):
+                    print("not moved")
+                    return DEPLOY_NOT_MOVED
+            started = True
+            return _stream(deployment, log)
+        finally:
+            robot.close()
+    finally:
+        if journal is not None and not started:
+            journal.remove()  # nothing was streamed: no log, no journal
+
+
+def _stream(deployment, log: Path | None) -> int:
+    """Run a checked deployment to its end (Ctrl-C stops it); keep its log; the exit code."""
+    terminal = sys.stdout.isatty()
+    deployment.start()
+    try:
+        while not deployment.wait(0.5):
+            if terminal:
+                print(f"\r{deployment.status:<70}", end="", flush=True)
+    except KeyboardInterrupt:
+        pass
+    finally:  # also on Ctrl-C or an unexpected error here: stop, then keep what was sent
+        deployment.stop()
+        deployment.wait()
+    result = deployment.log
+    print(("\r" if terminal else "") + deployment.status)
+    print(next((text for _, text in result.events if text.startswith("streaming thread")), ""))
+    if not deployment.moved:
+        code = DEPLOY_NOT_MOVED
+    else:
+        code = DEPLOY_COMPLETED if result.outcome == "completed" else DEPLOY_MOVED
+    if log is None:
+        return code
+    journal = deployment.journal
+    try:
+        result.save(log)
+    except OSError as exc:
+        kept = f"the journal {journal.path} keeps what was streamed" if journal else "nothing was kept"
+        if journal is not None and journal.failure:
+            kept = f"the journal {journal.path} stopped early ({journal.failure})"
+        print(f"error: cannot save the deployment log {log}: {exc}; {kept}", file=sys.stderr)
+        return DEPLOY_LOG_LOST if deployment.moved else code
+    if journal is not None:
+        journal.remove()  # the .npz has it all now
+    print(f"deployment log: {log}")
+    return code
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:

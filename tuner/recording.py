@@ -67,7 +67,7 @@ from tuner import darwin, quaternion
 from tuner.errors import FileFormatError, TunerError
 
 if TYPE_CHECKING:
-    from tuner.robot.deploy import DeployLog
+    from tuner.robot.log import DeployLog
     from tuner.sim import SimResult
     from tuner.sim.model import BodyGeometry, ModelVariant
 

@@ -8,41 +8,17 @@ a version, so a file is self-describing and a foreign or damaged one is refused 
 
 from __future__ import annotations
 
-import json
-import zipfile
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from tuner import darwin
+from tuner import gaitfile
 from tuner.errors import FileFormatError, TunerError
-from tuner.files import is_npz, write_atomically
 from tuner.gait.params import GaitParams
+from tuner.gaitfile import FORMAT, ROBUSTNESS_KEY, VERDICT_KEY, VERSION
 
-FORMAT = "darwin-op-gait"
-"""Value of the ``format`` key of a saved gait."""
-VERSION = 1
-"""Value of the ``version`` key; bumped when the layout changes."""
-VERDICT_KEY = "verdict_json"
-"""Optional key: the simulated verdict (JSON object with at least ``"walked"``)."""
-ROBUSTNESS_KEY = "robustness_json"
-"""Optional key: the perturbation-set report (JSON object)."""
-
-_ARRAYS = (
-    "t",
-    "q",
-    "com",
-    "zmp_ref",
-    "zmp_plan",
-    "left_ankle",
-    "right_ankle",
-    "stance",
-    "double_support",
-    "footprints",
-)
-_WIDTH = {"q": darwin.NUM_JOINTS, "com": 3, "zmp_ref": 2, "zmp_plan": 2, "left_ankle": 3, "right_ankle": 3}
+__all__ = ["FORMAT", "ROBUSTNESS_KEY", "VERDICT_KEY", "VERSION", "Gait", "ReachViolation"]
 
 
 @dataclass(frozen=True)
@@ -131,61 +107,34 @@ class Gait:
         return "\n".join(lines)
 
     def save(self, path: str | Path, *, verdict: dict | None = None, robustness: dict | None = None) -> None:
-        """Write the gait as ``.npz`` (arrays + params JSON + format/version keys), atomically.
+        """Write the gait as ``.npz`` atomically (:func:`tuner.gaitfile.write`).
 
-        ``verdict`` / ``robustness`` (``Verdict.to_dict()``, ``RobustnessReport.to_dict()``) are
-        stored as JSON under :data:`VERDICT_KEY` / :data:`ROBUSTNESS_KEY`: the deploy path refuses a
-        gait without a walking verdict. The file is written to a temporary name of its own, synced
-        and renamed (:func:`tuner.files.write_atomically`), so neither a crash nor a second writer
-        of the same name (two browser tabs) leaves a half-written or interleaved gait behind.
+        ``verdict`` / ``robustness`` (``Verdict.to_dict()``, ``RobustnessReport.to_dict()``) ride
+        along under :data:`VERDICT_KEY` / :data:`ROBUSTNESS_KEY`: the deploy path refuses a gait
+        without a walking verdict.
         """
-        notes = {VERDICT_KEY: verdict, ROBUSTNESS_KEY: robustness}
-        arrays: dict[str, Any] = {
-            "format": np.array(FORMAT),
-            "version": np.array(VERSION),
-            "params": np.array(json.dumps(self.params.to_dict())),
-            "violations": np.array(json.dumps([asdict(v) for v in self.violations])),
-            "reach_margin": np.array(self.reach_margin),
-            **{name: getattr(self, name) for name in _ARRAYS},
-            **{key: np.array(json.dumps(value)) for key, value in notes.items() if value is not None},
-        }
-        write_atomically(path, lambda fh: np.savez_compressed(fh, **arrays))
+        gaitfile.write(
+            path,
+            gaitfile.GaitFile(
+                arrays={spec.name: getattr(self, spec.name) for spec in gaitfile.ARRAYS},
+                params=self.params.to_dict(),
+                violations=[asdict(v) for v in self.violations],
+                reach_margin=self.reach_margin,
+                verdict=verdict,
+                robustness=robustness,
+            ),
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> Gait:
-        """Read a gait written by :meth:`save`; a corrupt or foreign file raises FileFormatError."""
+        """Read a gait written by :meth:`save` (:func:`tuner.gaitfile.read`, which checks every
+        member); a corrupt or foreign file raises FileFormatError."""
+        saved = gaitfile.read(path)
         try:
-            if not is_npz(path):
-                raise FileFormatError(f"{path} is not a gait file (not an .npz archive)")
-            with np.load(path, allow_pickle=False) as data:
-                if "format" not in data or str(data["format"]) != FORMAT:
-                    raise FileFormatError(f"{path} is not a gait file (no format key {FORMAT!r})")
-                version = int(data["version"])
-                if version != VERSION:
-                    raise FileFormatError(
-                        f"{path} has gait format version {version}; this tuner reads {VERSION}"
-                    )
-                params = GaitParams.from_dict(json.loads(str(data["params"])))
-                violations = tuple(ReachViolation(**v) for v in json.loads(str(data["violations"])))
-                arrays = {name: np.array(data[name]) for name in _ARRAYS}
-                reach_margin = float(data["reach_margin"])
-        except FileFormatError:
-            raise
-        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile, TunerError) as exc:
+            params = GaitParams.from_dict(saved.params)
+            violations = tuple(ReachViolation(**v) for v in saved.violations)
+        except (TypeError, ValueError, TunerError) as exc:
             raise FileFormatError(f"cannot read gait {path}: {exc}") from exc
-        n = arrays["t"].shape[0]
-        for name, width in _WIDTH.items():
-            if arrays[name].shape != (n, width) or not np.all(np.isfinite(arrays[name])):
-                raise FileFormatError(
-                    f"{path}: {name} has shape {arrays[name].shape}, expected ({n}, {width}) "
-                    "of finite numbers"
-                )
-        if arrays["stance"].shape != (n,) or arrays["double_support"].shape != (n,):
-            raise FileFormatError(f"{path}: stance/double_support do not have {n} samples")
-        if arrays["footprints"].ndim != 2 or arrays["footprints"].shape[1] != 4:
-            raise FileFormatError(
-                f"{path}: footprints has shape {arrays['footprints'].shape}, expected (k, 4)"
-            )
-        arrays["stance"] = arrays["stance"].astype(np.int8)
-        arrays["double_support"] = arrays["double_support"].astype(bool)
-        return cls(params=params, violations=violations, reach_margin=reach_margin, **arrays)
+        return cls(
+            params=params, violations=violations, reach_margin=float(saved.reach_margin), **saved.arrays
+        )

@@ -15,6 +15,8 @@ USB2Dynamixel users are); the port is opened non-blocking and read whatever has 
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import select
 import termios
@@ -64,15 +66,28 @@ class BusTimeout(BusError):
     ``received`` holds the data of the devices that did answer before it (a BULK_READ)."""
 
     def __init__(
-        self, device_id: int, what: str, timeout: float, partial: int = 0, received: Sequence[bytes] = ()
+        self,
+        device_id: int,
+        what: str,
+        timeout: float,
+        partial: int = 0,
+        received: Sequence[bytes] = (),
+        *,
+        pty: bool = False,
     ) -> None:
+        """``pty``: the link is a pseudo-terminal (the emulator), so the hint names a busy machine,
+        not a USB adapter's latency timer."""
         self.device_id = device_id
         self.timeout = timeout
         self.received = tuple(received)
         garbled = f"; {partial} unusable bytes arrived" if partial else ""
+        hint = (
+            "is the emulator running? a busy machine may not schedule it in time"
+            if pty
+            else "is it connected and powered? is the USB latency timer at 1 ms? see docs/robot.md"
+        )
         super().__init__(
-            f"no reply from ID {device_id} to {what} within {timeout * 1e3:.1f} ms{garbled} "
-            "(is it connected and powered? is the USB latency timer at 1 ms? see docs/robot.md)"
+            f"no reply from ID {device_id} to {what} within {timeout * 1e3:.1f} ms{garbled} ({hint})"
         )
 
 
@@ -98,8 +113,10 @@ class Bus:
         except (serial.SerialException, OSError, ValueError) as exc:
             raise PortGone(f"cannot open serial port {port!r}: {exc}") from exc
         self._fd = self._serial.fileno()
+        self.is_pty = _is_pty(self._fd)
+        """The link is a pseudo-terminal (an emulator), not a USB serial adapter."""
         if usb_allowance is None:
-            usb_allowance = PTY_ALLOWANCE if _is_pty(self._fd) else DEFAULT_USB_ALLOWANCE
+            usb_allowance = PTY_ALLOWANCE if self.is_pty else DEFAULT_USB_ALLOWANCE
         self.usb_allowance = usb_allowance
         self._set_low_latency()
 
@@ -212,7 +229,7 @@ class Bus:
                 if len(out) == len(expect):
                     return out
             if last_look:
-                raise BusTimeout(expect[len(out)][0], what, timeout, len(buf), out)
+                raise BusTimeout(expect[len(out)][0], what, timeout, len(buf), out, pty=self.is_pty)
             remaining = deadline - time.perf_counter()
             # Past the deadline, look once more without waiting: if this process was descheduled,
             # the reply may be sitting in the buffer already.
@@ -259,6 +276,39 @@ def raise_thread_priority(priority: int) -> str:
     except (AttributeError, OSError) as exc:
         return f"real-time priority unavailable ({exc}); normal scheduling"
     return f"SCHED_RR priority {priority}"
+
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+"""mlockall(2) flags (Linux)."""
+
+
+def _libc() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
+def lock_memory() -> str:
+    """Lock the process's pages in RAM (``mlockall``, current and future); says what happened.
+
+    Why: a page of the stream's code or data swapped out (a busy robot PC with little RAM) costs a
+    disk read inside an 8 ms cycle. Needs root, CAP_IPC_LOCK or a large RLIMIT_MEMLOCK; released by
+    :func:`unlock_memory` when the stream ends, so a long-running browser tuner does not keep it.
+    """
+    libc = _libc()
+    if libc is None or not hasattr(libc, "mlockall"):
+        return "memory not locked (no mlockall here)"
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        return f"memory not locked ({os.strerror(ctypes.get_errno())})"
+    return "memory locked"
+
+
+def unlock_memory() -> None:
+    """Undo :func:`lock_memory` (harmless if it had failed)."""
+    libc = _libc()
+    if libc is not None and hasattr(libc, "munlockall"):
+        libc.munlockall()
 
 
 SPIN = 2e-4

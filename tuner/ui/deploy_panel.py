@@ -4,10 +4,10 @@ Why it is shaped this way (issue 6, DESIGN.md §6 and §8):
 
 * **STOP is never out of reach.** While a robot is connected, a red STOP button sits at the very top
   of the control panel, outside every folder, with the stream's progress under it; it calls
-  :meth:`tuner.robot.deploy.Deployment.stop`, which is thread-safe and idempotent, and the robot
+  :meth:`tuner.robot.stream.Deployment.stop`, which is thread-safe and idempotent, and the robot
   holds its last commanded pose. It is disabled (but still shown) when nothing is streaming.
 * **Nothing moves without a confirmation.** "Deploy" runs every check first (constructing the
-  :class:`~tuner.robot.deploy.Deployment` does: verdict, joint limits, speed, ticks, servos present);
+  :class:`~tuner.robot.stream.Deployment` does: verdict, joint limits, speed, ticks, servos present);
   a refusal is shown as text in the panel and nothing is sent. Only a passed check opens a modal, in
   the browser tab that asked, saying what will move; "Move the robot" starts the stream.
 * **Robot I/O never runs on a GUI callback thread where it can block.** Connecting (ping, power the
@@ -19,7 +19,7 @@ Why it is shaped this way (issue 6, DESIGN.md §6 and §8):
   stream runs; Disconnect is disabled while streaming; the port fields are locked while connected.
 
 The gait list is the accepted gaits of the gaits folder, newest (= last accepted) first. Gait files
-are read with the numpy-only :func:`tuner.robot.deploy.load_gait`, exactly as ``gait-tuner deploy``
+are read with the numpy-only :meth:`tuner.robot.checks.GaitFrames.read`, exactly as ``gait-tuner deploy``
 reads them, so the browser and the command line deploy the same bytes.
 """
 
@@ -33,16 +33,10 @@ from pathlib import Path
 import viser
 
 from tuner.errors import TunerError
-from tuner.robot.deploy import (
-    CLI_CONFIG,
-    DeployConfig,
-    Deployment,
-    Robot,
-    connect,
-    list_ports,
-    load_gait,
-    load_offsets,
-)
+from tuner.robot.calibration import load_offsets
+from tuner.robot.checks import DeployConfig, GaitFrames
+from tuner.robot.connect import Robot, connect, list_ports
+from tuner.robot.stream import Deployment
 from tuner.ui import trials
 
 POLL_PERIOD = 0.1
@@ -127,7 +121,7 @@ class DeployPanel:
         self.server = server
         self.gaits_dir = Path(gaits_dir)
         self.recording = recording
-        self.config = config or CLI_CONFIG
+        self.config = config or DeployConfig()
         self.robot: Robot | None = None
         self.deployment: Deployment | None = None
         """The running deployment, or the last one (its ``log`` stays readable)."""
@@ -310,7 +304,7 @@ class DeployPanel:
             return None
         offsets_path = self.offsets.value.strip()
         try:
-            frames = load_gait(self.gaits_dir / f"{trials.check_name(self.gait.value)}.npz")
+            frames = GaitFrames.read(self.gaits_dir / f"{trials.check_name(self.gait.value)}.npz")
             offsets = load_offsets(Path(offsets_path).expanduser()) if offsets_path else None
             deployment = Deployment(robot, frames, offsets=offsets, config=self.config)
         except Exception as exc:  # a refusal or an unreadable file: text in the panel, nothing moved
