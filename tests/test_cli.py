@@ -76,7 +76,7 @@ def test_deploy_and_emulate_parse_without_the_simulation_stack():
         from tuner.cli import build_parser
         build_parser("deploy").parse_args(["deploy", "walk.npz", "--port", "/dev/null", "--yes"])
         build_parser("emulate").parse_args(["emulate", "--fault", "drop:0.01"])
-        import tuner.robot.deploy, tuner.robot.emulator
+        import tuner.robot.stream, tuner.robot.emulator
         print("ok")
         """
     )
@@ -87,12 +87,12 @@ def test_deploy_and_emulate_parse_without_the_simulation_stack():
 
 def test_simulate_output_saves_the_verdict_that_deploy_reads(tmp_path, capsys):
     """The command-line path to a deployable gait: simulate -o writes verdict_json."""
-    from tuner.robot.deploy import load_gait
+    from tuner.robot.checks import GaitFrames
 
     out = tmp_path / "sim.npz"
     code = main(["simulate", "--num-steps", "4", "--json", "-o", str(out)])
     report = json.loads(capsys.readouterr().out)
-    frames = load_gait(out)
+    frames = GaitFrames.read(out)
     assert frames.verdict == report["verdict"]
     assert code == (0 if frames.verdict["walked"] else 1)
     assert Gait.load(out).params.num_steps == 4

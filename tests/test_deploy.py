@@ -1,6 +1,5 @@
 """Deploying a gait over a real pty to the emulator: what is streamed, what is refused, how it stops."""
 
-import json
 import math
 import os
 import re
@@ -16,28 +15,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import tuner.robot.deploy as deploy
-from tuner.cli import main
+import tuner.robot.checks as checks
+import tuner.robot.stream as stream
+from tuner import gaitfile
+from tuner.cli import DEPLOY_NOT_MOVED, main
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.errors import FileFormatError
-from tuner.robot.deploy import (
-    GAIT_FORMAT,
-    LOG_FOLDER,
-    DeployConfig,
-    DeployLog,
-    Deployment,
-    DeployRefused,
-    GaitFrames,
-    check_gait,
-    connect,
-    deploy_cli,
-    list_ports,
-    load_gait,
-    ramp,
-    sync_write_packet,
-)
+from tuner.robot.checks import DeployConfig, DeployRefused, GaitFrames, check_gait, ramp
+from tuner.robot.connect import connect, list_ports
 from tuner.robot.devices import MX28, word, word_bytes
 from tuner.robot.emulator import Emulator
+from tuner.robot.log import LOG_FOLDER, DeployLog
+from tuner.robot.stream import Deployment, sync_write_packet
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST = DeployConfig(ramp_min_duration=0.2, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3)
@@ -204,7 +193,8 @@ def test_offsets_outside_the_tick_range_are_refused() -> None:
 
 def test_force_waives_only_the_verdict() -> None:
     fell = replace(synthetic_gait(), verdict={"walked": False, "fall_time": 1.0})
-    assert check_gait(fell, force=True).shape == (100, 20)
+    checked = check_gait(fell, force=True)
+    assert checked.goals.shape == (100, 20) and "forced" in (checked.warning or "")
     with pytest.raises(DeployRefused, match="above its limits"):
         check_gait(_with(fell, R_KNEE, 3, 3.0), force=True)
 
@@ -239,7 +229,7 @@ def test_servo_angle_limits_are_respected(emulator: Emulator) -> None:
     ("fault", "reason"),
     [
         ("mute:13@0.4", r"ID 13 failed 2 reads in a row"),
-        ("low-voltage:0.4", r"low voltage: \d\.\d V, minimum 10\.0 V"),
+        ("low-voltage:0.4", r"low voltage: supply 9\.\d\d V is below the 10\.0 V minimum"),
         ("fall:0.4", r"fall: tilted \d+° forward"),
         ("close:0.4", r"serial port lost"),
         ("drop:0.7@0.4", r"failed 2 reads in a row: no reply|no valid CM-730 reading for 0\.3"),
@@ -294,39 +284,46 @@ def test_sync_write_packet_is_the_framework_cycle() -> None:
     assert packet[7:14] == bytes((1, 0, 0, 8, 0, 0x00, 0x08))  # ID 1: D, I, P=8 (arm), 0, goal 2048
 
 
-def _save(path: Path, frames: GaitFrames, **extra) -> Path:
-    np.savez(path, format=np.array(GAIT_FORMAT), t=frames.t, q=frames.q, params=np.array("{}"), **extra)
+WALKED = {"walked": True}
+
+
+def save_frames(path: Path, frames: GaitFrames, verdict: dict | None = None) -> Path:
+    """``frames`` as a complete saved gait (tuner.gaitfile), the planner's other arrays zero."""
+    n = len(frames.t)
+    arrays = {
+        spec.name: np.zeros((n,) if spec.width is None else (n, spec.width), spec.dtype)
+        for spec in gaitfile.SAMPLE_ARRAYS
+    }
+    arrays.update(t=frames.t, q=frames.q, footprints=np.zeros((0, 4)))
+    gaitfile.write(path, gaitfile.GaitFile(arrays, params={}, verdict=verdict))
     return path
 
 
-def test_load_gait_reads_t_q_and_verdict(tmp_path: Path) -> None:
+def test_gait_frames_read_t_q_and_verdict_through_the_gait_file_module(tmp_path: Path) -> None:
     frames = synthetic_gait()
-    path = _save(
-        tmp_path / "walk.npz", frames, verdict_json=np.array(json.dumps({"walked": True, "speed": 0.1}))
-    )
-    loaded = load_gait(path)
+    loaded = GaitFrames.read(save_frames(tmp_path / "walk.npz", frames, {"walked": True, "speed": 0.1}))
     np.testing.assert_array_equal(loaded.q, frames.q)
     assert loaded.verdict == {"walked": True, "speed": 0.1} and loaded.name == "walk"
-    assert load_gait(_save(tmp_path / "plain.npz", frames)).verdict is None
-    with pytest.raises(FileFormatError, match="walked"):
-        load_gait(_save(tmp_path / "bad.npz", frames, verdict_json=np.array("[1]")))
+    assert GaitFrames.read(save_frames(tmp_path / "plain.npz", frames)).verdict is None
     np.savez(tmp_path / "foreign.npz", t=frames.t, q=frames.q)
-    with pytest.raises(FileFormatError, match="not a saved gait"):
-        load_gait(tmp_path / "foreign.npz")
+    with pytest.raises(FileFormatError, match="not a gait file"):
+        GaitFrames.read(tmp_path / "foreign.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    with pytest.raises(FileFormatError, match=r"junk\.npz is not a saved gait \(not an \.npz archive\)"):
-        load_gait(tmp_path / "junk.npz")
+    with pytest.raises(FileFormatError, match=r"junk\.npz is not a gait file \(not an \.npz archive\)"):
+        GaitFrames.read(tmp_path / "junk.npz")
     with pytest.raises(FileFormatError, match="cannot read"):
-        load_gait(tmp_path / "missing.npz")
+        GaitFrames.read(tmp_path / "missing.npz")
 
 
-def test_cli_refuses_before_connecting_and_without_a_terminal(tmp_path: Path) -> None:
-    fell = _save(tmp_path / "fell.npz", synthetic_gait(), verdict_json=np.array('{"walked": false}'))
-    with pytest.raises(DeployRefused, match="fell"):
-        deploy_cli(fell, "/dev/no-such-port", None, yes=True, force=False)  # no port is ever opened
-    ok = _save(tmp_path / "ok.npz", synthetic_gait(0.2), verdict_json=np.array('{"walked": true}'))
-    with Emulator() as emu, pytest.raises(DeployRefused, match="stdin is not a terminal"):
-        deploy_cli(ok, emu.port, None, yes=False, force=False)
+def test_cli_refuses_before_connecting_and_without_a_terminal(tmp_path: Path, capsys) -> None:
+    fell = save_frames(tmp_path / "fell.npz", synthetic_gait(), {"walked": False})
+    assert main(["deploy", str(fell), "--port", "/dev/no-such-port", "--yes"]) == DEPLOY_NOT_MOVED
+    assert "fell" in capsys.readouterr().err  # refused on the gait: no port is ever opened
+    ok = save_frames(tmp_path / "ok.npz", synthetic_gait(0.2), WALKED)
+    with Emulator() as emu:
+        assert main(["deploy", str(ok), "--port", emu.port, "--no-log"]) == DEPLOY_NOT_MOVED
+        assert emu.goal_log == []
+    assert "stdin is not a terminal" in capsys.readouterr().err
 
 
 BLOCK = """
@@ -341,20 +338,21 @@ BLOCKER = (
     BLOCK
     + """
 import numpy as np
-import tuner.robot.deploy as deploy
+import tuner.robot.checks as checks
+from tuner.cli import main
 from tuner.robot import Emulator
-from tuner.robot.deploy import DeployConfig, deploy_cli
+from tuner.robot.checks import DeployConfig
 # Defaults except patience: the emulator shares this process (and its GIL) on a loaded CI machine.
-deploy.CLI_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+checks.DEFAULT_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
 with Emulator(realtime_priority=30) as emu:
-    code = deploy_cli(sys.argv[1], emu.port, sys.argv[2], yes=True, force=False)
+    code = main(["deploy", sys.argv[1], "--port", emu.port, "--offsets", sys.argv[2], "--yes", "--no-log"])
 print("exit", code)
 """
 )
 
 
 def test_deploy_cli_runs_with_numpy_and_pyserial_only(tmp_path: Path) -> None:
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.3), verdict_json=np.array('{"walked": true}'))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.3), WALKED)
     ini = tmp_path / "config.ini"
     ini.write_text("[Offset]\nID_13=5\n")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -388,7 +386,7 @@ def test_cli_deploy_keeps_its_log_next_to_the_gait(
     faults: tuple[str, ...], outcome: str, code: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:
     """Issue 6: every command sent and every reading is kept, also when the stream ends in a fault."""
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(1.2), verdict_json=np.array('{"walked": true}'))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(1.2), WALKED)
     kept: list[Deployment] = []
 
     class Kept(Deployment):
@@ -396,8 +394,8 @@ def test_cli_deploy_keeps_its_log_next_to_the_gait(
             super().__init__(*args, **kwargs)
             kept.append(self)
 
-    monkeypatch.setattr(deploy, "CLI_CONFIG", FAST)
-    monkeypatch.setattr(deploy, "Deployment", Kept)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    monkeypatch.setattr(stream, "Deployment", Kept)
     with Emulator(faults=list(faults), seed=3, realtime_priority=EMULATOR_PRIORITY) as emu:
         assert main(["deploy", str(gait), "--port", emu.port, "--yes"]) == code
         received = emulator_goals(emu)
@@ -421,16 +419,17 @@ INTERRUPTED = (
     BLOCK
     + """
 import os, signal, threading
-import tuner.robot.deploy as deploy
+import tuner.robot.checks as checks
+import tuner.robot.stream as stream
 from tuner.cli import main
 from tuner.robot import Emulator
-from tuner.robot.deploy import DeployConfig
-deploy.CLI_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
-started = deploy.Deployment.start
+from tuner.robot.checks import DeployConfig
+checks.DEFAULT_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+started = stream.Deployment.start
 def start_then_ctrl_c(self):
     started(self)
     threading.Timer(0.8, os.kill, (os.getpid(), signal.SIGINT)).start()
-deploy.Deployment.start = start_then_ctrl_c
+stream.Deployment.start = start_then_ctrl_c
 with Emulator(realtime_priority=30) as emu:
     code = main(["deploy", sys.argv[1], "--port", emu.port, "--yes", "--log", sys.argv[2]])
 print("exit", code)
@@ -439,7 +438,7 @@ print("exit", code)
 
 
 def test_ctrl_c_stops_the_stream_and_the_log_is_still_written(tmp_path: Path) -> None:
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(3.0), verdict_json=np.array('{"walked": true}'))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(3.0), WALKED)
     log = tmp_path / "elsewhere.npz"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run(
@@ -460,8 +459,8 @@ def test_ctrl_c_stops_the_stream_and_the_log_is_still_written(tmp_path: Path) ->
 def test_no_log_keeps_nothing_and_an_unwritable_log_refuses_before_connecting(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.2), verdict_json=np.array('{"walked": true}'))
-    monkeypatch.setattr(deploy, "CLI_CONFIG", FAST)
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.2), WALKED)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
     with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
         assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == 0
     assert [p.name for p in tmp_path.iterdir()] == ["walk.npz"]
@@ -496,11 +495,11 @@ def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) 
     )
     empty.save(path)
     assert_logs_equal(DeployLog.load(path), empty)
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.1))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.1))
     with pytest.raises(FileFormatError, match="is not a deployment log"):
         DeployLog.load(gait)
     (tmp_path / "notes.txt").write_text("a deployment, honest")
-    with pytest.raises(FileFormatError, match=r"not a deployment log \(not an \.npz archive\)"):
+    with pytest.raises(FileFormatError, match=r"not a deployment log \(\.npz\) nor its journal"):
         DeployLog.load(tmp_path / "notes.txt")
     with np.load(path) as data:
         arrays = {k: data[k] for k in data.files}

@@ -8,7 +8,6 @@ goals never jump, nothing is sent after it — and find the deployment in the se
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,12 +15,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser
+from test_deploy import save_frames
 from test_recording import read
 
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.gait import GaitParams, plan
 from tuner.recording import Recording
-from tuner.robot.deploy import GAIT_FORMAT, DeployConfig
+from tuner.robot.checks import DeployConfig, GaitFrames
 from tuner.robot.emulator import Emulator
 from tuner.sim import simulate
 from tuner.ui import trials
@@ -78,13 +78,7 @@ def fell_gait(folder: Path) -> None:
         q[:, JOINT_INDEX[name]] = angle
     verdict = {"walked": False, "fell": True, "fall_time": 1.25, "fall_direction": "forward"}
     folder.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        folder / "tips-over.npz",
-        format=np.array(GAIT_FORMAT),
-        t=t,
-        q=q,
-        verdict_json=np.array(json.dumps(verdict)),
-    )
+    save_frames(folder / "tips-over.npz", GaitFrames(t, q), verdict)
 
 
 def test_connect_deploy_stop_mid_stream_and_the_deployment_is_recorded(server, emulator, two_steps, tmp_path):

@@ -160,13 +160,13 @@ stream ended). docs/robot.md, "Exit codes"."""
 
 def _cmd_deploy(args: argparse.Namespace) -> int:
     """Check, connect, ask, stream; the log is journaled as it streams and kept as .npz at the end."""
+    from tuner.robot import checks, stream
     from tuner.robot.calibration import load_offsets
-    from tuner.robot.checks import DeployConfig, DeployRefused, GaitFrames, check_gait
+    from tuner.robot.checks import DeployRefused, GaitFrames, check_gait
     from tuner.robot.connect import connect
     from tuner.robot.log import default_log_path, open_journal
-    from tuner.robot.stream import Deployment
 
-    config = DeployConfig()
+    config = checks.DEFAULT_CONFIG
     log = None if args.no_log else args.log or default_log_path(args.gait)
     frames = GaitFrames.read(args.gait)
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
@@ -178,7 +178,7 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
         robot = connect(args.port, config)
         try:
             print(robot.describe())
-            deployment = Deployment(
+            deployment = stream.Deployment(
                 robot, frames, offsets=offsets, force=args.force, config=config, journal=journal
             )
             if deployment.warning:
