@@ -47,6 +47,13 @@ def test_sentinel_and_missing_keys_read_as_zero() -> None:
         ("[Offset]\nID_05=2000\n", "outside ±1023"),
         ("[Offset]\nID_05\n", "expected ID_nn=<ticks>"),
         ("[Offset\nID_05=1\n", "malformed section header"),
+        ("[Offset]\nID_05=10\nid_05=20\n", r"robot\.ini:3: id_05 is given again \(first on line 2\)"),
+        ("[Offset]\nID_05=\uff19\uff10\n", r"robot\.ini:2: ID_05='９０' is not an integer.*ASCII"),
+        ("[Offset]\nID_05=1_0\n", r"robot\.ini:2: ID_05='1_0' is not an integer"),
+        ("[Offset]\nID_\uff10\uff15=10\n", r"robot\.ini:2: key 'ID_０５' is not ID_01\.\.ID_20"),
+        ("[Offset]\nID_0_5=10\n", r"robot\.ini:2: key 'ID_0_5' is not ID_01"),
+        ("[Offset]\nID_5=10\n", r"robot\.ini:2: key 'ID_5' is not ID_01"),
+        ("[Offset]\nID_005=10\n", r"robot\.ini:2: key 'ID_005' is not ID_01"),
     ],
 )
 def test_garbage_is_a_file_format_error(text: str, match: str) -> None:
