@@ -18,14 +18,14 @@ from hypothesis import strategies as st
 import tuner.robot.checks as checks
 import tuner.robot.stream as stream
 from tuner import gaitfile
-from tuner.cli import DEPLOY_NOT_MOVED, main
+from tuner.cli import DEPLOY_COMPLETED, DEPLOY_LOG_LOST, DEPLOY_MOVED, DEPLOY_NOT_MOVED, main
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.errors import FileFormatError
 from tuner.robot.checks import DeployConfig, DeployRefused, GaitFrames, check_gait, ramp
 from tuner.robot.connect import connect, list_ports
 from tuner.robot.devices import MX28, word, word_bytes
 from tuner.robot.emulator import Emulator
-from tuner.robot.log import LOG_FOLDER, DeployLog
+from tuner.robot.log import LOG_FOLDER, DeployLog, Journal, journal_path
 from tuner.robot.stream import Deployment, sync_write_packet
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -506,3 +506,234 @@ def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) 
     np.savez(tmp_path / "short.npz", **{**arrays, "accel": np.zeros((1, 3))})
     with pytest.raises(FileFormatError, match=r"accel has shape \(1, 3\), expected \(0, 3\)"):
         DeployLog.load(tmp_path / "short.npz")
+
+
+# -- issue 14: nothing unchecked reaches a servo -------------------------------------------------
+
+
+def lie_about(emulator: Emulator, servo_id: int, ticks: int) -> None:
+    """Servo ``servo_id``'s position sensor reports ``ticks`` whatever the servo does."""
+    servo = emulator.servos[servo_id]
+    real = servo.refresh
+
+    def lying(now: float) -> None:
+        real(now)
+        servo.table[MX28.PRESENT_POSITION : MX28.PRESENT_POSITION + 2] = word_bytes(ticks)
+
+    servo.refresh = lying  # type: ignore[method-assign]
+
+
+def test_a_lying_position_sensor_refuses_before_any_goal_is_sent(emulator: Emulator) -> None:
+    """The issue's reproduction: r_hip_yaw reads 3900 while it sits at 2048; the first SYNC_WRITE
+    used to send ID 7 to 3900 (a 163° step at full speed) and the deploy said "completed"."""
+    lie_about(emulator, 7, 3900)
+    deployment, log = run(emulator, synthetic_gait())
+    assert log.outcome == "refused" and not deployment.moved
+    assert re.search(r"r_hip_yaw \(ID 7\) is at 3900 ticks .*outside its allowed goals", log.reason)
+    assert emulator.goal_log == [] and all(s.table[MX28.TORQUE_ENABLE] == 0 for s in emulator.servos.values())
+    assert "nothing was moved" in deployment.status
+
+
+def test_two_reads_that_disagree_refuse(emulator: Emulator) -> None:
+    """A sensor that flickers between two readings (every refresh alternates) is not trusted."""
+    servo = emulator.servos[13]
+    real, flips = servo.refresh, iter(range(10**9))
+
+    def flicker(now: float) -> None:
+        real(now)
+        value = 2100 if next(flips) % 2 else 2048
+        servo.table[MX28.PRESENT_POSITION : MX28.PRESENT_POSITION + 2] = word_bytes(value)
+
+    servo.refresh = flicker  # type: ignore[method-assign]
+    _, log = run(emulator, synthetic_gait())
+    assert log.outcome == "refused", log.reason
+    assert re.search(r"r_knee \(ID 13\) read (2048 then 2100|2100 then 2048) ticks", log.reason)
+    assert emulator.goal_log == []
+
+
+def test_offsets_that_put_the_present_pose_outside_the_limits_refuse(emulator: Emulator) -> None:
+    offsets = np.zeros(20, dtype=np.int64)
+    offsets[8] = 900  # r_hip_roll: its allowed goals become 2436..3619; it sits at 2048
+    _, log = run(emulator, synthetic_gait(), offsets)
+    assert log.outcome == "refused" and "r_hip_roll (ID 9) is at 2048 ticks" in log.reason
+    assert emulator.goal_log == []
+
+
+@pytest.mark.slow
+@settings(max_examples=25, deadline=None)
+@given(
+    offsets=st.lists(st.integers(-1023, 1023) | st.just(0), min_size=20, max_size=20),
+    start=st.lists(st.floats(-0.2, 1.2), min_size=20, max_size=20),
+)
+def test_no_goal_packet_ever_leaves_the_limits_or_steps_too_far(
+    offsets: list[int], start: list[float]
+) -> None:
+    """For any offsets file and start pose the emulator accepts: every goal packet the servos
+    receive is inside the joint limits + offset (and 0..4095), and no step exceeds the per-period
+    limit. ``start`` is a fraction of each servo's allowed range (outside 0..1: outside the limits)."""
+    text = "[Offset]\n" + "".join(f"ID_{i + 1:02d}={o}\n" for i, o in enumerate(offsets))
+    calibration = checks_offsets(text)
+    lo, hi = checks.goal_limits(calibration)
+    pose = np.clip(np.rint(lo + np.array(start) * (hi - lo)), 0, 4095)
+    config = replace(FAST, ramp_min_duration=0.05, ramp_speed_fraction=0.9)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        for servo, ticks in zip(emu.servos.values(), pose, strict=True):
+            servo.position = float(ticks)
+            servo.refresh(time.perf_counter())
+        robot = connect(emu.port, config)
+        try:
+            try:
+                deployment = Deployment(robot, synthetic_gait(0.1), offsets=calibration, config=config)
+            except DeployRefused:
+                return  # the gait + offsets leave 0..4095: refused before anything is sent
+            deployment.start()
+            assert deployment.wait(20.0)
+        finally:
+            robot.close()
+        received = emulator_goals(emu)
+    inside = ((pose >= lo) & (pose <= hi)).all()
+    assert deployment.log.outcome == ("completed" if inside else "refused"), deployment.log.reason
+    if not inside:
+        assert len(received) == 0
+        return
+    assert ((received >= lo) & (received <= hi)).all()
+    assert np.abs(np.diff(received, axis=0)).max() <= config.max_step_ticks
+
+
+def checks_offsets(text: str) -> np.ndarray:
+    from tuner.robot.calibration import parse_offsets
+
+    return parse_offsets(text, "config.ini")
+
+
+def test_low_supply_and_a_wrong_cm730_refuse_before_torque_on(emulator: Emulator) -> None:
+    emulator._supply[0] = 9.5
+    robot = connect(emulator.port, FAST)
+    try:
+        with pytest.raises(DeployRefused, match=r"^supply 9\.5 V is below the 10\.5 V minimum"):
+            Deployment(robot, synthetic_gait(), config=FAST)
+    finally:
+        robot.close()
+    assert emulator.goal_log == [] and all(s.table[MX28.TORQUE_ENABLE] == 0 for s in emulator.servos.values())
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as other:
+        other.cm730.table[0:2] = word_bytes(0x1234)
+        with pytest.raises(DeployRefused, match=r"ID 200 .* reports model 0x1234, not a CM-730 \(0x7300\)"):
+            connect(other.port, FAST)
+        assert not other.cm730.bus_powered  # refused before the Dynamixel bus was powered
+
+
+@pytest.mark.parametrize("sample_time", [0.001, 0.003, 0.005, 0.008, 0.009, 0.016, 0.02])
+def test_resampling_plays_the_gait_at_its_planned_speed(sample_time: float) -> None:
+    """Streamed duration == planned duration (n·Ts, to within half a period) for every allowed
+    sample time, and row k is the gait at t = k·8 ms."""
+    t = np.arange(0.0, 1.0, sample_time)
+    frames = synthetic_gait()
+    q = np.stack([np.interp(t, frames.t, frames.q[:, i]) for i in range(20)], axis=1)
+    goals = check_gait(GaitFrames(t, q, WALKED), config=FAST).goals
+    planned = len(t) * sample_time
+    assert abs(len(goals) * FAST.period - planned) <= FAST.period / 2
+    at = np.arange(len(goals)) * FAST.period
+    expected = np.stack([np.interp(at, t, q[:, i]) for i in range(20)], axis=1)
+    np.testing.assert_array_equal(goals, angle_to_ticks(expected))
+
+
+# -- the log survives a crash and a full disk ---------------------------------------------------
+
+
+def test_a_torn_journal_reads_up_to_the_tear(emulator: Emulator, tmp_path: Path) -> None:
+    path = tmp_path / "log.npz.journal"
+    journal = Journal(path, emulator.port, "synthetic")
+    robot = connect(emulator.port, FAST)
+    try:
+        deployment = Deployment(robot, synthetic_gait(0.4), config=FAST, journal=journal)
+        deployment.start()
+        assert deployment.wait(20.0)
+    finally:
+        robot.close()
+    whole = DeployLog.load(path)
+    assert_logs_equal(whole, deployment.log)
+    data = path.read_bytes()
+    for cut in (len(data) // 3, len(data) // 2 + 7, len(data) - 5):
+        path.write_bytes(data[:cut])
+        torn = DeployLog.load(path)
+        k = len(torn.t)
+        assert 0 < k <= len(whole.t) and torn.outcome == "running"
+        np.testing.assert_array_equal(torn.goal_ticks, whole.goal_ticks[:k])
+        np.testing.assert_array_equal(torn.voltage, whole.voltage[:k])
+
+
+KILLED = (
+    BLOCK
+    + """
+import os, signal, threading
+import tuner.robot.checks as checks
+import tuner.robot.stream as stream
+from tuner.cli import main
+from tuner.robot import Emulator
+from tuner.robot.checks import DeployConfig
+checks.DEFAULT_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+started = stream.Deployment.start
+def start_then_kill(self):
+    started(self)
+    threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGKILL)).start()
+stream.Deployment.start = start_then_kill
+with Emulator(realtime_priority=30) as emu:
+    main(["deploy", sys.argv[1], "--port", emu.port, "--yes", "--log", sys.argv[2]])
+"""
+)
+
+
+def test_kill_9_mid_stream_keeps_what_was_streamed(tmp_path: Path) -> None:
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(3.0), WALKED)
+    log = tmp_path / "log.npz"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", KILLED, str(gait), str(log)], env=env, timeout=60)
+    assert out.returncode == -9
+    assert not log.exists()
+    kept = DeployLog.load(journal_path(log))
+    assert kept.outcome == "running" and 50 < len(kept.t) < 375  # ~1 s of 8 ms rows, then the kill
+    assert np.abs(np.diff(kept.goal_ticks, axis=0)).max() <= MAX_TICKS_PER_TICK
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path) -> Iterator[Path]:
+    """A 24 kB tmpfs: room for a journal's first chunks, not for a whole log (needs root)."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=24k", "tmpfs", str(mount)], capture_output=True
+    )
+    if done.returncode:
+        pytest.skip(f"cannot mount a small tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=True)
+
+
+def test_a_full_disk_after_motion_is_exit_code_3_not_a_refusal(
+    tiny_disk: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(1.2), WALKED)
+    log = tiny_disk / "log.npz"
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        code = main(["deploy", str(gait), "--port", emu.port, "--yes", "--log", str(log)])
+    out = capsys.readouterr()
+    assert code == DEPLOY_LOG_LOST, out
+    assert "cannot save the deployment log" in out.err and "completed" in out.out
+    kept = DeployLog.load(journal_path(log))  # what fitted on the disk, readable
+    assert 0 < len(kept.t) < 200
+    np.testing.assert_array_equal(kept.goal_ticks[0], np.full(20, 2048))
+
+
+def test_exit_codes_say_whether_the_robot_moved(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.3), WALKED)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        lie_about(emu, 7, 3900)
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == DEPLOY_NOT_MOVED
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == DEPLOY_COMPLETED
+    with Emulator(faults=["fall:0.2"], realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == DEPLOY_MOVED
