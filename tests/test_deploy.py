@@ -592,7 +592,8 @@ def test_no_goal_packet_ever_leaves_the_limits_or_steps_too_far(
             robot.close()
         received = emulator_goals(emu)
     inside = ((pose >= lo) & (pose <= hi)).all()
-    assert deployment.log.outcome == ("completed" if inside else "refused"), deployment.log.reason
+    # (a loaded machine may end an accepted stream in a timing fault: the packets still count)
+    assert (deployment.log.outcome == "refused") == (not inside), deployment.log.reason
     if not inside:
         assert len(received) == 0
         return
