@@ -5,10 +5,16 @@ from __future__ import annotations
 import dataclasses
 import json
 import threading
+import time
+import tracemalloc
+import zipfile
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from tuner import gaitfile
 from tuner.errors import FileFormatError
 from tuner.gait import Gait, GaitParams, ReachViolation, plan
 from tuner.gait.trajectory import FORMAT, ROBUSTNESS_KEY, VERDICT_KEY, VERSION
@@ -33,19 +39,10 @@ def test_save_load_round_trip(gait, tmp_path):
     back = Gait.load(path)
     assert back.params == gait.params and back.violations == bad.violations
     assert back.reach_margin == gait.reach_margin and back.duration == gait.duration
-    for name in (
-        "t",
-        "q",
-        "com",
-        "zmp_ref",
-        "zmp_plan",
-        "left_ankle",
-        "right_ankle",
-        "stance",
-        "double_support",
-        "footprints",
-    ):
-        np.testing.assert_array_equal(getattr(back, name), getattr(gait, name))
+    assert {f.name for f in dataclasses.fields(Gait)} >= {spec.name for spec in gaitfile.ARRAYS}
+    for spec in gaitfile.ARRAYS:  # the schema is declared once, in tuner.gaitfile
+        np.testing.assert_array_equal(getattr(back, spec.name), getattr(gait, spec.name))
+        assert getattr(back, spec.name).dtype == spec.dtype
     assert back.stance.dtype == np.int8 and back.double_support.dtype == bool
     data = _arrays(path)
     assert str(data["format"]) == FORMAT and int(data["version"]) == VERSION
@@ -159,3 +156,97 @@ def test_a_text_file_is_reported_as_not_an_npz_archive(tmp_path):
     text.write_text("stride_length = 0.05\n")
     with pytest.raises(FileFormatError, match=r"walk\.npz is not a gait file \(not an \.npz archive\)"):
         Gait.load(text)
+
+
+def test_version_must_be_the_integer_1(gait, tmp_path):
+    good = tmp_path / "good.npz"
+    gait.save(good)
+    data = _arrays(good)
+    for version, message in (
+        (np.array("1"), r"version has shape \(\) \(<U1\); expected an integer"),
+        (np.array(1.0), "expected an integer"),
+        (np.array(2), "version 2"),
+    ):
+        np.savez(tmp_path / "v.npz", **{**data, "version": version})
+        with pytest.raises(FileFormatError, match=message):
+            gaitfile.read(tmp_path / "v.npz")
+
+
+def test_a_zip_bomb_is_refused_from_the_directory_in_milliseconds(gait, tmp_path):
+    """A q member claiming 64 MB (deflated to ~60 kB) for a gait of a few hundred samples: refused
+    from the zip directory's declared size before a byte is decompressed."""
+    good = tmp_path / "good.npz"
+    gait.save(good)
+    bomb = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as out:
+        for info in src.infolist():
+            if info.filename != "q.npy":
+                out.writestr(info.filename, src.read(info))
+        with out.open("q.npy", "w") as fh:
+            rows = 2**23 // 20
+            np.lib.format.write_array_header_1_0(
+                fh, {"descr": "<f8", "fortran_order": False, "shape": (rows, 20)}
+            )
+            for _ in range(64):
+                fh.write(bytes(2**20))
+    tracemalloc.start()
+    start = time.perf_counter()
+    with pytest.raises(
+        FileFormatError, match=r"q declares \d+ bytes; float64 \(n, 20\) with n = \d+ is at most"
+    ):
+        gaitfile.read(bomb)
+    elapsed = time.perf_counter() - start
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    assert elapsed < 0.5 and peak < 4 << 20, (elapsed, peak)
+
+
+def _mutations(data: dict) -> dict:
+    n = len(data["t"])
+    return {
+        "missing": None,
+        "text": np.array("1.0"),
+        "object-free bytes": np.frombuffer(b"abcdefgh", dtype="S1"),
+        "scalar": np.array(0.5),
+        "2-D": np.zeros((n, 1, 1)),
+        "empty": np.zeros((0,)),
+        "NaN": np.full((n, 20), np.nan),
+        "inf": np.full((n,), np.inf),
+        "huge": np.full((n,), 1e308),
+        "int": np.zeros((n, 3), dtype=np.int64),
+        "bool": np.ones((n,), dtype=bool),
+        "wrong length": np.zeros((n + 1, 3)),
+        "complex": np.zeros((n,), dtype=complex),
+        "json list": np.array("[1, 2]"),
+        "json nested": np.array("[" * 100000 + "]" * 100000),
+    }
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(data=st.data())
+def test_any_malformed_member_is_one_clear_file_format_error(gait, tmp_path, data):
+    """Fuzz: replace one or two members by something malformed; the reader either accepts a
+    valid gait or raises FileFormatError — never another exception, never NaN in what it returns."""
+    path = tmp_path / "g.npz"
+    if not path.exists():
+        gait.save(path, verdict={"walked": True})
+    arrays = _arrays(path)
+    mutations = _mutations(arrays)
+    changed = dict(arrays)
+    for _ in range(data.draw(st.integers(1, 2))):
+        key = data.draw(st.sampled_from([*sorted(arrays), "verdict_json"]))
+        value = mutations[data.draw(st.sampled_from(sorted(mutations)))]
+        if value is None:
+            changed.pop(key, None)
+        else:
+            changed[key] = value
+    broken = tmp_path / "broken.npz"
+    np.savez(broken, **changed)
+    try:
+        saved = gaitfile.read(broken)
+    except FileFormatError as exc:
+        assert "broken.npz" in str(exc)
+        return
+    for spec in gaitfile.ARRAYS:
+        assert np.isfinite(saved.arrays[spec.name].astype(float)).all()
+        assert saved.arrays[spec.name].dtype == spec.dtype
