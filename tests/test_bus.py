@@ -37,10 +37,17 @@ def test_ping_read_write(bus: Bus) -> None:
 
 def test_servos_silent_until_the_cm730_powers_the_bus(emulator: Emulator) -> None:
     with Bus(emulator.port, usb_allowance=PATIENT) as b:
-        with pytest.raises(BusTimeout, match="ID 1 to PING"):
+        with pytest.raises(BusTimeout, match="ID 1 to PING") as info:
             b.ping(1)
+        # The hint fits the link: a pty is the emulator, it has no USB latency timer.
+        assert b.is_pty and "busy machine" in str(info.value) and "latency timer" not in str(info.value)
         b.write(CM730_ID, CM730.DXL_POWER, b"\x01")
         b.ping(1)
+
+
+def test_a_usb_timeout_hints_at_the_latency_timer() -> None:
+    assert "USB latency timer" in str(BusTimeout(7, "PING", 0.004))
+    assert "latency" not in str(BusTimeout(7, "PING", 0.004, pty=True))
 
 
 def test_timeout_is_sized_to_the_packet(emulator: Emulator) -> None:

@@ -110,6 +110,11 @@ def test_streamed_goals_are_the_gait_in_ticks_plus_offsets(emulator: Emulator) -
     assert np.median(np.diff(log.t[1:])) == pytest.approx(0.008, abs=5e-4)
     assert (log.present_ticks >= 0).sum(axis=1).max() == 1  # one servo's state read per row
     assert any("torque on" in text for _, text in log.events)
+    # One line says what real-time treatment the stream got (granted or not, and why).
+    assert re.fullmatch(
+        r"streaming thread: (SCHED_RR priority 31|real-time .*); memory (locked|not locked .*)",
+        log.events[0][1],
+    )
 
 
 def test_real_planned_gait_is_checked_and_deployed(emulator: Emulator) -> None:

@@ -170,17 +170,16 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     log = None if args.no_log else args.log or default_log_path(args.gait)
     frames = GaitFrames.read(args.gait)
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
-    goals = check_gait(frames, offsets, force=args.force, config=config).goals  # refuses before connecting
-    print(f"{args.gait}: {len(goals)} frames, {len(goals) * config.period:.2f} s, checks passed")
+    checked = check_gait(frames, offsets, force=args.force, config=config)  # refuses before connecting
+    rows = len(checked.goals)
+    print(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
     journal = open_journal(log, args.port, frames.name) if log is not None else None
     started = False
     try:
         robot = connect(args.port, config)
         try:
             print(robot.describe())
-            deployment = stream.Deployment(
-                robot, frames, offsets=offsets, force=args.force, config=config, journal=journal
-            )
+            deployment = stream.Deployment(robot, checked, config=config, journal=journal)
             if deployment.warning:
                 print(f"WARNING: {deployment.warning}")
             if not args.yes:

@@ -157,8 +157,11 @@ def check_verdict(verdict: dict | None, force: bool) -> str | None:
 
 @dataclass(frozen=True)
 class CheckedGait:
-    """A gait that passed :func:`check_gait`: the goal rows to stream and the forced-verdict warning."""
+    """A gait that passed :func:`check_gait` (checked once per deploy): the goal rows to stream."""
 
+    frames: GaitFrames
+    offsets: np.ndarray
+    """(20,) the calibration offsets the goals include; ticks."""
     goals: np.ndarray
     """(k, 20) goal ticks, one row per streaming period, offsets included."""
     warning: str | None
@@ -238,7 +241,7 @@ def check_gait(
             f"{joint_name(i)} at t={t[0] + k * config.period:.3f} s needs goal {goals[k, i]} ticks "
             f"(offset {offsets[i]:+d}); allowed 0..{TICK_MAX}"
         )
-    return CheckedGait(goals, warning)
+    return CheckedGait(frames, offsets, goals, warning)
 
 
 def goal_limits(

@@ -55,6 +55,7 @@ from tuner.robot.bus import (
 )
 from tuner.robot.checks import (
     DEFAULT_CONFIG,
+    CheckedGait,
     DeployConfig,
     DeployRefused,
     GaitFrames,
@@ -117,23 +118,30 @@ class Deployment:
     def __init__(
         self,
         robot: Robot,
-        frames: GaitFrames,
+        gait: GaitFrames | CheckedGait,
         *,
         offsets: np.ndarray | None = None,
         force: bool = False,
         config: DeployConfig = DEFAULT_CONFIG,
         journal: Journal | None = None,
     ) -> None:
-        """Runs :func:`check_gait` and :func:`check_robot` once; ``journal`` receives every row as
-        it streams (:class:`Journal`; closed, not removed, when the deployment ends)."""
+        """``gait``: frames, checked here (:func:`check_gait` with ``offsets`` and ``force``), or a
+        :class:`CheckedGait` the caller already checked with the same ``config`` (the CLI checks
+        before connecting; the checks run once per deploy). :func:`check_robot` runs here.
+        ``journal`` receives every row as it streams (:class:`Journal`; closed, not removed, at the end)."""
+        if isinstance(gait, CheckedGait):
+            if offsets is not None or force:
+                raise ValueError("a CheckedGait carries its offsets and verdict check already")
+            checked = gait
+        else:
+            checked = check_gait(gait, offsets, force=force, config=config)
         self.robot = robot
-        self.frames = frames
+        self.frames = checked.frames
         self.config = config
-        checked = check_gait(frames, offsets, force=force, config=config)
         self.goals = checked.goals
         self.warning = checked.warning
         check_robot(robot, self.goals, config)
-        self.limits = goal_limits(offsets, robot.servo_limits())
+        self.limits = goal_limits(checked.offsets, robot.servo_limits())
         """Per servo, the lowest and highest goal any row may carry (:func:`goal_limits`); ticks."""
         self.journal = journal
         self._journaled = (0, 0)  # rows, events already in the journal
