@@ -29,8 +29,11 @@ from tuner.robot.log import LOG_FOLDER, DeployLog, Journal, journal_path
 from tuner.robot.stream import Deployment, sync_write_packet
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = DeployConfig(ramp_min_duration=0.2, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3)
-"""Short ramp, no power wait; patient timeouts (a loaded CI machine may deschedule the emulator)."""
+FAST = DeployConfig(
+    ramp_min_duration=0.2, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3, lock_memory=False
+)
+"""Short ramp, no power wait; patient timeouts (a loaded CI machine may deschedule the emulator);
+no mlockall of the test process (the numpy-only CLI subprocess test locks, as deploy does)."""
 EMULATOR_PRIORITY = 30
 """The in-process emulator thread answers under SCHED_RR where allowed, as hardware would."""
 MAX_TICKS_PER_TICK = FAST.speed_fraction * NO_LOAD_SPEED * FAST.period / RAD_PER_TICK + 1
@@ -370,6 +373,8 @@ def test_deploy_cli_runs_with_numpy_and_pyserial_only(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stderr
     assert "exit 0" in out.stdout and "completed" in out.stdout, out.stdout
+    locked = "memory locked" if os.geteuid() == 0 else "memory not locked"
+    assert re.search(rf"^streaming thread: .*; {locked}", out.stdout, re.MULTILINE), out.stdout
 
 
 def assert_logs_equal(saved: DeployLog, kept: DeployLog) -> None:

@@ -27,7 +27,9 @@ from tuner.sim import simulate
 from tuner.ui import trials
 from tuner.ui.deploy_panel import NO_GAITS, DeployPanel
 
-FAST = DeployConfig(ramp_min_duration=0.3, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3)
+FAST = DeployConfig(
+    ramp_min_duration=0.3, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3, lock_memory=False
+)
 """Short ramp, no power wait; patient timeouts (a loaded CI machine may deschedule the emulator)."""
 MAX_TICKS_PER_TICK = FAST.speed_fraction * NO_LOAD_SPEED * FAST.period / RAD_PER_TICK + 1
 """Largest goal change between two streamed rows the checks allow (+1 for rounding); ticks."""

@@ -88,6 +88,10 @@ class DeployConfig:
     realtime_priority: int = 31
     """SCHED_RR priority of the streaming thread, as the framework's motion timer (0 = normal scheduling;
     needs root or CAP_SYS_NICE, otherwise the deployment logs that it runs without)."""
+    lock_memory: bool = True
+    """Lock the process's memory while streaming (``mlockall``; needs root or CAP_IPC_LOCK). Right for
+    ``gait-tuner deploy`` (numpy + pyserial: ~140 MB, 0.3 s); the browser tuner turns it off — its
+    process maps MuJoCo, viser and rerun, and locking them took 7.6 s and left 1.5 GB resident."""
     connect_attempts: int = 3
     """Tries of each connect-time transaction (one lost byte must not make a servo look missing); count."""
     present_tolerance: int = 16

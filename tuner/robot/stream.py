@@ -256,7 +256,8 @@ class Deployment:
             self._status = f"{outcome}: {reason}; {held}"
             self._rec.events.append((self._now(), f"{outcome}: {reason}"))
         self._write_journal(final=True)
-        unlock_memory()
+        if self.config.lock_memory:
+            unlock_memory()
         sys.setswitchinterval(self._switch_interval)
         self._finished.set()
 
@@ -288,7 +289,8 @@ class Deployment:
 
     def _run(self) -> None:
         priority = raise_thread_priority(self.config.realtime_priority)
-        self._event(f"streaming thread: {priority}; {lock_memory()}")
+        memory = lock_memory() if self.config.lock_memory else "memory not locked (lock_memory off)"
+        self._event(f"streaming thread: {priority}; {memory}")
         try:
             outcome, reason = self._stream()
         except DeployRefused as exc:

@@ -121,7 +121,7 @@ class DeployPanel:
         self.server = server
         self.gaits_dir = Path(gaits_dir)
         self.recording = recording
-        self.config = config or DeployConfig()
+        self.config = config or DeployConfig(lock_memory=False)  # see DeployConfig.lock_memory
         self.robot: Robot | None = None
         self.deployment: Deployment | None = None
         """The running deployment, or the last one (its ``log`` stays readable)."""
