@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import fcntl
 import os
 import select
+import struct
 import termios
 import threading
 import time
@@ -51,6 +53,8 @@ DEFAULT_USB_ALLOWANCE = 3e-3
 PTY_ALLOWANCE = 50e-3
 """Allowance on a pseudo-terminal: the "device" is a process (the emulator) that a busy machine
 may not schedule for several milliseconds; s."""
+WRITE_TIMEOUT = 0.1
+"""Longest wait for the port to take a packet before it counts as gone; s."""
 WIRE_MARGIN = 1.5
 """Multiplier on wire time (the framework budgets 12 bit-times per 10-bit byte; we add more)."""
 
@@ -109,7 +113,9 @@ class Bus:
         """Human-readable remarks from opening the port (latency timer)."""
         self._lock = threading.Lock()
         try:
-            self._serial = serial.Serial(port, BAUDRATE, timeout=0, write_timeout=0.1, exclusive=True)
+            self._serial = serial.Serial(
+                port, BAUDRATE, timeout=0, write_timeout=WRITE_TIMEOUT, exclusive=True
+            )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise PortGone(f"cannot open serial port {port!r}: {exc}") from exc
         self._fd = self._serial.fileno()
@@ -204,14 +210,54 @@ class Bus:
             try:
                 # Discard stale bytes (a late reply) by reading them, not with tcflush: on a pty,
                 # tcflush can wait for the kernel's tty worker, which a busy machine may delay.
-                self._serial.read(4096)
-                self._serial.write(packet)
+                self._read_available()
+                self._write(packet)
             except _PORT_FAILURES as exc:
                 raise PortGone(f"serial port {self.port} failed on {what}: {exc}") from exc
             if not expect:
                 return []
             timeout = self.reply_timeout(len(packet), expect)
             return self._collect(expect, timeout if budget is None else min(timeout, budget), what)
+
+    def _read_available(self, ready: bool = False) -> bytes:
+        """The bytes already received, read without waiting: exactly as many as FIONREAD reports.
+
+        Why not ``read(4096)``: a tty read that asks for more than is there waits, in the kernel,
+        for the flip-buffer worker to finish pushing what is on its way (``tty_buffer_flush_work``);
+        that worker runs at normal priority, so on a busy machine the real-time stream thread sat
+        blocked behind it (on a pty; a USB adapter pushes from its URB completion). Asking for
+        exactly what the line discipline holds returns at once. ``ready``: select reported the
+        port readable; if it then holds nothing, the other end hung up (OSError, as pyserial says).
+        """
+        count = struct.unpack("i", fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+        if count > 0:
+            return os.read(self._fd, count)
+        if not ready:
+            return b""
+        try:
+            data = os.read(self._fd, 1)
+        except BlockingIOError:
+            return b""  # readiness without data (a spurious wake-up): nothing to read yet
+        if not data:
+            raise OSError("the port reports data ready but returned none (disconnected?)")
+        return data
+
+    def _write(self, packet: bytes) -> None:
+        """Write ``packet`` to the non-blocking port, waiting (up to WRITE_TIMEOUT) only for bytes
+        the driver did not take. pyserial's own write waits for writability after every write, even a
+        complete one: on a pty that wait follows a kernel worker the stream's priority cannot speed up."""
+        deadline = time.perf_counter() + WRITE_TIMEOUT
+        view = memoryview(packet)
+        while view:
+            try:
+                view = view[os.write(self._fd, view) :]
+            except BlockingIOError:
+                pass
+            if not view:
+                return
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0 or not select.select([], [self._fd], [], remaining)[1]:
+                raise serial.SerialTimeoutException(f"write timeout ({WRITE_TIMEOUT * 1e3:.0f} ms)")
 
     def _collect(self, expect: list[tuple[int, int]], timeout: float, what: str) -> list[bytes]:
         deadline = time.perf_counter() + timeout
@@ -237,7 +283,7 @@ class Bus:
             try:
                 ready, _, _ = select.select([self._fd], [], [], max(remaining, 0.0))
                 if ready:
-                    buf += self._serial.read(4096)
+                    buf += self._read_available(ready=True)
             except _PORT_FAILURES as exc:
                 raise PortGone(f"serial port {self.port} vanished during {what}: {exc}") from exc
 
