@@ -16,10 +16,13 @@ Fault times count from the first SYNC_WRITE, i.e. from when the robot starts mov
 
 from __future__ import annotations
 
+import fcntl
 import math
 import os
 import random
 import select
+import struct
+import termios
 import threading
 import time
 import tty
@@ -424,7 +427,10 @@ class Emulator:
             if not ready:
                 continue
             try:
-                data = os.read(self._master, 4096)
+                # Exactly what has arrived: a larger tty read waits in the kernel for the
+                # normal-priority flip-buffer worker (see Bus._read_available).
+                waiting = struct.unpack("i", fcntl.ioctl(self._master, termios.FIONREAD, b"\0\0\0\0"))[0]
+                data = os.read(self._master, waiting) if waiting > 0 else b""
             except OSError:
                 time.sleep(CONTROL_PERIOD)
                 continue
