@@ -249,7 +249,8 @@ def test_each_fault_stops_the_stream_without_a_jump(fault: str, reason: str) -> 
         _, log = run(emu, synthetic_gait(1.5))
         assert log.outcome == "fault"
         assert re.search(reason, log.reason), log.reason
-        assert 0.4 < log.t[-1] - log.t[0] < 1.4  # stopped soon after the fault, well before the end
+        # stopped at the fault (a port closed at 0.4 s fails the next write: the last row is before it)
+        assert 0.35 < log.t[-1] - log.t[0] < 1.4
         assert "holding" not in log.reason and log.events[-1][1].startswith("fault")
         if not fault.startswith("close"):
             assert_no_jump(log, emu, unreachable=(12,) if fault.startswith("mute") else ())

@@ -9,8 +9,14 @@ One I/O owner: every transaction (write the instruction, collect its replies) ru
 lock, so two threads can never interleave bytes on the half-duplex bus. During a deployment the
 streaming thread is the only user; anything else that calls the bus simply waits its turn.
 
-Waiting uses ``select`` on the port's file descriptor (Linux and macOS, where the robot PC and
-USB2Dynamixel users are); the port is opened non-blocking and read whatever has arrived.
+Waiting never blocks in the tty layer (Linux and macOS, where the robot PC and USB2Dynamixel
+users are): the port is opened non-blocking, a reply is looked for every ``POLL_INTERVAL`` by
+asking how many bytes have arrived (FIONREAD) and reading exactly those, and a write waits only
+for bytes the driver did not take. Why not ``select`` and ``read(4096)``: both wait inside the
+kernel for the tty flip-buffer worker whenever bytes are in flight (``n_tty_poll`` /
+``n_tty_read`` → ``tty_buffer_flush_work``), and that worker runs at normal priority, so on a
+busy machine the real-time stream thread sat behind it for tens of milliseconds and overran its
+cycle (issue 14: p99 period error 4–6 ms at load 15, now 0.04–0.2 ms; benchmarks/bench_deploy.py).
 """
 
 from __future__ import annotations
@@ -53,6 +59,8 @@ DEFAULT_USB_ALLOWANCE = 3e-3
 PTY_ALLOWANCE = 50e-3
 """Allowance on a pseudo-terminal: the "device" is a process (the emulator) that a busy machine
 may not schedule for several milliseconds; s."""
+POLL_INTERVAL = 1e-4
+"""How often a reply is looked for while it is awaited (a FIONREAD each time); s."""
 WRITE_TIMEOUT = 0.1
 """Longest wait for the port to take a packet before it counts as gone; s."""
 WIRE_MARGIN = 1.5
@@ -219,28 +227,14 @@ class Bus:
             timeout = self.reply_timeout(len(packet), expect)
             return self._collect(expect, timeout if budget is None else min(timeout, budget), what)
 
-    def _read_available(self, ready: bool = False) -> bytes:
+    def _read_available(self) -> bytes:
         """The bytes already received, read without waiting: exactly as many as FIONREAD reports.
 
-        Why not ``read(4096)``: a tty read that asks for more than is there waits, in the kernel,
-        for the flip-buffer worker to finish pushing what is on its way (``tty_buffer_flush_work``);
-        that worker runs at normal priority, so on a busy machine the real-time stream thread sat
-        blocked behind it (on a pty; a USB adapter pushes from its URB completion). Asking for
-        exactly what the line discipline holds returns at once. ``ready``: select reported the
-        port readable; if it then holds nothing, the other end hung up (OSError, as pyserial says).
+        A tty read that asks for more than is there waits in the kernel for the flip-buffer worker
+        (see the module docstring). A port whose other end hung up fails the ioctl (EIO: PortGone).
         """
         count = struct.unpack("i", fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0"))[0]
-        if count > 0:
-            return os.read(self._fd, count)
-        if not ready:
-            return b""
-        try:
-            data = os.read(self._fd, 1)
-        except BlockingIOError:
-            return b""  # readiness without data (a spurious wake-up): nothing to read yet
-        if not data:
-            raise OSError("the port reports data ready but returned none (disconnected?)")
-        return data
+        return os.read(self._fd, count) if count > 0 else b""
 
     def _write(self, packet: bytes) -> None:
         """Write ``packet`` to the non-blocking port, waiting (up to WRITE_TIMEOUT) only for bytes
@@ -280,12 +274,17 @@ class Bus:
             # Past the deadline, look once more without waiting: if this process was descheduled,
             # the reply may be sitting in the buffer already.
             last_look = remaining <= 0
+            # Poll, don't select: select on a tty waits in the kernel for the normal-priority
+            # flip-buffer worker whenever bytes are in flight (n_tty_poll), so a real-time thread
+            # overran its budget by tens of ms on a busy machine. Polling keeps the deadline.
             try:
-                ready, _, _ = select.select([self._fd], [], [], max(remaining, 0.0))
-                if ready:
-                    buf += self._read_available(ready=True)
+                chunk = self._read_available()
             except _PORT_FAILURES as exc:
                 raise PortGone(f"serial port {self.port} vanished during {what}: {exc}") from exc
+            if chunk:
+                buf += chunk
+            elif not last_look:
+                time.sleep(min(POLL_INTERVAL, remaining))
 
     @staticmethod
     def _check(p: Packet, length: int, what: str) -> bytes:
