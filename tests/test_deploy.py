@@ -708,13 +708,12 @@ def test_kill_9_mid_stream_keeps_what_was_streamed(tmp_path: Path) -> None:
 
 
 @pytest.fixture
-def tiny_disk(tmp_path: Path) -> Iterator[Path]:
-    """A 24 kB tmpfs: room for a journal's first chunks, not for a whole log (needs root)."""
+def tiny_disk(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Path]:
+    """A tmpfs of ``request.param`` kB: room for a journal's first chunks, not for a long stream (root)."""
     mount = tmp_path / "disk"
     mount.mkdir()
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "size=24k", "tmpfs", str(mount)], capture_output=True
-    )
+    size = f"size={request.param}k"
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", size, "tmpfs", str(mount)], capture_output=True)
     if done.returncode:
         pytest.skip(f"cannot mount a small tmpfs here: {done.stderr.decode().strip()}")
     try:
@@ -723,20 +722,34 @@ def tiny_disk(tmp_path: Path) -> Iterator[Path]:
         subprocess.run(["umount", "-l", str(mount)], check=True)
 
 
-def test_a_full_disk_after_motion_is_exit_code_3_not_a_refusal(
-    tiny_disk: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+@pytest.mark.parametrize(
+    ("tiny_disk", "seconds", "code", "kept"),
+    [(24, 1.2, DEPLOY_COMPLETED, "log.npz"), (12, 4.0, DEPLOY_LOG_LOST, "log.npz.journal")],
+    indirect=["tiny_disk"],
+    ids=["npz-replaces-the-torn-journal", "nothing-fits"],
+)
+def test_a_full_disk_after_motion_never_reads_as_a_refusal(
+    tiny_disk: Path, seconds: float, code: int, kept: str, tmp_path: Path, monkeypatch, capsys
 ) -> None:
-    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(1.2), WALKED)
+    """The journal fills the disk mid-stream (the stream goes on). If the compressed .npz fits in
+    the journal's room it replaces it (exit 0, the log whole); if not, the torn journal stays,
+    readable up to the tear, and the exit code is 3 — the robot moved — never 2."""
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(seconds), WALKED)
     log = tiny_disk / "log.npz"
     monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
     with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
-        code = main(["deploy", str(gait), "--port", emu.port, "--yes", "--log", str(log)])
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--log", str(log)]) == code
+        received = emulator_goals(emu)
     out = capsys.readouterr()
-    assert code == DEPLOY_LOG_LOST, out
-    assert "cannot save the deployment log" in out.err and "completed" in out.out
-    kept = DeployLog.load(journal_path(log))  # what fitted on the disk, readable
-    assert 0 < len(kept.t) < 200
-    np.testing.assert_array_equal(kept.goal_ticks[0], np.full(20, 2048))
+    assert "completed" in out.out and [p.name for p in tiny_disk.iterdir()] == [kept]
+    saved = DeployLog.load(tiny_disk / kept)
+    if code == DEPLOY_COMPLETED:
+        assert saved.outcome == "completed" and len(saved.t) == len(received)
+        assert any("journal" in text and "stopped" in text for _, text in saved.events)
+    else:
+        assert "cannot keep the whole deployment log" in out.err and "stopped early" in out.err
+        assert 0 < len(saved.t) < len(received) and saved.outcome == "running"
+    np.testing.assert_array_equal(saved.goal_ticks, received[: len(saved.t)])
 
 
 def test_exit_codes_say_whether_the_robot_moved(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

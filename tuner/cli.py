@@ -201,6 +201,8 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
 
 def _stream(deployment, log: Path | None) -> int:
     """Run a checked deployment to its end (Ctrl-C stops it); keep its log; the exit code."""
+    from tuner.robot.log import keep_log
+
     terminal = sys.stdout.isatty()
     deployment.start()
     try:
@@ -221,18 +223,12 @@ def _stream(deployment, log: Path | None) -> int:
         code = DEPLOY_COMPLETED if result.outcome == "completed" else DEPLOY_MOVED
     if log is None:
         return code
-    journal = deployment.journal
     try:
-        result.save(log)
+        where = keep_log(result, log, deployment.journal)
     except OSError as exc:
-        kept = f"the journal {journal.path} keeps what was streamed" if journal else "nothing was kept"
-        if journal is not None and journal.failure:
-            kept = f"the journal {journal.path} stopped early ({journal.failure})"
-        print(f"error: cannot save the deployment log {log}: {exc}; {kept}", file=sys.stderr)
+        print(f"error: cannot keep the whole deployment log {log}: {exc}", file=sys.stderr)
         return DEPLOY_LOG_LOST if deployment.moved else code
-    if journal is not None:
-        journal.remove()  # the .npz has it all now
-    print(f"deployment log: {log}")
+    print(f"deployment log: {where}")
     return code
 
 

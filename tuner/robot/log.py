@@ -14,13 +14,14 @@ a row ``[t, 20 goals, ax, ay, az, gx, gy, gz, volts, column, present]`` (NaN / -
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -85,6 +86,10 @@ class DeployLog:
         """Write the log as ``.npz`` (numpy only, no pickle), atomically: every array under its
         field name, ``events`` as ``event_t`` (m,) s + ``event_text`` (m,), the strings as 0-d
         arrays, plus ``format`` = :data:`LOG_FORMAT` and ``version`` = :data:`LOG_VERSION`."""
+        _write_bytes(path, self.to_npz())
+
+    def to_npz(self) -> bytes:
+        """The bytes :meth:`save` writes (a compressed .npz)."""
         arrays: dict[str, Any] = {
             "format": np.array(LOG_FORMAT),
             "version": np.array(LOG_VERSION),
@@ -94,7 +99,9 @@ class DeployLog:
             "event_text": np.array([text for _, text in self.events], dtype=str),
             **{name: np.array(getattr(self, name), dtype=str) for name in _LOG_TEXTS},
         }
-        write_atomically(path, lambda fh: np.savez_compressed(fh, **arrays))
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, **arrays)
+        return buffer.getvalue()
 
     @classmethod
     def load(cls, path: Path | str) -> DeployLog:
@@ -177,6 +184,42 @@ class Journal:
         """Close and delete (once the final .npz is safely written)."""
         self.close()
         self.path.unlink(missing_ok=True)
+
+
+def keep_log(log: DeployLog, path: Path, journal: Journal | None) -> str:
+    """Keep ``log`` at ``path`` (.npz) and drop the journal; where it went, or OSError if it could not be
+    kept whole.
+
+    On a full disk the journal may hold the space the .npz needs: a complete journal is then kept
+    instead (``DeployLog.load`` reads it); a torn one is replaced by the .npz when the .npz (compressed,
+    several times smaller) fits in the journal's space plus what is free — otherwise the torn journal
+    stays (what was streamed up to the tear) and the OSError says why the rest is lost.
+    """
+    data = log.to_npz()
+    try:
+        _write_bytes(path, data)
+    except OSError as exc:
+        if journal is None:
+            raise
+        if journal.failure is None:
+            return f"{journal.path} (the journal: the .npz could not be written: {exc})"
+        stats = os.statvfs(journal.path.parent)
+        room = journal.path.stat().st_size + stats.f_bavail * stats.f_frsize
+        if len(data) + stats.f_frsize > room:  # one block for the file system's own rounding
+            raise OSError(f"{exc}; the journal {journal.path} stopped early ({journal.failure})") from exc
+        journal.remove()  # the .npz takes less room than the torn journal did
+        _write_bytes(path, data)
+        return str(path)
+    if journal is not None:
+        journal.remove()  # the .npz has it all now
+    return str(path)
+
+
+def _write_bytes(path: Path | str, data: bytes) -> None:
+    def write(fh: BinaryIO) -> None:
+        fh.write(data)
+
+    write_atomically(path, write)
 
 
 def journal_row(t: float, goals: np.ndarray, sensors: tuple[float, ...], present: tuple[int, int]) -> list:
