@@ -160,8 +160,8 @@ def test_present_position_follows_goal_at_servo_speed(emulator: Emulator) -> Non
         bus.write(5, MX28.GOAL_POSITION, word_bytes(3000))
         time.sleep(0.05)
         assert bus.read(5, MX28.PRESENT_POSITION, 2) == word_bytes(2048)  # torque off: nothing moves
+        start = time.perf_counter()  # before the write: the emulator may apply it before it answers
         bus.write(5, MX28.TORQUE_ENABLE, b"\x01")
-        start = time.perf_counter()
         time.sleep(0.1)
         moving = int.from_bytes(bus.read(5, MX28.PRESENT_POSITION, 2), "little")
         elapsed = time.perf_counter() - start
