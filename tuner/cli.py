@@ -14,8 +14,12 @@ import socket
 import sys
 import tomllib
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from tuner.errors import FileFormatError, TunerError
+
+if TYPE_CHECKING:  # deploy's modules are imported by the deploy command only
+    from tuner.robot.stream import Deployment
 
 # Short flags for the parameters people type most (the rest use the field name).
 _ALIASES = {"stride_length": "--stride", "stride_width": "--width", "step_period": "--period"}
@@ -199,7 +203,7 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
             journal.remove()  # nothing was streamed: no log, no journal
 
 
-def _stream(deployment, log: Path | None) -> int:
+def _stream(deployment: Deployment, log: Path | None) -> int:
     """Run a checked deployment to its end (Ctrl-C stops it); keep its log; the exit code."""
     from tuner.robot.log import keep_log
 
