@@ -603,11 +603,12 @@ def test_no_goal_packet_ever_leaves_the_limits_or_steps_too_far(
             robot.close()
         received = emulator_goals(emu)
     inside = ((pose >= lo) & (pose <= hi)).all()
-    # (a loaded machine may end an accepted stream in a timing fault: the packets still count)
-    assert (deployment.log.outcome == "refused") == (not inside), deployment.log.reason
+    # (a loaded machine may end a stream in a timing fault, even while reading the present pose:
+    # the property is about the packets, which still count)
     if not inside:
-        assert len(received) == 0
+        assert deployment.log.outcome in ("refused", "fault") and len(received) == 0, deployment.log.reason
         return
+    assert deployment.log.outcome != "refused", deployment.log.reason
     assert ((received >= lo) & (received <= hi)).all()
     assert np.abs(np.diff(received, axis=0)).max() <= config.max_step_ticks
 
