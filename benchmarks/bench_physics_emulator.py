@@ -22,7 +22,7 @@ import mujoco
 import numpy as np
 
 from tuner.gait import GaitParams, plan
-from tuner.robot.deploy import DeployConfig, Deployment, connect, load_gait
+from tuner.robot import DeployConfig, Deployment, GaitFrames, connect
 from tuner.robot.emulator import Emulator
 from tuner.sim.physical_robot import LiveState, PhysicalRobot
 from tuner.sim.run import simulate
@@ -55,7 +55,7 @@ def main() -> None:
         gait.save(path, verdict=verdict.to_dict())
         robot = connect(emu.port, CONFIG)
         try:
-            deployment = Deployment(robot, load_gait(path), config=CONFIG)
+            deployment = Deployment(robot, GaitFrames.read(path), config=CONFIG)
             deployment.start()
             deployment.wait()
         finally:

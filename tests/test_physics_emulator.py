@@ -24,8 +24,8 @@ from conftest import PATIENT
 from tuner import darwin
 from tuner.errors import ParameterError
 from tuner.gait import Gait, GaitParams, plan
+from tuner.robot import DeployConfig, DeployLog, Deployment, GaitFrames, connect
 from tuner.robot.bus import Bus
-from tuner.robot.deploy import DeployConfig, DeployLog, Deployment, connect, load_gait
 from tuner.robot.devices import MX28, SERVO_IDS, ServoState, stream_entry, word_bytes
 from tuner.robot.emulator import Emulator
 from tuner.sim.physical_robot import HANG_LIFT, LiveState, PhysicalRobot
@@ -58,7 +58,7 @@ def _deploy(
     with Emulator(backend=physical, realtime_priority=PRIORITY) as emu:
         robot = connect(emu.port, config)
         try:
-            deployment = Deployment(robot, load_gait(path), force=force, config=config)
+            deployment = Deployment(robot, GaitFrames.read(path), force=force, config=config)
             deployment.start()
             assert deployment.wait(60.0)
         finally:

@@ -256,7 +256,7 @@ def test_any_valid_parameters_plan_without_nan(
 
 def test_default_plan_stays_within_the_servo_speed_limit():
     """The deploy path refuses a plan that moves any servo faster than 0.9 × the MX-28 no-load speed in
-    a tick (tuner.robot.deploy); the defaults obey it on every joint over the whole plan (start, first
+    a tick (tuner.robot.checks); the defaults obey it on every joint over the whole plan (start, first
     half step, strides, closing step, stand). The thesis trial does not: its swing knee lifts off at
     ~9 rad/s, so the check can fail."""
     limit = 0.9 * darwin.NO_LOAD_SPEED

@@ -52,7 +52,7 @@ CHOICES = {"swing_profile": ("thesis",), "hip_yaw": ("zero", "level")}
 FIXED = {"timing": "fixed"}
 MAX_SPEED_FRACTION = 0.9
 """Planned peak joint speed allowed, as a fraction of the MX-28 no-load speed: the deploy path
-(tuner.robot.deploy, ``speed_fraction``) refuses a gait whose per-tick change is larger."""
+(tuner.robot.checks, ``speed_fraction``) refuses a gait whose per-tick change is larger."""
 
 
 VARIANTS = perturbation_set()
