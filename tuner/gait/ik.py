@@ -225,6 +225,49 @@ def leg_angles(q: np.ndarray, side: int) -> np.ndarray:
     return q[..., cols] * signs
 
 
+@dataclass(frozen=True, eq=False)
+class StancePose:
+    """The stance leg and torso over n samples, solved before the swing leg (it does not depend on it)."""
+
+    stance: int
+    """+1 left, −1 right."""
+    hip_yaw: str
+    """"zero" or "level" (see :func:`stance_leg`)."""
+    knee: np.ndarray
+    """Stance knee flexion θ3, (n,); rad."""
+    angles: np.ndarray
+    """Canonical stance leg angles, (n, 6); rad."""
+    stance_hip: np.ndarray
+    """Stance hip joint centre in F, (n, 3); m."""
+    torso: np.ndarray
+    """Torso orientation in F, (n, 3, 3)."""
+    swing_hip: np.ndarray
+    """Swing hip joint centre in F, (n, 3); m."""
+    pelvis: np.ndarray
+    """Midpoint of the hip joint centres in F, (n, 3); m."""
+    shortfall: np.ndarray
+    """How far the stance hip target lies beyond h_p, (n,) ≥ 0; m."""
+
+
+def stance_pose(
+    stance: int, pelvis_xy: np.ndarray, knee: np.ndarray, body_pitch: np.ndarray, hip_yaw: str = "zero"
+) -> StancePose:
+    """The stance half of :func:`solve`: the stance leg, the torso and where that puts the swing hip."""
+    hip_xy = pelvis_xy + np.array([0.0, stance * L])
+    angles, stance_hip, torso, shortfall = stance_leg(hip_xy, knee, body_pitch, hip_yaw)
+    return StancePose(
+        stance=stance,
+        hip_yaw=hip_yaw,
+        knee=np.asarray(knee),
+        angles=angles,
+        stance_hip=stance_hip,
+        torso=torso,
+        swing_hip=stance_hip + torso[:, :, 1] * (-stance * 2.0 * L),
+        pelvis=stance_hip + torso[:, :, 1] * (-stance * L),
+        shortfall=shortfall,
+    )
+
+
 def solve(
     stance: int,
     pelvis_xy: np.ndarray,
@@ -239,27 +282,28 @@ def solve(
     (n, 3) the swing ankle target, both relative to the stance ankle (F frame, Eq. 3.10);
     ``knee`` (n,) the stance knee flexion, ``body_pitch`` (n,) θbp, ``hip_yaw`` "zero" or "level".
     """
-    hip_xy = pelvis_xy + np.array([0.0, stance * L])
-    stance_angles, stance_hip, torso, stance_short = stance_leg(hip_xy, knee, body_pitch, hip_yaw)
-    swing_hip = stance_hip + torso[:, :, 1] * (-stance * 2.0 * L)
-    pelvis = stance_hip + torso[:, :, 1] * (-stance * L)
-    swing_angles, swing_dist, swing_short = swing_leg(swing_ankle - swing_hip, torso, hip_yaw)
+    return solve_legs(stance_pose(stance, pelvis_xy, knee, body_pitch, hip_yaw), swing_ankle)
 
-    n = pelvis_xy.shape[0]
-    q = np.broadcast_to(_UPPER_BODY, (n, darwin.NUM_JOINTS)).copy()
-    for side, angles in ((stance, stance_angles), (-stance, swing_angles)):
+
+def solve_legs(pose: StancePose, swing_ankle: np.ndarray) -> LegSolution:
+    """Both legs from a solved stance pose and the swing ankle target (n, 3) in F."""
+    swing_angles, swing_dist, swing_short = swing_leg(swing_ankle - pose.swing_hip, pose.torso, pose.hip_yaw)
+    n = swing_ankle.shape[0]
+    q = np.empty((n, darwin.NUM_JOINTS))
+    q[:] = _UPPER_BODY
+    for side, angles in ((pose.stance, pose.angles), (-pose.stance, swing_angles)):
         cols, signs = _SERVO_MAP[side]
         q[:, cols] = angles * signs
     excess = np.maximum(q - darwin.UPPER_LIMITS, 0.0) + np.maximum(darwin.LOWER_LIMITS - q, 0.0)
     np.clip(q, darwin.LOWER_LIMITS, darwin.UPPER_LIMITS, out=q)
-    margin = 2.0 * A - np.maximum(pendulum_height(knee), swing_dist)
+    margin = 2.0 * A - np.maximum(pendulum_height(pose.knee), swing_dist)
     return LegSolution(
         q=q,
-        torso_rotation=torso,
-        stance_hip=stance_hip,
-        pelvis=pelvis,
-        swing_hip=swing_hip,
-        stance_shortfall=stance_short,
+        torso_rotation=pose.torso,
+        stance_hip=pose.stance_hip,
+        pelvis=pose.pelvis,
+        swing_hip=pose.swing_hip,
+        stance_shortfall=pose.shortfall,
         swing_shortfall=swing_short,
         leg_margin=margin,
         limit_excess=excess,

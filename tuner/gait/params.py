@@ -160,8 +160,9 @@ class GaitParams:
     swing_profile: str = _choice(
         "thesis",
         "Swing path: 'thesis' = the three-part ellipse path (§2.3), 'smooth' = minimum-jerk, zero speed at "
-        "lift-off and touch-down",
-        ("thesis", "smooth"),
+        "lift-off and touch-down, 'servo' = the smooth path re-timed so every joint stays within 0.9 × the "
+        "MX-28 no-load speed (what cannot is listed as a violation)",
+        ("thesis", "smooth", "servo"),
     )
 
     hip_yaw: str = _choice(

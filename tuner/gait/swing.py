@@ -16,11 +16,35 @@ continuous: x speed jumps by π/2 at the joins and the foot lifts and lands at c
 The ``"smooth"`` profile keeps the three parts but uses minimum-jerk shapes: σ(u) = 10u³ − 15u⁴ + 6u⁵
 and the height rises/falls with the same shape over α·T_SS, so speed and acceleration are zero
 at lift-off and touch-down.
+
+The ``"servo"`` profile keeps the smooth *path* (the same curve in space, steep lift-off and
+touch-down) but chooses *when* the foot is where from the servos' speed limit (issue 10): the joint
+path length λ = ∫ max_j |∂q_j/∂u| du of the swing leg's joints along the curve (u the path parameter,
+q from the IK with the hip where it is at that sample) is walked with a smooth-trapezoid speed
+profile in time (:func:`trapezoid`), so the leg's fastest joint moves at a nearly constant speed
+λ/((1 − ramp)·T_SS) through single support instead of peaking at lift-off and touch-down. That is the
+lowest peak joint speed the swing time allows for this path; the walker checks the result against
+:data:`MAX_JOINT_SPEED` and reports, per joint, what still exceeds it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+
+from tuner import darwin
+
+PROFILES = ("thesis", "smooth", "servo")
+"""The swing profiles, in the order the UI lists them."""
+SPEED_FRACTION = 0.9
+"""Share of the MX-28 no-load speed a planned joint may use (the deploy path refuses more)."""
+MAX_JOINT_SPEED = SPEED_FRACTION * darwin.NO_LOAD_SPEED
+"""The planned joint speed bound of the ``"servo"`` profile; rad/s."""
+RAMP = 0.25
+"""Share of single support the ``"servo"`` timing spends speeding up (and again slowing down)."""
+_ITERATIONS = 2
+"""Re-timings: the IK's hip position depends on the time a path point is reached."""
 
 
 def _minimum_jerk(u: np.ndarray) -> np.ndarray:
@@ -38,12 +62,12 @@ def phase(u: np.ndarray, alpha: float, profile: str) -> tuple[np.ndarray, np.nda
         sigma = np.where(terminal, 1.0 - alpha * (1.0 - np.sin(w * (u - 1.0 + alpha))), sigma)
         height = np.where(initial, np.sin(w * u), 1.0)
         height = np.where(terminal, np.cos(w * (u - 1.0 + alpha)), height)
-    elif profile == "smooth":
+    elif profile in ("smooth", "servo"):  # "servo" re-times this path (servo_progress)
         sigma = _minimum_jerk(u)
         height = np.where(initial, _minimum_jerk(u / alpha), 1.0)
         height = np.where(terminal, _minimum_jerk((1.0 - u) / alpha), height)
     else:
-        raise ValueError(f"unknown swing profile {profile!r}; use 'thesis' or 'smooth'")
+        raise ValueError(f"unknown swing profile {profile!r}; use one of {', '.join(PROFILES)}")
     # Where initial and terminal overlap (α = 0.5 exactly at u = 0.5) both give the same value.
     return sigma, np.clip(height, 0.0, 1.0)
 
@@ -57,17 +81,68 @@ def swing_path(
     clearance: float,
     alpha: float,
     profile: str,
+    progress: np.ndarray | None = None,
 ) -> np.ndarray:
     """p_swing (num_samples, 3) in the F frame for a step that swings from sample ``lift`` to ``land``.
 
     At ``lift`` the ankle is still at f_ref on the ground; at ``land`` it has arrived at f_ref + S
     (Eq. 2.30–2.32) and stays there to the end of the step. Heights are of the ankle above the
-    stance ankle's (the floor); m.
+    stance ankle's (the floor); m. ``progress`` (land − lift + 1,) is the path parameter u at the
+    samples lift..land (from :func:`servo_progress`); without it u runs linearly in time.
     """
     m = np.arange(num_samples)
     span = max(land - lift, 1)
-    sigma, height = phase((m - lift) / span, alpha, profile)
+    u = (m - lift) / span
+    if progress is not None:
+        u = np.interp(m, np.arange(lift, lift + progress.shape[0]), progress)
+    sigma, height = phase(u, alpha, profile)
     path = np.empty((num_samples, 3))
     path[:, :2] = foot_ref + sigma[:, None] * stride
     path[:, 2] = clearance * height
     return path
+
+
+def trapezoid(tau: np.ndarray, ramp: float = RAMP) -> np.ndarray:
+    """A 0 → 1 progress over τ ∈ [0, 1] whose speed ramps up over ``ramp``, holds, and ramps down.
+
+    The ramps are smoothsteps (speed 3x² − 2x³), so speed and acceleration start and end at zero;
+    the held speed is 1/(1 − ramp) (min-jerk peaks at 1.875).
+    """
+    tau = np.clip(np.asarray(tau, dtype=float), 0.0, 1.0)
+    top = 1.0 / (1.0 - ramp)
+
+    def up(x: np.ndarray) -> np.ndarray:  # ∫ smoothstep speed from 0 to x, in units of ramp
+        return ramp * top * x * x * x * (1.0 - 0.5 * x)
+
+    middle = top * (0.5 * ramp + tau - ramp)
+    out = np.where(tau < ramp, up(tau / ramp), middle)
+    return np.where(tau > 1.0 - ramp, 1.0 - up((1.0 - tau) / ramp), out)
+
+
+def servo_progress(
+    num: int, joint_angles: Callable[[np.ndarray, np.ndarray], np.ndarray], ramp: float = RAMP
+) -> np.ndarray:
+    """Path parameter u at the ``num`` + 1 samples of single support (0 at lift, 1 at touch-down).
+
+    ``joint_angles(u, k)`` returns the swing leg's joint angles (len(u), j) for path parameters u
+    with the hip as it is at single-support sample k (int array). The path is re-timed so that the
+    joint path length λ(u) (max-norm over the joints) follows :func:`trapezoid` in time; the sample
+    a path point is reached at (and so the hip it is solved with) comes from the previous timing.
+    """
+    if num < 2:
+        return np.linspace(0.0, 1.0, num + 1)
+    grid = np.linspace(0.0, 1.0, 4 * num + 1)
+    du = 0.25 / num
+    samples = np.arange(num + 1)
+    goal = trapezoid(samples / num, ramp)
+    u = phase_time = goal  # first timing: the trapezoid in u itself
+    for _ in range(_ITERATIONS):
+        at = np.rint(np.interp(grid, u, samples)).astype(int)
+        lo, hi = np.clip(grid - 0.5 * du, 0.0, 1.0), np.clip(grid + 0.5 * du, 0.0, 1.0)
+        rate = np.abs(joint_angles(hi, at) - joint_angles(lo, at)).max(axis=1) / np.maximum(hi - lo, 1e-12)
+        length = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(grid))])
+        if length[-1] <= 1e-12:
+            return phase_time
+        u = np.interp(goal * length[-1], length, grid)
+        u[0], u[-1] = 0.0, 1.0
+    return u

@@ -145,6 +145,7 @@ class Walker:
         self._last_knee = params.knee_flexion
         self._last_pitch = params.body_pitch
         self._last_swing: np.ndarray | None = None
+        self._last_q: np.ndarray | None = None
         sw = darwin.STANCE_WIDTH
         self.initial_footprints = np.array([[0.0, 0.5 * sw, 1.0, 0.0], [0.0, -0.5 * sw, -1.0, 0.0]])
         """The two feet at the start, rows as in :attr:`Gait.footprints`."""
@@ -241,12 +242,18 @@ class Walker:
         cart = preview.track(p_ref, n, self._cart, gains)
         t = (self._sample + np.arange(n)) * ts
         violations: list[ReachViolation] = []
+        knee0, pitch0 = self._controller_start(step)
+        knee = _filter(knee0, p.knee_flexion, p.knee_gain, n)
+        pitch = _filter(pitch0, p.body_pitch, p.body_pitch_gain, n)
+        pelvis_target = cart.com + np.array([0.0, p.com_offset]) - step.stance_ankle  # Eq. 3.45, 3.10
+        pose = ik.stance_pose(step.stance, pelvis_target, knee, pitch, p.hip_yaw)
         lift: int | None
         land: int | None
         if step.swings:
             lift, land, problem = support_split(step, cart.zmp, p, float(t[0]))
             if problem is not None:
                 violations.append(problem)
+            progress = self._servo_progress(step, pose, lift, land) if p.swing_profile == "servo" else None
             path = swing.swing_path(
                 n,
                 lift,
@@ -256,6 +263,7 @@ class Walker:
                 p.ground_clearance,
                 p.swing_fraction,
                 p.swing_profile,
+                progress,
             )
             m = np.arange(n)
             double_support = (m < lift) | (m >= land)
@@ -264,21 +272,19 @@ class Walker:
             path = np.zeros((n, 3))
             path[:, :2] = step.foot_ref
             double_support = np.ones(n, dtype=bool)
-
-        knee0, pitch0 = self._controller_start(step)
-        knee = _filter(knee0, p.knee_flexion, p.knee_gain, n)
-        pitch = _filter(pitch0, p.body_pitch, p.body_pitch_gain, n)
-        pelvis_target = cart.com + np.array([0.0, p.com_offset]) - step.stance_ankle  # Eq. 3.45, 3.10
-        legs = ik.solve(step.stance, pelvis_target, path, knee, pitch, p.hip_yaw)
+        legs = ik.solve_legs(pose, path)
 
         ankle = np.array([*step.stance_ankle, darwin.ANKLE_TO_SOLE])
         stance_ankle = np.broadcast_to(ankle, (n, 3))
         swing_ankle = ankle + path
         left, right = (stance_ankle, swing_ankle) if step.stance > 0 else (swing_ankle, stance_ankle)
         violations += self._reach_violations(step, t, legs)
+        if p.swing_profile == "servo":
+            violations += self._speed_violations(step, t, legs.q)
 
         self._last_knee, self._last_pitch = float(knee[-1]), float(pitch[-1])
         self._last_swing = ik.leg_angles(legs.q[-1], -step.stance)
+        self._last_q = legs.q[-1]
         start = self._sample
         self._sample += n
         landing = None
@@ -316,6 +322,41 @@ class Walker:
             )
         # Support change: the landed leg is the new stance leg, at its landing angles.
         return float(self._last_swing[ik.KNEE]), ik.body_pitch_of_leg(self._last_swing)
+
+    def _servo_progress(self, step: Step, pose: ik.StancePose, lift: int, land: int) -> np.ndarray:
+        """The "servo" swing timing of this step (:func:`swing.servo_progress`) from the stance pose."""
+        p = self._params
+        span = land - lift
+        hip, torso = pose.swing_hip[lift : land + 1], pose.torso[lift : land + 1]
+
+        def angles(u: np.ndarray, k: np.ndarray) -> np.ndarray:
+            sigma, height = swing.phase(u, p.swing_fraction, "servo")
+            target = np.empty((u.shape[0], 3))
+            target[:, :2] = step.foot_ref + sigma[:, None] * step.stride
+            target[:, 2] = p.ground_clearance * height
+            return ik.swing_leg(target - hip[k], torso[k], p.hip_yaw)[0]
+
+        return swing.servo_progress(span, angles)
+
+    def _speed_violations(self, step: Step, t: np.ndarray, q: np.ndarray) -> list[ReachViolation]:
+        """Joints the plan moves faster than :data:`swing.MAX_JOINT_SPEED` (from the previous tick on)."""
+        ts = self._params.sample_time
+        before = q[:1] if self._last_q is None else self._last_q[None]
+        speed = np.abs(np.diff(q, axis=0, prepend=before)) / ts
+        found: list[ReachViolation] = []
+        limit = swing.MAX_JOINT_SPEED
+        for col in np.flatnonzero(speed.max(axis=0) > limit + _TOL):
+            found += _report(
+                t,
+                speed[:, col] - limit,
+                darwin.JOINTS[col].name,
+                "rad/s",
+                step,
+                f"planned {speed[:, col].max():.2f} rad/s > {swing.SPEED_FRACTION:g} × the MX-28 no-load "
+                f"{darwin.NO_LOAD_SPEED} rad/s",
+                ts,
+            )
+        return found
 
     def _reach_violations(self, step: Step, t: np.ndarray, legs: ik.LegSolution) -> list[ReachViolation]:
         ts = self._params.sample_time
