@@ -114,44 +114,80 @@ def preview_gains(
     return g.gi, g.gx, g.gp
 
 
+_BLOCK = 128
+"""Samples per block of :func:`track` (longer steps are walked in blocks, shorter ones use a corner)."""
+
+
+@dataclass(frozen=True, eq=False)
+class _BlockResponse:
+    """The closed loop over :data:`_BLOCK` samples as two matrices (see :func:`_block_response`)."""
+
+    free: np.ndarray
+    """M^k for k = 0..B, stacked ((B + 1)·4, 4): the state's response to its start value."""
+    forced: np.ndarray
+    """((B + 1)·4, B·2): the state's response to the inputs [p_ref(i), feedforward(i)] of samples i < k."""
+
+
+@functools.lru_cache(maxsize=16)
+def _block_response(g: PreviewGains) -> _BlockResponse:
+    """The preview law (Eq. 2.12) closed around the cart (Eq. 2.10) as s(k+1) = M s(k) + N w(k).
+
+    s(k) = [Σ_{i<k} (p(i) − p_ref(i)), x, ẋ, ẍ] and w(k) = [p_ref(k), Σ_j G_p(j) p_ref(k+j)]: with
+    e(k) = s_e + c·x − p_ref and u = −G_I e − G_x·x − feedforward, M = [[1, c], [−G_I B, A − B(G_I c + G_x)]]
+    and N = [[−1, 0], [G_I B, −B]]. Unrolled over a block, s(k) = M^k s(0) + Σ_{i<k} M^{k−1−i} N w(i):
+    a lower block-triangular matrix, so the first m samples of a block are its top-left corner.
+    """
+    a, b, c = cart_table(g.zc, g.ts)
+    m = np.zeros((4, 4))
+    m[0, 0], m[0, 1:] = 1.0, c
+    m[1:, 0] = -g.gi * b
+    m[1:, 1:] = a - np.outer(b, g.gi * c + g.gx)
+    n_in = np.zeros((4, 2))
+    n_in[0, 0] = -1.0
+    n_in[1:, 0] = g.gi * b
+    n_in[1:, 1] = -b
+    powers = np.empty((_BLOCK + 1, 4, 4))
+    powers[0] = np.eye(4)
+    for k in range(_BLOCK):
+        powers[k + 1] = m @ powers[k]
+    impulse = powers[:-1] @ n_in  # M^j N, (B, 4, 2)
+    forced = np.zeros((_BLOCK + 1, 4, _BLOCK, 2))
+    for k in range(1, _BLOCK + 1):
+        forced[k, :, :k, :] = np.transpose(impulse[k - 1 :: -1], (1, 0, 2))
+    return _BlockResponse(free=powers.reshape(-1, 4), forced=forced.reshape((_BLOCK + 1) * 4, _BLOCK * 2))
+
+
 def track(p_ref: np.ndarray, num_samples: int, state: PreviewState, g: PreviewGains) -> CartTrack:
     """Run the preview law over ``num_samples`` samples and advance ``state`` in place.
 
     ``p_ref`` (num_samples + N, 2) is the ZMP reference from the first sample on: the law at
-    sample m previews p_ref[m+1 .. m+N]. The preview sum is one vectorised correlation; only the
-    cart recursion itself is a loop, over plain floats for speed.
+    sample m previews p_ref[m+1 .. m+N]. The preview sum is one vectorised correlation and the
+    recursion itself is unrolled into block matrices (:func:`_block_response`): a few matrix
+    products per step instead of a Python loop per sample.
     """
     n_prev = g.horizon
     if p_ref.shape[0] < num_samples + n_prev:
         raise ValueError(f"p_ref has {p_ref.shape[0]} samples, the preview needs {num_samples + n_prev}")
     windows = np.lib.stride_tricks.sliding_window_view(p_ref[1 : num_samples + n_prev], n_prev, axis=0)
-    feedforward = windows @ g.gp  # (num_samples, 2)
-    ts = g.ts
-    h2, h3 = ts * ts / 2.0, ts**3 / 6.0
+    inputs = np.empty((num_samples, 2, 2))  # sample, [p_ref, feedforward], axis
+    inputs[:, 0] = p_ref[:num_samples]
+    inputs[:, 1] = windows @ g.gp
+    block = _block_response(g)
+    states = np.empty((num_samples + 1, 4, 2))
+    s = np.vstack([state.error_sum[None], state.x])  # (4, 2)
+    states[0] = s
+    for first in range(0, num_samples, _BLOCK):
+        k = min(_BLOCK, num_samples - first)
+        flat = block.free[: 4 * (k + 1)] @ s + block.forced[: 4 * (k + 1), : 2 * k] @ inputs[
+            first : first + k
+        ].reshape(2 * k, 2)
+        states[first + 1 : first + k + 1] = flat.reshape(k + 1, 4, 2)[1:]
+        s = states[first + k]
+    state.x = states[-1, 1:].copy()
+    state.error_sum = states[-1, 0].copy()
+    x = states[:-1]
     kz = g.zc / darwin.GRAVITY
-    gi = g.gi
-    g0, g1, g2 = (float(v) for v in g.gx)
-    (x0, y0), (x1, y1), (x2, y2) = state.x.tolist()
-    ex, ey = state.error_sum.tolist()
-    rows: list[list[float]] = [[]] * num_samples
-    ref = p_ref[:num_samples].tolist()
-    ff = feedforward.tolist()
-    for m in range(num_samples):
-        px = x0 - kz * x2
-        py = y0 - kz * y2
-        rows[m] = [x0, y0, x1, y1, x2, y2, px, py]
-        rx, ry = ref[m]
-        fx, fy = ff[m]
-        ex += px - rx
-        ey += py - ry
-        ux = -gi * ex - g0 * x0 - g1 * x1 - g2 * x2 - fx
-        uy = -gi * ey - g0 * y0 - g1 * y1 - g2 * y2 - fy
-        x0, x1, x2 = x0 + ts * x1 + h2 * x2 + h3 * ux, x1 + ts * x2 + h2 * ux, x2 + ts * ux
-        y0, y1, y2 = y0 + ts * y1 + h2 * y2 + h3 * uy, y1 + ts * y2 + h2 * uy, y2 + ts * uy
-    state.x = np.array([[x0, y0], [x1, y1], [x2, y2]])
-    state.error_sum = np.array([ex, ey])
-    out = np.array(rows, dtype=float).reshape(num_samples, 8)
-    return CartTrack(com=out[:, 0:2], com_vel=out[:, 2:4], com_acc=out[:, 4:6], zmp=out[:, 6:8])
+    return CartTrack(com=x[:, 1], com_vel=x[:, 2], com_acc=x[:, 3], zmp=x[:, 1] - kz * x[:, 3])
 
 
 def pad_reference(p_ref: np.ndarray, extra: int) -> np.ndarray:
