@@ -73,25 +73,33 @@ for _name, _angle in darwin.WALK_POSE_UPPER_BODY.items():
     _UPPER_BODY[darwin.JOINT_INDEX[_name]] = _angle
 
 
+def _rotation(angle: np.ndarray, axis: int) -> np.ndarray:
+    """Rotations about the coordinate axis ``axis`` (0 = x, 1 = y, 2 = z), (n, 3, 3)."""
+    angle = np.asarray(angle, dtype=float)
+    c, s = np.cos(angle), np.sin(angle)
+    out = np.zeros((*angle.shape, 3, 3))
+    i, j = (axis + 1) % 3, (axis + 2) % 3
+    out[..., axis, axis] = 1.0
+    out[..., i, i] = c
+    out[..., j, j] = c
+    out[..., i, j] = -s
+    out[..., j, i] = s
+    return out
+
+
 def rot_x(angle: np.ndarray) -> np.ndarray:
     """Rotations about x, (n, 3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([np.stack([o, z, z], -1), np.stack([z, c, -s], -1), np.stack([z, s, c], -1)], -2)
+    return _rotation(angle, 0)
 
 
 def rot_y(angle: np.ndarray) -> np.ndarray:
     """Rotations about y, (n, 3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([np.stack([c, z, s], -1), np.stack([z, o, z], -1), np.stack([-s, z, c], -1)], -2)
+    return _rotation(angle, 1)
 
 
 def rot_z(angle: np.ndarray) -> np.ndarray:
     """Rotations about z, (n, 3, 3)."""
-    c, s = np.cos(angle), np.sin(angle)
-    o, z = np.ones_like(c), np.zeros_like(c)
-    return np.stack([np.stack([c, -s, z], -1), np.stack([s, c, z], -1), np.stack([z, z, o], -1)], -2)
+    return _rotation(angle, 2)
 
 
 def pendulum_height(knee: np.ndarray) -> np.ndarray:
@@ -215,22 +223,30 @@ def torso_in_foot(angles: np.ndarray) -> np.ndarray:
 
 def body_pitch_of_leg(angles: np.ndarray) -> float:
     """Torso pitch implied by one leg's canonical angles (6,) with its sole flat: Eq. 3.42 rearranged."""
-    r = torso_in_foot(angles[None])[0]
-    return float(np.arctan2(-r[2, 0], np.hypot(r[0, 0], r[1, 0])))
+    return float(body_pitch_of_legs(angles[None])[0])
 
 
-def leg_angles(q: np.ndarray, side: int) -> np.ndarray:
-    """Canonical angles (…, 6) of one leg (+1 left, −1 right) from servo angles (…, 20)."""
-    cols, signs = _SERVO_MAP[side]
-    return q[..., cols] * signs
+def body_pitch_of_legs(angles: np.ndarray) -> np.ndarray:
+    """:func:`body_pitch_of_leg` of many legs at once, (m, 6) → (m,); rad."""
+    r = torso_in_foot(angles)
+    return np.arctan2(-r[:, 2, 0], np.hypot(r[:, 0, 0], r[:, 1, 0]))
+
+
+def leg_angles(q: np.ndarray, side: int | np.ndarray) -> np.ndarray:
+    """Canonical angles (…, 6) of one leg (+1 left, −1 right, or one side per row) from servo angles (…, 20)."""
+    if np.ndim(side) == 0:
+        cols, signs = _SERVO_MAP[int(side)]
+        return q[..., cols] * signs
+    left = np.asarray(side)[..., None] > 0
+    return np.where(left, leg_angles(q, 1), leg_angles(q, -1))
 
 
 @dataclass(frozen=True, eq=False)
 class StancePose:
     """The stance leg and torso over n samples, solved before the swing leg (it does not depend on it)."""
 
-    stance: int
-    """+1 left, −1 right."""
+    stance: np.ndarray
+    """The stance side of each sample, +1 left, −1 right, (n,)."""
     hip_yaw: str
     """"zero" or "level" (see :func:`stance_leg`)."""
     knee: np.ndarray
@@ -250,20 +266,31 @@ class StancePose:
 
 
 def stance_pose(
-    stance: int, pelvis_xy: np.ndarray, knee: np.ndarray, body_pitch: np.ndarray, hip_yaw: str = "zero"
+    stance: int | np.ndarray,
+    pelvis_xy: np.ndarray,
+    knee: np.ndarray,
+    body_pitch: np.ndarray,
+    hip_yaw: str = "zero",
 ) -> StancePose:
-    """The stance half of :func:`solve`: the stance leg, the torso and where that puts the swing hip."""
-    hip_xy = pelvis_xy + np.array([0.0, stance * L])
+    """The stance half of :func:`solve`: the stance leg, the torso and where that puts the swing hip.
+
+    ``stance`` is one side for all samples or one per sample (n,), so that several steps of a walk
+    are solved in one call.
+    """
+    side = np.broadcast_to(np.asarray(stance), (pelvis_xy.shape[0],))
+    offset = side[:, None] * L  # the stance hip is l from the pelvis along the torso's y axis
+    hip_xy = pelvis_xy.copy()
+    hip_xy[:, 1] += offset[:, 0]
     angles, stance_hip, torso, shortfall = stance_leg(hip_xy, knee, body_pitch, hip_yaw)
     return StancePose(
-        stance=stance,
+        stance=side,
         hip_yaw=hip_yaw,
         knee=np.asarray(knee),
         angles=angles,
         stance_hip=stance_hip,
         torso=torso,
-        swing_hip=stance_hip + torso[:, :, 1] * (-stance * 2.0 * L),
-        pelvis=stance_hip + torso[:, :, 1] * (-stance * L),
+        swing_hip=stance_hip - torso[:, :, 1] * (2.0 * offset),
+        pelvis=stance_hip - torso[:, :, 1] * offset,
         shortfall=shortfall,
     )
 
@@ -291,9 +318,13 @@ def solve_legs(pose: StancePose, swing_ankle: np.ndarray) -> LegSolution:
     n = swing_ankle.shape[0]
     q = np.empty((n, darwin.NUM_JOINTS))
     q[:] = _UPPER_BODY
-    for side, angles in ((pose.stance, pose.angles), (-pose.stance, swing_angles)):
+    left_stance = pose.stance > 0
+    for side, is_stance in ((1, left_stance), (-1, ~left_stance)):
         cols, signs = _SERVO_MAP[side]
-        q[:, cols] = angles * signs
+        if is_stance.all() or not is_stance.any():
+            q[:, cols] = (pose.angles if is_stance.all() else swing_angles) * signs
+        else:
+            q[:, cols] = np.where(is_stance[:, None], pose.angles, swing_angles) * signs
     excess = np.maximum(q - darwin.UPPER_LIMITS, 0.0) + np.maximum(darwin.LOWER_LIMITS - q, 0.0)
     np.clip(q, darwin.LOWER_LIMITS, darwin.UPPER_LIMITS, out=q)
     margin = 2.0 * A - np.maximum(pendulum_height(pose.knee), swing_dist)

@@ -114,8 +114,8 @@ def preview_gains(
     return g.gi, g.gx, g.gp
 
 
-_BLOCK = 128
-"""Samples per block of :func:`track` (longer steps are walked in blocks, shorter ones use a corner)."""
+_BLOCK = 32
+"""Samples per block of :func:`track` (a step is walked in whole blocks, zero-padded)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -135,7 +135,7 @@ def _block_response(g: PreviewGains) -> _BlockResponse:
     s(k) = [Σ_{i<k} (p(i) − p_ref(i)), x, ẋ, ẍ] and w(k) = [p_ref(k), Σ_j G_p(j) p_ref(k+j)]: with
     e(k) = s_e + c·x − p_ref and u = −G_I e − G_x·x − feedforward, M = [[1, c], [−G_I B, A − B(G_I c + G_x)]]
     and N = [[−1, 0], [G_I B, −B]]. Unrolled over a block, s(k) = M^k s(0) + Σ_{i<k} M^{k−1−i} N w(i):
-    a lower block-triangular matrix, so the first m samples of a block are its top-left corner.
+    a lower block-triangular matrix, so zero inputs past the end of a step leave its samples exact.
     """
     a, b, c = cart_table(g.zc, g.ts)
     m = np.zeros((4, 4))
@@ -169,20 +169,18 @@ def track(p_ref: np.ndarray, num_samples: int, state: PreviewState, g: PreviewGa
     if p_ref.shape[0] < num_samples + n_prev:
         raise ValueError(f"p_ref has {p_ref.shape[0]} samples, the preview needs {num_samples + n_prev}")
     windows = np.lib.stride_tricks.sliding_window_view(p_ref[1 : num_samples + n_prev], n_prev, axis=0)
-    inputs = np.empty((num_samples, 2, 2))  # sample, [p_ref, feedforward], axis
-    inputs[:, 0] = p_ref[:num_samples]
-    inputs[:, 1] = windows @ g.gp
+    blocks = -(-num_samples // _BLOCK)
+    inputs = np.zeros((blocks * _BLOCK, 2, 2))  # sample, [p_ref, feedforward], axis; zero-padded
+    inputs[:num_samples, 0] = p_ref[:num_samples]
+    inputs[:num_samples, 1] = windows @ g.gp
     block = _block_response(g)
-    states = np.empty((num_samples + 1, 4, 2))
-    s = np.vstack([state.error_sum[None], state.x])  # (4, 2)
-    states[0] = s
-    for first in range(0, num_samples, _BLOCK):
-        k = min(_BLOCK, num_samples - first)
-        flat = block.free[: 4 * (k + 1)] @ s + block.forced[: 4 * (k + 1), : 2 * k] @ inputs[
-            first : first + k
-        ].reshape(2 * k, 2)
-        states[first + 1 : first + k + 1] = flat.reshape(k + 1, 4, 2)[1:]
-        s = states[first + k]
+    states = np.empty((blocks * _BLOCK + 1, 4, 2))
+    states[0] = np.vstack([state.error_sum[None], state.x])  # (4, 2)
+    for first in range(0, blocks * _BLOCK, _BLOCK):
+        # Whole blocks keep the products contiguous; the padding only affects samples past the step.
+        flat = block.free @ states[first] + block.forced @ inputs[first : first + _BLOCK].reshape(2 * _BLOCK, 2)
+        states[first + 1 : first + _BLOCK + 1] = flat.reshape(_BLOCK + 1, 4, 2)[1:]
+    states = states[: num_samples + 1]
     state.x = states[-1, 1:].copy()
     state.error_sum = states[-1, 0].copy()
     x = states[:-1]
