@@ -46,13 +46,29 @@ def test_default_plan_is_complete_buildable_and_finite(gait):
     assert np.all(gait.q[:, darwin.JOINT_INDEX["l_hip_yaw"]] == 0)  # thesis: hip yaw held at 0
 
 
-def test_plan_is_the_finite_walker(gait):
-    """One machinery: the per-tick frames of Walker(endless=False) are the plan's rows."""
-    frames = list(Walker(thesis_params(), endless=False))
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(),  # the thesis trial
+        dict(knee_gain=0.0, body_pitch_gain=0.0),  # the filters never forget: the longest start chain
+        dict(swing_profile="servo", hip_yaw="level", timing="fixed"),
+        dict(stride_length=-0.05, stride_width=0.02, step_period=0.3, init_period=2.5),
+    ],
+)
+def test_plan_is_the_finite_walker(kw):
+    """One controller: plan() batches the whole walk (one cart run, one IK call, the steps' start values
+    as a fixed point) and gives the per-tick frames of the step-by-step Walker(endless=False)."""
+    params = thesis_params(num_steps=8, **kw)
+    gait = plan(params)
+    frames = list(Walker(params, endless=False))
     assert len(frames) == gait.t.shape[0]
-    np.testing.assert_array_equal(np.array([f.q for f in frames]), gait.q)
-    np.testing.assert_array_equal(np.array([f.zmp_plan for f in frames]), gait.zmp_plan)
+    np.testing.assert_allclose(np.array([f.q for f in frames]), gait.q, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.array([f.zmp_plan for f in frames]), gait.zmp_plan, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.array([f.com for f in frames]), gait.com, rtol=0, atol=1e-12)
     assert [f.stance for f in frames] == gait.stance.tolist()
+    assert [f.double_support for f in frames] == gait.double_support.tolist()
+    chunks = list(Walker(params, endless=False).chunks())
+    assert [str(v) for c in chunks for v in c.violations] == [str(v) for v in gait.violations]
 
 
 def test_feet_stay_planted_and_land_on_their_footprints(gait):

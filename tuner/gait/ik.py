@@ -233,7 +233,7 @@ def body_pitch_of_legs(angles: np.ndarray) -> np.ndarray:
 
 
 def leg_angles(q: np.ndarray, side: int | np.ndarray) -> np.ndarray:
-    """Canonical angles (…, 6) of one leg (+1 left, −1 right, or one side per row) from servo angles (…, 20)."""
+    """Canonical angles (…, 6) of one leg (+1 left, −1 right, or a side per row) from servo angles (…, 20)."""
     if np.ndim(side) == 0:
         cols, signs = _SERVO_MAP[int(side)]
         return q[..., cols] * signs

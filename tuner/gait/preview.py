@@ -178,7 +178,9 @@ def track(p_ref: np.ndarray, num_samples: int, state: PreviewState, g: PreviewGa
     states[0] = np.vstack([state.error_sum[None], state.x])  # (4, 2)
     for first in range(0, blocks * _BLOCK, _BLOCK):
         # Whole blocks keep the products contiguous; the padding only affects samples past the step.
-        flat = block.free @ states[first] + block.forced @ inputs[first : first + _BLOCK].reshape(2 * _BLOCK, 2)
+        flat = block.free @ states[first] + block.forced @ inputs[first : first + _BLOCK].reshape(
+            2 * _BLOCK, 2
+        )
         states[first + 1 : first + _BLOCK + 1] = flat.reshape(_BLOCK + 1, 4, 2)[1:]
     states = states[: num_samples + 1]
     state.x = states[-1, 1:].copy()

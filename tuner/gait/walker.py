@@ -30,6 +30,10 @@ from tuner.gait.params import GaitParams
 from tuner.gait.trajectory import Gait, ReachViolation
 
 _TOL = 1e-9
+INITIAL_FOOTPRINTS = np.array(
+    [[0.0, 0.5 * darwin.STANCE_WIDTH, 1.0, 0.0], [0.0, -0.5 * darwin.STANCE_WIDTH, -1.0, 0.0]]
+)
+"""The two feet at the start, rows as in :attr:`Gait.footprints`."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -107,11 +111,6 @@ def support_split(
     )
 
 
-def _filter(start: float, goal: float, gain: float, n: int) -> np.ndarray:
-    """x(k+1) = x(k) + K (goal − x(k)) from x(0) = start, closed form (Eq. 3.43/3.44)."""
-    return goal + (start - goal) * (1.0 - gain) ** np.arange(n)
-
-
 def _report(
     t: np.ndarray, excess: np.ndarray, target: str, unit: str, step: Step, what: str, ts: float
 ) -> list[ReachViolation]:
@@ -146,8 +145,7 @@ class Walker:
         self._last_pitch = params.body_pitch
         self._last_swing: np.ndarray | None = None
         self._last_q: np.ndarray | None = None
-        sw = darwin.STANCE_WIDTH
-        self.initial_footprints = np.array([[0.0, 0.5 * sw, 1.0, 0.0], [0.0, -0.5 * sw, -1.0, 0.0]])
+        self.initial_footprints = INITIAL_FOOTPRINTS.copy()
         """The two feet at the start, rows as in :attr:`Gait.footprints`."""
 
     @property
@@ -236,133 +234,251 @@ class Walker:
 
     def _walk(self, step: Step) -> StepChunk:
         p = self._params
-        n, ts = step.num_samples, p.sample_time
-        gains = preview.gains(p.zc, ts, p.qe, p.r, p.preview_time)
+        n = step.num_samples
+        gains = preview.gains(p.zc, p.sample_time, p.qe, p.r, p.preview_time)
         p_ref = self._reference(n + gains.horizon)
         cart = preview.track(p_ref, n, self._cart, gains)
-        t = (self._sample + np.arange(n)) * ts
-        violations: list[ReachViolation] = []
-        knee0, pitch0 = self._controller_start(step)
-        knee = _filter(knee0, p.knee_flexion, p.knee_gain, n)
-        pitch = _filter(pitch0, p.body_pitch, p.body_pitch_gain, n)
-        pelvis_target = cart.com + np.array([0.0, p.com_offset]) - step.stance_ankle  # Eq. 3.45, 3.10
-        pose = ik.stance_pose(step.stance, pelvis_target, knee, pitch, p.hip_yaw)
-        lift: int | None
-        land: int | None
-        if step.swings:
-            lift, land, problem = support_split(step, cart.zmp, p, float(t[0]))
-            if problem is not None:
-                violations.append(problem)
-            progress = self._servo_progress(step, pose, lift, land) if p.swing_profile == "servo" else None
-            path = swing.swing_path(
-                n,
-                lift,
-                land,
-                step.foot_ref,
-                step.stride,
-                p.ground_clearance,
-                p.swing_fraction,
-                p.swing_profile,
-                progress,
-            )
-            m = np.arange(n)
-            double_support = (m < lift) | (m >= land)
+        if self._prev is None or self._last_swing is None:
+            knee0, pitch0 = p.knee_flexion, p.body_pitch
         else:
-            lift = land = None
-            path = np.zeros((n, 3))
-            path[:, :2] = step.foot_ref
-            double_support = np.ones(n, dtype=bool)
-        legs = ik.solve_legs(pose, path)
-
-        ankle = np.array([*step.stance_ankle, darwin.ANKLE_TO_SOLE])
-        stance_ankle = np.broadcast_to(ankle, (n, 3))
-        swing_ankle = ankle + path
-        left, right = (stance_ankle, swing_ankle) if step.stance > 0 else (swing_ankle, stance_ankle)
-        violations += self._reach_violations(step, t, legs)
-        if p.swing_profile == "servo":
-            violations += self._speed_violations(step, t, legs.q)
-
-        self._last_knee, self._last_pitch = float(knee[-1]), float(pitch[-1])
-        self._last_swing = ik.leg_angles(legs.q[-1], -step.stance)
-        self._last_q = legs.q[-1]
+            knee0, pitch0 = (
+                float(v[0])
+                for v in _controller_start(
+                    p,
+                    np.array([self._prev.stance != step.stance]),
+                    np.array([self._last_knee]),
+                    np.array([self._last_pitch]),
+                    self._last_swing[None],
+                )
+            )
+        span = _solve_steps(
+            [step], p, cart, np.array([knee0]), np.array([pitch0]), self._sample, self._last_q
+        )
+        self._last_knee, self._last_pitch = float(span.last_knee[0]), float(span.last_pitch[0])
+        self._last_swing = span.last_swing[0]
+        self._last_q = span.q[-1]
         start = self._sample
         self._sample += n
-        landing = None
-        if step.swings:
-            landing = np.array([*(step.stance_ankle + step.landing_in_stance), -step.stance, t[land]])
-        stance_flag = np.full(n, 0 if step.both_feet else step.stance, dtype=np.int8)
         return StepChunk(
             step=step,
             start=start,
-            t=t,
-            q=legs.q,
-            com=ankle + legs.pelvis,
+            t=span.t,
+            q=span.q,
+            com=span.com,
             zmp_ref=p_ref[:n].copy(),
             zmp_plan=cart.zmp,
-            left_ankle=np.array(left),
-            right_ankle=np.array(right),
-            stance=stance_flag,
-            double_support=double_support,
-            lift=lift,
-            land=land,
-            landing=landing,
-            violations=tuple(violations),
-            reach_margin=float(legs.leg_margin.min()),
+            left_ankle=span.left_ankle,
+            right_ankle=span.right_ankle,
+            stance=span.stance,
+            double_support=span.double_support,
+            lift=span.lifts[0],
+            land=span.lands[0],
+            landing=span.landings[0],
+            violations=tuple(span.violations),
+            reach_margin=span.margins[0],
         )
 
-    def _controller_start(self, step: Step) -> tuple[float, float]:
-        """Knee flexion and body pitch at the step's first sample (Eq. 3.43–3.44, errata 10)."""
-        p = self._params
-        if self._prev is None or self._last_swing is None:
-            return p.knee_flexion, p.body_pitch
-        if step.stance == self._prev.stance:  # same stance leg: the filters just go on
-            return (
-                self._last_knee + p.knee_gain * (p.knee_flexion - self._last_knee),
-                self._last_pitch + p.body_pitch_gain * (p.body_pitch - self._last_pitch),
-            )
-        # Support change: the landed leg is the new stance leg, at its landing angles.
-        return float(self._last_swing[ik.KNEE]), ik.body_pitch_of_leg(self._last_swing)
 
-    def _servo_progress(self, step: Step, pose: ik.StancePose, lift: int, land: int) -> np.ndarray:
-        """The "servo" swing timing of this step (:func:`swing.servo_progress`) from the stance pose."""
-        p = self._params
-        span = land - lift
-        hip, torso = pose.swing_hip[lift : land + 1], pose.torso[lift : land + 1]
+@dataclass(frozen=True, eq=False)
+class _Span:
+    """Consecutive steps solved at once: arrays over all their samples, lists with one entry per step."""
 
-        def angles(u: np.ndarray, k: np.ndarray) -> np.ndarray:
-            sigma, height = swing.phase(u, p.swing_fraction, "servo")
-            target = np.empty((u.shape[0], 3))
-            target[:, :2] = step.foot_ref + sigma[:, None] * step.stride
-            target[:, 2] = p.ground_clearance * height
-            return ik.swing_leg(target - hip[k], torso[k], p.hip_yaw)[0]
+    t: np.ndarray
+    q: np.ndarray
+    com: np.ndarray
+    left_ankle: np.ndarray
+    right_ankle: np.ndarray
+    stance: np.ndarray
+    double_support: np.ndarray
+    lifts: list[int | None]
+    lands: list[int | None]
+    landings: list[np.ndarray | None]
+    violations: list[ReachViolation]
+    margins: list[float]
+    last_knee: np.ndarray
+    """Stance knee flexion at each step's last sample, (m,); rad."""
+    last_pitch: np.ndarray
+    """θbp at each step's last sample, (m,); rad."""
+    last_swing: np.ndarray
+    """Canonical angles of each step's swing leg at its last sample (the landed leg), (m, 6); rad."""
 
-        return swing.servo_progress(span, angles)
 
-    def _speed_violations(self, step: Step, t: np.ndarray, q: np.ndarray) -> list[ReachViolation]:
-        """Joints the plan moves faster than :data:`swing.MAX_JOINT_SPEED` (from the previous tick on)."""
-        ts = self._params.sample_time
-        before = q[:1] if self._last_q is None else self._last_q[None]
-        speed = np.abs(np.diff(q, axis=0, prepend=before)) / ts
-        found: list[ReachViolation] = []
-        limit = swing.MAX_JOINT_SPEED
-        for col in np.flatnonzero(speed.max(axis=0) > limit + _TOL):
+def _controller_start(
+    p: GaitParams, change: np.ndarray, last_knee: np.ndarray, last_pitch: np.ndarray, last_swing: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Knee flexion and body pitch at the first sample of steps that follow others (Eq. 3.43–3.44, errata 10).
+
+    With the same stance leg the filters just go on; at a support change (``change``) the landed
+    leg is the new stance leg, at its landing angles (``last_swing``, canonical, (m, 6)).
+    """
+    knee = np.where(change, last_swing[:, ik.KNEE], last_knee + p.knee_gain * (p.knee_flexion - last_knee))
+    pitch = last_pitch + p.body_pitch_gain * (p.body_pitch - last_pitch)
+    if change.any():
+        pitch = np.where(change, ik.body_pitch_of_legs(last_swing), pitch)
+    return knee, pitch
+
+
+def _filter_steps(
+    starts: np.ndarray, goal: float, gain: float, local: np.ndarray, owner: np.ndarray
+) -> np.ndarray:
+    """x(k+1) = x(k) + K (goal − x(k)) (Eq. 3.43/3.44) of every step at once, closed form: sample k of
+    step i (``local``, ``owner``) is goal + (start_i − goal)(1 − K)^k."""
+    return goal + (starts[owner] - goal) * (1.0 - gain) ** local
+
+
+def _solve_steps(
+    steps: list[Step],
+    p: GaitParams,
+    cart: preview.CartTrack,
+    knee0: np.ndarray,
+    pitch0: np.ndarray,
+    first_sample: int,
+    prev_q: np.ndarray | None,
+) -> _Span:
+    """Split, swing path and both legs of consecutive ``steps`` whose cart track and start values are known.
+
+    ``cart`` covers all their samples, ``knee0``/``pitch0`` (m,) are each step's controller start
+    (:func:`_controller_start`), ``prev_q`` the servo angles just before the first step (for the
+    "servo" profile's speed check). The legs of all steps are solved in one vectorised IK call.
+    """
+    ts = p.sample_time
+    counts = np.array([s.num_samples for s in steps])
+    offsets = np.concatenate([[0], np.cumsum(counts)])
+    total = int(offsets[-1])
+    owner = np.repeat(np.arange(len(steps)), counts)
+    local = np.arange(total) - offsets[owner]
+    t = (first_sample + np.arange(total)) * ts
+    stance = np.array([s.stance for s in steps])[owner]
+    stance_ankle = np.array([s.stance_ankle for s in steps])[owner]
+    knee = _filter_steps(knee0, p.knee_flexion, p.knee_gain, local, owner)
+    pitch = _filter_steps(pitch0, p.body_pitch, p.body_pitch_gain, local, owner)
+    pelvis_target = cart.com + np.array([0.0, p.com_offset]) - stance_ankle  # Eq. 3.45, 3.10
+    pose = ik.stance_pose(stance, pelvis_target, knee, pitch, p.hip_yaw)
+
+    path = np.zeros((total, 3))
+    double_support = np.ones(total, dtype=bool)
+    lifts: list[int | None] = []
+    lands: list[int | None] = []
+    landings: list[np.ndarray | None] = []
+    violations: list[ReachViolation] = []
+    for i, step in enumerate(steps):
+        lo, hi = int(offsets[i]), int(offsets[i + 1])
+        if not step.swings:
+            path[lo:hi, :2] = step.foot_ref
+            lifts.append(None)
+            lands.append(None)
+            landings.append(None)
+            continue
+        lift, land, problem = support_split(step, cart.zmp[lo:hi], p, float(t[lo]))
+        if problem is not None:
+            violations.append(problem)
+        progress = (
+            _servo_progress(step, p, pose, lo + lift, lo + land) if p.swing_profile == "servo" else None
+        )
+        path[lo:hi] = swing.swing_path(
+            hi - lo,
+            lift,
+            land,
+            step.foot_ref,
+            step.stride,
+            p.ground_clearance,
+            p.swing_fraction,
+            p.swing_profile,
+            progress,
+        )
+        double_support[lo + lift : lo + land] = False
+        lifts.append(lift)
+        lands.append(land)
+        landings.append(np.array([*(step.stance_ankle + step.landing_in_stance), -step.stance, t[lo + land]]))
+    legs = ik.solve_legs(pose, path)
+
+    ankle = np.empty((total, 3))
+    ankle[:, :2] = stance_ankle
+    ankle[:, 2] = darwin.ANKLE_TO_SOLE
+    swing_ankle = ankle + path
+    left_stance = (stance > 0)[:, None]
+    violations += _reach_violations(steps, offsets, t, legs, ts)
+    if p.swing_profile == "servo":
+        violations += _speed_violations(steps, offsets, t, legs.q, prev_q, ts)
+    # In step order, as the step-by-step walker lists them (disjoint, increasing time spans).
+    violations.sort(key=lambda v: int(np.searchsorted(t[offsets[1:-1]], v.t, side="right")))
+    last = offsets[1:] - 1
+    flags = np.array([0 if s.both_feet else s.stance for s in steps], dtype=np.int8)[owner]
+    return _Span(
+        t=t,
+        q=legs.q,
+        com=ankle + legs.pelvis,
+        left_ankle=np.where(left_stance, ankle, swing_ankle),
+        right_ankle=np.where(left_stance, swing_ankle, ankle),
+        stance=flags,
+        double_support=double_support,
+        lifts=lifts,
+        lands=lands,
+        landings=landings,
+        violations=violations,
+        margins=np.minimum.reduceat(legs.leg_margin, offsets[:-1]).tolist(),
+        last_knee=knee[last],
+        last_pitch=pitch[last],
+        last_swing=ik.leg_angles(legs.q[last], -stance[last]),
+    )
+
+
+def _servo_progress(step: Step, p: GaitParams, pose: ik.StancePose, lift: int, land: int) -> np.ndarray:
+    """The "servo" swing timing of a step (:func:`swing.servo_progress`) from its stance pose."""
+    hip, torso = pose.swing_hip[lift : land + 1], pose.torso[lift : land + 1]
+
+    def angles(u: np.ndarray, k: np.ndarray) -> np.ndarray:
+        sigma, height = swing.phase(u, p.swing_fraction, "servo")
+        target = np.empty((u.shape[0], 3))
+        target[:, :2] = step.foot_ref + sigma[:, None] * step.stride
+        target[:, 2] = p.ground_clearance * height
+        return ik.swing_leg(target - hip[k], torso[k], p.hip_yaw)[0]
+
+    return swing.servo_progress(land - lift, angles)
+
+
+def _speed_violations(
+    steps: list[Step], offsets: np.ndarray, t: np.ndarray, q: np.ndarray, prev_q: np.ndarray | None, ts: float
+) -> list[ReachViolation]:
+    """Joints the plan moves faster than :data:`swing.MAX_JOINT_SPEED` (from the previous tick on)."""
+    speed = np.abs(np.diff(q, axis=0, prepend=q[:1] if prev_q is None else prev_q[None])) / ts
+    limit = swing.MAX_JOINT_SPEED
+    found: list[ReachViolation] = []
+    if speed.max() <= limit + _TOL:
+        return found
+    for i, step in enumerate(steps):
+        lo, hi = offsets[i], offsets[i + 1]
+        for col in np.flatnonzero(speed[lo:hi].max(axis=0) > limit + _TOL):
             found += _report(
-                t,
-                speed[:, col] - limit,
+                t[lo:hi],
+                speed[lo:hi, col] - limit,
                 darwin.JOINTS[col].name,
                 "rad/s",
                 step,
-                f"planned {speed[:, col].max():.2f} rad/s > {swing.SPEED_FRACTION:g} × the MX-28 no-load "
-                f"{darwin.NO_LOAD_SPEED} rad/s",
+                f"planned {speed[lo:hi, col].max():.2f} rad/s > {limit:.2f} rad/s "
+                f"({swing.SPEED_FRACTION:g} × the MX-28 no-load {darwin.NO_LOAD_SPEED} rad/s); "
+                "a longer step period or a lower c_g needs less",
                 ts,
             )
-        return found
+    return found
 
-    def _reach_violations(self, step: Step, t: np.ndarray, legs: ik.LegSolution) -> list[ReachViolation]:
-        ts = self._params.sample_time
-        found = _report(
-            t,
-            legs.stance_shortfall,
+
+def _reach_violations(
+    steps: list[Step], offsets: np.ndarray, t: np.ndarray, legs: ik.LegSolution, ts: float
+) -> list[ReachViolation]:
+    found: list[ReachViolation] = []
+    bad_limits = legs.limit_excess > _TOL
+    if (
+        not (legs.stance_shortfall > _TOL).any()
+        and not (legs.swing_shortfall > _TOL).any()
+        and not bad_limits.any()
+    ):
+        return found
+    for i, step in enumerate(steps):
+        lo, hi = offsets[i], offsets[i + 1]
+        found += _report(
+            t[lo:hi],
+            legs.stance_shortfall[lo:hi],
             "stance hip",
             "m",
             step,
@@ -370,53 +486,93 @@ class Walker:
             ts,
         )
         found += _report(
-            t,
-            legs.swing_shortfall,
+            t[lo:hi],
+            legs.swing_shortfall[lo:hi],
             "swing foot",
             "m",
             step,
             "the swing ankle is beyond the stretched leg; leg held straight",
             ts,
         )
-        for col in np.flatnonzero(np.any(legs.limit_excess > _TOL, axis=0)):
+        for col in np.flatnonzero(np.any(bad_limits[lo:hi], axis=0)):
             joint = darwin.JOINTS[col]
             found += _report(
-                t,
-                legs.limit_excess[:, col],
+                t[lo:hi],
+                legs.limit_excess[lo:hi, col],
                 joint.name,
                 "rad",
                 step,
                 f"clamped to [{joint.lower:.3f}, {joint.upper:.3f}] rad",
                 ts,
             )
-        return found
+    return found
+
+
+def _start_values(steps: list[Step], p: GaitParams, cart: preview.CartTrack) -> tuple[np.ndarray, np.ndarray]:
+    """Every step's controller start (knee, θbp) of a finite walk, solved as a fixed point.
+
+    Step i + 1 starts where step i's last sample leaves the filters (or, at a support change, the
+    landed leg). That last sample is cheap to solve for all steps at once given all starts, and the
+    chain is triangular (a start depends only on earlier steps), so iterating "solve the last samples,
+    derive the starts" reaches the sequential answer exactly after at most m rounds; with the
+    thesis' gains the filters forget their start within a step and two or three rounds do.
+    """
+    m = len(steps)
+    counts = np.array([s.num_samples for s in steps])
+    last = np.cumsum(counts) - 1
+    stance = np.array([s.stance for s in steps])
+    pelvis = cart.com[last] + np.array([0.0, p.com_offset]) - np.array([s.stance_ankle for s in steps])
+    landed = np.array([[*s.landing_in_stance, 0.0] for s in steps])
+    change = np.concatenate([[False], stance[1:] != stance[:-1]])
+    decay_knee = (1.0 - p.knee_gain) ** (counts - 1)
+    decay_pitch = (1.0 - p.body_pitch_gain) ** (counts - 1)
+    knee0 = np.full(m, p.knee_flexion)
+    pitch0 = np.full(m, p.body_pitch)
+    for _ in range(m + 1):
+        last_knee = p.knee_flexion + (knee0 - p.knee_flexion) * decay_knee
+        last_pitch = p.body_pitch + (pitch0 - p.body_pitch) * decay_pitch
+        legs = ik.solve_legs(ik.stance_pose(stance, pelvis, last_knee, last_pitch, p.hip_yaw), landed)
+        last_swing = ik.leg_angles(legs.q, -stance)
+        knee, pitch = _controller_start(p, change[1:], last_knee[:-1], last_pitch[:-1], last_swing[:-1])
+        new_knee = np.concatenate([[p.knee_flexion], knee])
+        new_pitch = np.concatenate([[p.body_pitch], pitch])
+        if np.array_equal(new_knee, knee0) and np.array_equal(new_pitch, pitch0):
+            break
+        knee0, pitch0 = new_knee, new_pitch
+    return knee0, pitch0
 
 
 def plan(params: GaitParams) -> Gait:
     """The finite walk of ``params``: S0, ``num_steps`` swing steps and a stand, as one :class:`Gait`.
 
-    Never NaN: what the legs cannot build is listed in :attr:`Gait.violations`.
+    The same controller as :class:`Walker` (``endless=False``), batched over the whole walk: the
+    reference of a finite walk is known in advance, so the cart runs once over all of it, the steps'
+    controller starts come from :func:`_start_values`, and both legs of every sample are solved in
+    one IK call. Never NaN: what the legs cannot build is listed in :attr:`Gait.violations`.
     """
-    walker = Walker(params, endless=False)
-    chunks = list(walker.chunks())
-
-    def cat(name: str) -> np.ndarray:
-        return np.concatenate([getattr(c, name) for c in chunks])
-
-    landings = [c.landing for c in chunks if c.landing is not None]
-    footprints = np.vstack([walker.initial_footprints, *landings]) if landings else walker.initial_footprints
+    steps = footsteps.walk_steps(params)
+    gains = preview.gains(params.zc, params.sample_time, params.qe, params.r, params.preview_time)
+    zmp_ref = np.concatenate([np.broadcast_to(s.zmp_ref, (s.num_samples, 2)) for s in steps])
+    total = zmp_ref.shape[0]
+    cart = preview.track(
+        preview.pad_reference(zmp_ref, gains.horizon), total, preview.PreviewState.at_rest(), gains
+    )
+    knee0, pitch0 = _start_values(steps, params, cart)
+    span = _solve_steps(steps, params, cart, knee0, pitch0, 0, None)
+    initial = INITIAL_FOOTPRINTS
+    landings = [row for row in span.landings if row is not None]
     return Gait(
         params=params,
-        t=cat("t"),
-        q=cat("q"),
-        com=cat("com"),
-        zmp_ref=cat("zmp_ref"),
-        zmp_plan=cat("zmp_plan"),
-        left_ankle=cat("left_ankle"),
-        right_ankle=cat("right_ankle"),
-        stance=cat("stance"),
-        double_support=cat("double_support"),
-        footprints=footprints,
-        violations=tuple(v for c in chunks for v in c.violations),
-        reach_margin=min(c.reach_margin for c in chunks),
+        t=span.t,
+        q=span.q,
+        com=span.com,
+        zmp_ref=zmp_ref.copy(),
+        zmp_plan=cart.zmp,
+        left_ankle=span.left_ankle,
+        right_ankle=span.right_ankle,
+        stance=span.stance,
+        double_support=span.double_support,
+        footprints=np.vstack([initial, *landings]) if landings else initial,
+        violations=tuple(span.violations),
+        reach_margin=min(span.margins),
     )
