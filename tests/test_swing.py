@@ -7,7 +7,13 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tuner.gait.swing import phase, swing_path
+from tuner.gait.swing import path, phase, progress
+
+
+def swing_path(n, lift, land, foot_ref, stride, clearance, alpha, profile):
+    """p_swing of one step laid out in time (what the walker does for each swinging step)."""
+    return path(progress(n, lift, land), foot_ref, stride, clearance, alpha, profile)
+
 
 PROFILES = ("thesis", "smooth")
 F_REF = np.array([-0.052, 0.074])

@@ -72,34 +72,32 @@ def phase(u: np.ndarray, alpha: float, profile: str) -> tuple[np.ndarray, np.nda
     return sigma, np.clip(height, 0.0, 1.0)
 
 
-def swing_path(
-    num_samples: int,
-    lift: int,
-    land: int,
-    foot_ref: np.ndarray,
-    stride: np.ndarray,
-    clearance: float,
-    alpha: float,
-    profile: str,
-    progress: np.ndarray | None = None,
-) -> np.ndarray:
-    """p_swing (num_samples, 3) in the F frame for a step that swings from sample ``lift`` to ``land``.
+def progress(num_samples: int, lift: int, land: int, timing: np.ndarray | None = None) -> np.ndarray:
+    """The path parameter u (num_samples,) of a step that swings from sample ``lift`` to ``land``.
 
-    At ``lift`` the ankle is still at f_ref on the ground; at ``land`` it has arrived at f_ref + S
-    (Eq. 2.30–2.32) and stays there to the end of the step. Heights are of the ankle above the
-    stance ankle's (the floor); m. ``progress`` (land − lift + 1,) is the path parameter u at the
-    samples lift..land (from :func:`servo_progress`); without it u runs linearly in time.
+    0 up to ``lift`` (the ankle still at f_ref on the ground), 1 from ``land`` on (it has arrived at
+    f_ref + S, Eq. 2.30–2.32), linear in time between, or ``timing`` (land − lift + 1,) at the
+    samples lift..land (from :func:`servo_progress`).
     """
     m = np.arange(num_samples)
-    span = max(land - lift, 1)
-    u = (m - lift) / span
-    if progress is not None:
-        u = np.interp(m, np.arange(lift, lift + progress.shape[0]), progress)
+    if timing is None:
+        return (m - lift) / max(land - lift, 1)
+    return np.interp(m, np.arange(lift, lift + timing.shape[0]), timing)
+
+
+def path(
+    u: np.ndarray, foot_ref: np.ndarray, stride: np.ndarray, clearance: float, alpha: float, profile: str
+) -> np.ndarray:
+    """p_swing (n, 3) in the F frame at path parameters ``u`` (n,): f_ref + σ·S + c_g·h·k̂.
+
+    ``foot_ref`` and ``stride`` are (2,) or one per sample (n, 2); heights are of the ankle above
+    the stance ankle's (the floor); m.
+    """
     sigma, height = phase(u, alpha, profile)
-    path = np.empty((num_samples, 3))
-    path[:, :2] = foot_ref + sigma[:, None] * stride
-    path[:, 2] = clearance * height
-    return path
+    out = np.empty((sigma.shape[0], 3))
+    out[:, :2] = foot_ref + sigma[:, None] * stride
+    out[:, 2] = clearance * height
+    return out
 
 
 def trapezoid(tau: np.ndarray, ramp: float = RAMP) -> np.ndarray:

@@ -355,7 +355,7 @@ def _solve_steps(
     pelvis_target = cart.com + np.array([0.0, p.com_offset]) - stance_ankle  # Eq. 3.45, 3.10
     pose = ik.stance_pose(stance, pelvis_target, knee, pitch, p.hip_yaw)
 
-    path = np.zeros((total, 3))
+    u = np.zeros(total)  # the steps that do not swing keep u = 0: the ankle stays at f_ref
     double_support = np.ones(total, dtype=bool)
     lifts: list[int | None] = []
     lands: list[int | None] = []
@@ -364,7 +364,6 @@ def _solve_steps(
     for i, step in enumerate(steps):
         lo, hi = int(offsets[i]), int(offsets[i + 1])
         if not step.swings:
-            path[lo:hi, :2] = step.foot_ref
             lifts.append(None)
             lands.append(None)
             landings.append(None)
@@ -372,24 +371,15 @@ def _solve_steps(
         lift, land, problem = support_split(step, cart.zmp[lo:hi], p, float(t[lo]))
         if problem is not None:
             violations.append(problem)
-        progress = (
-            _servo_progress(step, p, pose, lo + lift, lo + land) if p.swing_profile == "servo" else None
-        )
-        path[lo:hi] = swing.swing_path(
-            hi - lo,
-            lift,
-            land,
-            step.foot_ref,
-            step.stride,
-            p.ground_clearance,
-            p.swing_fraction,
-            p.swing_profile,
-            progress,
-        )
+        timing = _servo_progress(step, p, pose, lo + lift, lo + land) if p.swing_profile == "servo" else None
+        u[lo:hi] = swing.progress(hi - lo, lift, land, timing)
         double_support[lo + lift : lo + land] = False
         lifts.append(lift)
         lands.append(land)
         landings.append(np.array([*(step.stance_ankle + step.landing_in_stance), -step.stance, t[lo + land]]))
+    foot_ref = np.array([s.foot_ref for s in steps])[owner]
+    stride = np.array([s.stride for s in steps])[owner]
+    path = swing.path(u, foot_ref, stride, p.ground_clearance, p.swing_fraction, p.swing_profile)
     legs = ik.solve_legs(pose, path)
 
     ankle = np.empty((total, 3))
@@ -428,10 +418,7 @@ def _servo_progress(step: Step, p: GaitParams, pose: ik.StancePose, lift: int, l
     hip, torso = pose.swing_hip[lift : land + 1], pose.torso[lift : land + 1]
 
     def angles(u: np.ndarray, k: np.ndarray) -> np.ndarray:
-        sigma, height = swing.phase(u, p.swing_fraction, "servo")
-        target = np.empty((u.shape[0], 3))
-        target[:, :2] = step.foot_ref + sigma[:, None] * step.stride
-        target[:, 2] = p.ground_clearance * height
+        target = swing.path(u, step.foot_ref, step.stride, p.ground_clearance, p.swing_fraction, "servo")
         return ik.swing_leg(target - hip[k], torso[k], p.hip_yaw)[0]
 
     return swing.servo_progress(land - lift, angles)
