@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tuner.gait.swing import path, phase, progress
+from tuner.gait.swing import RAMP, path, phase, progress, servo_progress, trapezoid
 
 
 def swing_path(n, lift, land, foot_ref, stride, clearance, alpha, profile):
@@ -15,7 +15,7 @@ def swing_path(n, lift, land, foot_ref, stride, clearance, alpha, profile):
     return path(progress(n, lift, land), foot_ref, stride, clearance, alpha, profile)
 
 
-PROFILES = ("thesis", "smooth")
+PROFILES = ("thesis", "smooth", "servo")
 F_REF = np.array([-0.052, 0.074])
 
 
@@ -91,3 +91,47 @@ def test_x_and_y_follow_the_same_phase_for_any_stride(sx, sy, alpha, profile):
 def test_unknown_profile_is_refused():
     with pytest.raises(ValueError, match="swing profile"):
         phase(np.array([0.5]), 0.25, "spline")
+
+
+def test_servo_profile_walks_the_smooth_path():
+    """ "servo" changes when the foot is where (servo_progress), not the curve in space."""
+    u = np.linspace(0, 1, 501)
+    np.testing.assert_array_equal(np.array(phase(u, 0.3, "servo")), np.array(phase(u, 0.3, "smooth")))
+
+
+@pytest.mark.parametrize("ramp", [0.1, RAMP, 0.5])
+def test_trapezoid_starts_and_ends_at_rest_and_holds_its_top_speed(ramp):
+    tau = np.linspace(0, 1, 200001)
+    x = trapezoid(tau, ramp)
+    speed = np.gradient(x, tau[1] - tau[0])
+    assert x[0] == 0 and x[-1] == pytest.approx(1.0, abs=1e-15) and np.all(np.diff(x) >= 0)
+    assert abs(speed[0]) < 1e-3 and abs(speed[-1]) < 1e-3
+    assert speed.max() == pytest.approx(1 / (1 - ramp), rel=1e-6)
+    assert np.abs(np.diff(speed)).max() < 1e-3  # continuous speed: no jump at the joins
+    np.testing.assert_allclose(speed[(tau > ramp) & (tau < 1 - ramp)], 1 / (1 - ramp), rtol=1e-6)
+
+
+def test_servo_progress_spreads_the_joint_motion_evenly_in_time():
+    """A joint that moves fast near u = 0 (like the knee at lift-off) is given the time it needs: its
+    speed through the swing follows the trapezoid, and its peak is the least the swing time allows
+    for that path (joint path length / ((1 − ramp) · T_SS))."""
+    num = 120
+
+    def angles(u, k):
+        assert k.min() >= 0 and k.max() <= num
+        q = np.stack([np.sqrt(u), 0.3 * u], axis=1)  # dq/du is unbounded at u = 0
+        return q
+
+    u = servo_progress(num, angles)
+    assert u[0] == 0 and u[-1] == 1 and np.all(np.diff(u) >= 0)
+    q = angles(u, np.arange(num + 1))
+    rate = np.abs(np.diff(q, axis=0)).max(axis=1) * num  # per unit of normalised time
+    assert rate.max() < 1.02 * 1.0 / (1 - RAMP)  # joint path length 1 (sqrt from 0 to 1)
+    timed = np.abs(np.diff(np.sqrt(np.linspace(0, 1, num + 1)))).max() * num
+    assert timed > 5 * rate.max()  # linear timing: the same path peaks far higher
+
+
+def test_servo_progress_of_a_path_that_does_not_move_the_joints():
+    u = servo_progress(50, lambda u, k: np.zeros((u.shape[0], 3)))
+    assert u[0] == 0 and u[-1] == 1 and np.all(np.diff(u) >= 0)
+    np.testing.assert_array_equal(servo_progress(1, lambda u, k: u[:, None]), [0.0, 1.0])

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from dataclasses import replace
@@ -14,7 +15,7 @@ from test_ik import in_stance_frame, torso_pitch_roll_yaw
 
 from tuner import darwin
 from tuner.errors import ParameterError
-from tuner.gait import GaitParams, Walker, ik, plan
+from tuner.gait import GaitParams, Walker, ik, plan, swing
 
 
 def thesis_params(**changes) -> GaitParams:
@@ -240,7 +241,7 @@ def test_smooth_profile_starts_the_swing_leg_from_rest():
     st.floats(math.radians(5), math.radians(80)),
     st.floats(0.0, 0.08),
     st.sampled_from(["zmp", "fixed"]),
-    st.sampled_from(["thesis", "smooth"]),
+    st.sampled_from(["thesis", "smooth", "servo"]),
     st.sampled_from(["zero", "level"]),
 )
 def test_any_valid_parameters_plan_without_nan(
@@ -284,3 +285,91 @@ def test_default_plan_stays_within_the_servo_speed_limit():
     assert speeds.max() <= limit, dict(zip(darwin.JOINT_NAMES, speeds.round(2), strict=True))
     assert speeds.argmax() in (darwin.JOINT_INDEX["l_knee"], darwin.JOINT_INDEX["r_knee"])
     assert peak(thesis_params()).max() > limit
+
+
+def _peak_speeds(gait) -> np.ndarray:
+    """Planned peak speed of every joint over the whole plan, (20,); rad/s."""
+    return np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
+
+
+@pytest.mark.parametrize("base", ["default", "thesis"])
+def test_servo_swing_brings_the_default_and_the_thesis_trial_within_the_servo(base):
+    """Issue 10: the thesis swing plans the knee at ~9 rad/s in the thesis trial; the "servo" swing walks
+    the same path re-timed and keeps every joint ≤ 0.9 × no-load, with no violation to report."""
+    params = GaitParams() if base == "default" else thesis_params()
+    servo = plan(replace(params, swing_profile="servo"))
+    assert servo.buildable, servo.summary()
+    assert _peak_speeds(servo).max() <= swing.MAX_JOINT_SPEED
+    assert _peak_speeds(servo).max() < 0.8 * _peak_speeds(plan(params)).max()
+    # Same footprints: only the timing of the swing changed, not where the feet go.
+    np.testing.assert_allclose(servo.footprints, plan(params).footprints, atol=1e-12)
+
+
+def test_servo_swing_reports_the_joints_it_cannot_keep_within_the_servo():
+    """T = 0.4 s leaves too little single support for the thesis stride: the plan says which joint
+    and by how much (not a silent clip), and those violations make it unbuildable."""
+    gait = plan(thesis_params(swing_profile="servo", step_period=0.4, num_steps=6))
+    fast = [v for v in gait.violations if v.unit == "rad/s"]
+    peaks = _peak_speeds(gait)
+    names = {v.target for v in fast}
+    assert {"l_knee", "r_knee"} <= names and not gait.buildable
+    for name in names:
+        worst = max(v.shortfall for v in fast if v.target == name)
+        assert worst == pytest.approx(peaks[darwin.JOINT_INDEX[name]] - swing.MAX_JOINT_SPEED, abs=1e-9)
+    assert all("rad/s" in v.detail and "step period" in v.detail for v in fast)
+    assert "l_knee" in gait.summary()
+
+
+def _slider(name: str) -> st.SearchStrategy:
+    """Any value a GaitParams slider allows (its metadata range)."""
+    lo, hi = {f.name: f for f in dataclasses.fields(GaitParams)}[name].metadata["range"]
+    return st.floats(lo, hi)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    sx=_slider("stride_length"),
+    sy=_slider("stride_width"),
+    period=_slider("step_period"),
+    clearance=_slider("ground_clearance"),
+    alpha=_slider("swing_fraction"),
+    knee=_slider("knee_flexion"),
+    pitch=_slider("body_pitch"),
+    knee_gain=_slider("knee_gain"),
+    ds=_slider("double_support_ratio"),
+    timing=st.sampled_from(["zmp", "fixed"]),
+    yaw=st.sampled_from(["zero", "level"]),
+)
+def test_servo_swing_speed_bound_holds_or_is_reported_over_the_slider_ranges(
+    sx, sy, period, clearance, alpha, knee, pitch, knee_gain, ds, timing, yaw
+):
+    """Property (issue 10): with the "servo" swing every planned joint speed is ≤ 0.9 × the MX-28
+    no-load speed, or the plan lists that joint with the excess as a violation."""
+    p = replace(
+        GaitParams(),
+        stride_length=sx,
+        stride_width=sy,
+        step_period=period,
+        ground_clearance=clearance,
+        swing_fraction=alpha,
+        knee_flexion=knee,
+        body_pitch=pitch,
+        knee_gain=knee_gain,
+        double_support_ratio=ds,
+        timing=timing,
+        hip_yaw=yaw,
+        swing_profile="servo",
+        num_steps=4,
+    )
+    gait = plan(p)
+    peaks = _peak_speeds(gait)
+    reported: dict[str, float] = {}
+    for v in gait.violations:
+        if v.unit == "rad/s":
+            reported[v.target] = max(reported.get(v.target, 0.0), v.shortfall)
+    for j, name in enumerate(darwin.JOINT_NAMES):
+        excess = peaks[j] - swing.MAX_JOINT_SPEED
+        if excess > 1e-9:
+            assert reported.get(name) == pytest.approx(excess, abs=1e-9), (name, peaks[j])
+        else:
+            assert name not in reported

@@ -133,14 +133,14 @@ def servo_progress(
     du = 0.25 / num
     samples = np.arange(num + 1)
     goal = trapezoid(samples / num, ramp)
-    u = phase_time = goal  # first timing: the trapezoid in u itself
+    u = goal  # first timing: the trapezoid in u itself
     for _ in range(_ITERATIONS):
         at = np.rint(np.interp(grid, u, samples)).astype(int)
         lo, hi = np.clip(grid - 0.5 * du, 0.0, 1.0), np.clip(grid + 0.5 * du, 0.0, 1.0)
         rate = np.abs(joint_angles(hi, at) - joint_angles(lo, at)).max(axis=1) / np.maximum(hi - lo, 1e-12)
         length = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(grid))])
-        if length[-1] <= 1e-12:
-            return phase_time
+        if length[-1] <= 1e-12:  # the path does not move the joints: any timing will do
+            return goal
         u = np.interp(goal * length[-1], length, grid)
         u[0], u[-1] = 0.0, 1.0
     return u
