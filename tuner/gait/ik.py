@@ -325,7 +325,7 @@ def solve_legs(pose: StancePose, swing_ankle: np.ndarray) -> LegSolution:
             q[:, cols] = (pose.angles if is_stance.all() else swing_angles) * signs
         else:
             q[:, cols] = np.where(is_stance[:, None], pose.angles, swing_angles) * signs
-    excess = np.maximum(q - darwin.UPPER_LIMITS, 0.0) + np.maximum(darwin.LOWER_LIMITS - q, 0.0)
+    excess = np.maximum(np.maximum(q - darwin.UPPER_LIMITS, darwin.LOWER_LIMITS - q), 0.0)
     np.clip(q, darwin.LOWER_LIMITS, darwin.UPPER_LIMITS, out=q)
     margin = 2.0 * A - np.maximum(pendulum_height(pose.knee), swing_dist)
     return LegSolution(

@@ -30,6 +30,8 @@ from tuner.gait.params import GaitParams
 from tuner.gait.trajectory import Gait, ReachViolation
 
 _TOL = 1e-9
+_SETTLED = 1e-13
+"""plan(): the steps' start values are settled when a round changes none by more than this; rad."""
 INITIAL_FOOTPRINTS = np.array(
     [[0.0, 0.5 * darwin.STANCE_WIDTH, 1.0, 0.0], [0.0, -0.5 * darwin.STANCE_WIDTH, -1.0, 0.0]]
 )
@@ -501,8 +503,8 @@ def _start_values(steps: list[Step], p: GaitParams, cart: preview.CartTrack) -> 
     Step i + 1 starts where step i's last sample leaves the filters (or, at a support change, the
     landed leg). That last sample is cheap to solve for all steps at once given all starts, and the
     chain is triangular (a start depends only on earlier steps), so iterating "solve the last samples,
-    derive the starts" reaches the sequential answer exactly after at most m rounds; with the
-    thesis' gains the filters forget their start within a step and two or three rounds do.
+    derive the starts" reaches the sequential answer after at most m rounds; with the thesis' gains
+    the filters forget their start within a step and three or four rounds settle to :data:`_SETTLED`.
     """
     m = len(steps)
     counts = np.array([s.num_samples for s in steps])
@@ -523,9 +525,10 @@ def _start_values(steps: list[Step], p: GaitParams, cart: preview.CartTrack) -> 
         knee, pitch = _controller_start(p, change[1:], last_knee[:-1], last_pitch[:-1], last_swing[:-1])
         new_knee = np.concatenate([[p.knee_flexion], knee])
         new_pitch = np.concatenate([[p.body_pitch], pitch])
-        if np.array_equal(new_knee, knee0) and np.array_equal(new_pitch, pitch0):
-            break
+        settled = max(np.abs(new_knee - knee0).max(), np.abs(new_pitch - pitch0).max()) <= _SETTLED
         knee0, pitch0 = new_knee, new_pitch
+        if settled:
+            break
     return knee0, pitch0
 
 
