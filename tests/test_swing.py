@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tuner.gait.swing import RAMP, path, phase, progress, servo_progress, trapezoid
+from tuner.gait.swing import MAX_BOOST, RAMP, path, phase, progress, servo_progress, trapezoid
 
 
 def swing_path(n, lift, land, foot_ref, stride, clearance, alpha, profile):
@@ -135,3 +135,22 @@ def test_servo_progress_of_a_path_that_does_not_move_the_joints():
     u = servo_progress(50, lambda u, k: np.zeros((u.shape[0], 3)))
     assert u[0] == 0 and u[-1] == 1 and np.all(np.diff(u) >= 0)
     np.testing.assert_array_equal(servo_progress(1, lambda u, k: u[:, None]), [0.0, 1.0])
+
+
+def test_servo_progress_lifts_off_faster_when_the_swing_has_time_to_spare():
+    """With a speed budget to spare, the first and last α of the path (lift-off, touch-down) are
+    walked faster than midswing, at most MAX_BOOST × and never above the budget's speed."""
+    num, alpha = 100, 0.25
+
+    def angles(u, k):
+        return u[:, None] * np.ones((1, 2))  # one unit of joint path, evenly along the path
+
+    even = servo_progress(num, angles)
+    spare = servo_progress(num, angles, budget=10.0, alpha=alpha)
+    tight = servo_progress(num, angles, budget=1.0 / (1 - RAMP), alpha=alpha)  # exactly the even speed
+    np.testing.assert_allclose(tight, even, atol=1e-12)
+    lifted = lambda u: np.searchsorted(u, alpha)  # noqa: E731  sample where the lift-off part ends
+    assert lifted(spare) < 0.75 * lifted(even)
+    rate = np.diff(spare) * num
+    assert 2.5 < rate.max() / rate[num // 2] <= MAX_BOOST * 1.01  # the ramp hides part of the boost
+    assert rate.max() <= 10.0

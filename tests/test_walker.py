@@ -300,7 +300,8 @@ def test_servo_swing_brings_the_default_and_the_thesis_trial_within_the_servo(ba
     servo = plan(replace(params, swing_profile="servo"))
     assert servo.buildable, servo.summary()
     assert _peak_speeds(servo).max() <= swing.MAX_JOINT_SPEED
-    assert _peak_speeds(servo).max() < 0.8 * _peak_speeds(plan(params)).max()
+    if base == "thesis":
+        assert _peak_speeds(servo).max() < 0.6 * _peak_speeds(plan(params)).max()
     # Same footprints: only the timing of the swing changed, not where the feet go.
     np.testing.assert_allclose(servo.footprints, plan(params).footprints, atol=1e-12)
 

@@ -162,8 +162,8 @@ def track(p_ref: np.ndarray, num_samples: int, state: PreviewState, g: PreviewGa
 
     ``p_ref`` (num_samples + N, 2) is the ZMP reference from the first sample on: the law at
     sample m previews p_ref[m+1 .. m+N]. The preview sum is one vectorised correlation and the
-    recursion itself is unrolled into block matrices (:func:`_block_response`): a few matrix
-    products per step instead of a Python loop per sample.
+    recursion itself is unrolled into block matrices (:func:`_block_response`): two matrix products
+    for all blocks and a loop over the block boundaries instead of a Python loop per sample.
     """
     n_prev = g.horizon
     if p_ref.shape[0] < num_samples + n_prev:
@@ -174,14 +174,22 @@ def track(p_ref: np.ndarray, num_samples: int, state: PreviewState, g: PreviewGa
     inputs[:num_samples, 0] = p_ref[:num_samples]
     inputs[:num_samples, 1] = windows @ g.gp
     block = _block_response(g)
+    # Every block's response to its own inputs from a zero state, all blocks in one product ...
+    per_block = inputs.reshape(blocks, 2 * _BLOCK, 2).transpose(1, 0, 2).reshape(2 * _BLOCK, 2 * blocks)
+    forced = (block.forced @ per_block).reshape(_BLOCK + 1, 4, blocks, 2)
+    # ... then only the block boundaries run in sequence: s(b+1) = M^B s(b) + forced end of block b ...
+    starts = np.empty((blocks, 4, 2))
+    s = np.vstack([state.error_sum[None], state.x])  # (4, 2)
+    jump = block.free[4 * _BLOCK :]  # M^B
+    ends = forced[_BLOCK]
+    for b in range(blocks):
+        starts[b] = s
+        s = jump @ s + ends[:, b]
+    # ... and each block's states are its start's free response plus its forced response.
+    free = (block.free @ starts.transpose(1, 0, 2).reshape(4, 2 * blocks)).reshape(_BLOCK + 1, 4, blocks, 2)
     states = np.empty((blocks * _BLOCK + 1, 4, 2))
-    states[0] = np.vstack([state.error_sum[None], state.x])  # (4, 2)
-    for first in range(0, blocks * _BLOCK, _BLOCK):
-        # Whole blocks keep the products contiguous; the padding only affects samples past the step.
-        flat = block.free @ states[first] + block.forced @ inputs[first : first + _BLOCK].reshape(
-            2 * _BLOCK, 2
-        )
-        states[first + 1 : first + _BLOCK + 1] = flat.reshape(_BLOCK + 1, 4, 2)[1:]
+    states[:-1] = (free[:-1] + forced[:-1]).transpose(2, 0, 1, 3).reshape(blocks * _BLOCK, 4, 2)
+    states[-1] = s  # the end of the last block (padded samples only follow it)
     states = states[: num_samples + 1]
     state.x = states[-1, 1:].copy()
     state.error_sum = states[-1, 0].copy()

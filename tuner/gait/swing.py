@@ -41,7 +41,12 @@ SPEED_FRACTION = 0.9
 """Share of the MX-28 no-load speed a planned joint may use (the deploy path refuses more)."""
 MAX_JOINT_SPEED = SPEED_FRACTION * darwin.NO_LOAD_SPEED
 """The planned joint speed bound of the ``"servo"`` profile; rad/s."""
-RAMP = 0.25
+TARGET_JOINT_SPEED = 0.85 * MAX_JOINT_SPEED
+"""What the ``"servo"`` timing aims lift-off and touch-down at: the rest of the bound is left for the
+hip's own motion under the swing leg; rad/s."""
+MAX_BOOST = 4.0
+"""Lift-off and touch-down move at most this many times faster than midswing."""
+RAMP = 0.15
 """Share of single support the ``"servo"`` timing spends speeding up (and again slowing down)."""
 _ITERATIONS = 2
 """Re-timings: the IK's hip position depends on the time a path point is reached."""
@@ -117,8 +122,22 @@ def trapezoid(tau: np.ndarray, ramp: float = RAMP) -> np.ndarray:
     return np.where(tau > 1.0 - ramp, 1.0 - up((1.0 - tau) / ramp), out)
 
 
+def _midswing_share(u: np.ndarray, alpha: float) -> np.ndarray:
+    """0 over lift-off and touch-down, 1 in midswing, blended by smoothsteps around u = α and 1 − α."""
+
+    def smoothstep(x: np.ndarray) -> np.ndarray:
+        x = np.clip(x, 0.0, 1.0)
+        return x * x * (3.0 - 2.0 * x)
+
+    return np.minimum(smoothstep((u - 0.5 * alpha) / alpha), smoothstep((1.0 - 0.5 * alpha - u) / alpha))
+
+
 def servo_progress(
-    num: int, joint_angles: Callable[[np.ndarray, np.ndarray], np.ndarray], ramp: float = RAMP
+    num: int,
+    joint_angles: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    budget: float | None = None,
+    alpha: float = 0.25,
+    ramp: float = RAMP,
 ) -> np.ndarray:
     """Path parameter u at the ``num`` + 1 samples of single support (0 at lift, 1 at touch-down).
 
@@ -126,6 +145,12 @@ def servo_progress(
     with the hip as it is at single-support sample k (int array). The path is re-timed so that the
     joint path length λ(u) (max-norm over the joints) follows :func:`trapezoid` in time; the sample
     a path point is reached at (and so the hip it is solved with) comes from the previous timing.
+
+    ``budget`` (rad) is the joint path length the single support allows at the target speed
+    (:data:`TARGET_JOINT_SPEED` × T_SS). With time to spare, lift-off and touch-down (the first and
+    last α of the path) are walked up to :data:`MAX_BOOST` × faster than midswing, at most at the
+    target speed: the foot clears the floor early (a soft, lagging servo lifts later than planned)
+    and hovers at c_g in midswing. Without spare time every part moves at the same, lowest speed.
     """
     if num < 2:
         return np.linspace(0.0, 1.0, num + 1)
@@ -133,14 +158,21 @@ def servo_progress(
     du = 0.25 / num
     samples = np.arange(num + 1)
     goal = trapezoid(samples / num, ramp)
+    mid = _midswing_share(grid, alpha)
     u = goal  # first timing: the trapezoid in u itself
     for _ in range(_ITERATIONS):
         at = np.rint(np.interp(grid, u, samples)).astype(int)
         lo, hi = np.clip(grid - 0.5 * du, 0.0, 1.0), np.clip(grid + 0.5 * du, 0.0, 1.0)
         rate = np.abs(joint_angles(hi, at) - joint_angles(lo, at)).max(axis=1) / np.maximum(hi - lo, 1e-12)
-        length = np.concatenate([[0.0], np.cumsum(0.5 * (rate[1:] + rate[:-1]) * np.diff(grid))])
-        if length[-1] <= 1e-12:  # the path does not move the joints: any timing will do
+        total, in_mid = np.trapezoid(rate, grid), np.trapezoid(rate * mid, grid)
+        if total <= 1e-12:  # the path does not move the joints: any timing will do
             return goal
+        boost = 1.0
+        if budget is not None and in_mid > 1e-12:
+            # Peak speed ∝ boost·Λ_w with Λ_w = (total − in_mid)/boost + in_mid: solve peak = target.
+            boost = float(np.clip((budget * (1.0 - ramp) - total + in_mid) / in_mid, 1.0, MAX_BOOST))
+        weighted = rate * (1.0 / boost + (1.0 - 1.0 / boost) * mid)
+        length = np.concatenate([[0.0], np.cumsum(0.5 * (weighted[1:] + weighted[:-1]) * np.diff(grid))])
         u = np.interp(goal * length[-1], length, grid)
         u[0], u[-1] = 0.0, 1.0
     return u

@@ -30,7 +30,7 @@ from tuner.gait.params import GaitParams
 from tuner.gait.trajectory import Gait, ReachViolation
 
 _TOL = 1e-9
-_SETTLED = 1e-13
+_SETTLED = 1e-10
 """plan(): the steps' start values are settled when a round changes none by more than this; rad."""
 INITIAL_FOOTPRINTS = np.array(
     [[0.0, 0.5 * darwin.STANCE_WIDTH, 1.0, 0.0], [0.0, -0.5 * darwin.STANCE_WIDTH, -1.0, 0.0]]
@@ -423,7 +423,8 @@ def _servo_progress(step: Step, p: GaitParams, pose: ik.StancePose, lift: int, l
         target = swing.path(u, step.foot_ref, step.stride, p.ground_clearance, p.swing_fraction, "servo")
         return ik.swing_leg(target - hip[k], torso[k], p.hip_yaw)[0]
 
-    return swing.servo_progress(land - lift, angles)
+    budget = swing.TARGET_JOINT_SPEED * (land - lift) * p.sample_time
+    return swing.servo_progress(land - lift, angles, budget, p.swing_fraction)
 
 
 def _speed_violations(
@@ -504,7 +505,7 @@ def _start_values(steps: list[Step], p: GaitParams, cart: preview.CartTrack) -> 
     landed leg). That last sample is cheap to solve for all steps at once given all starts, and the
     chain is triangular (a start depends only on earlier steps), so iterating "solve the last samples,
     derive the starts" reaches the sequential answer after at most m rounds; with the thesis' gains
-    the filters forget their start within a step and three or four rounds settle to :data:`_SETTLED`.
+    the filters forget their start within a step and three rounds settle to :data:`_SETTLED`.
     """
     m = len(steps)
     counts = np.array([s.num_samples for s in steps])
