@@ -93,10 +93,10 @@ def test_unknown_profile_is_refused():
         phase(np.array([0.5]), 0.25, "spline")
 
 
-def test_servo_profile_walks_the_smooth_path():
-    """ "servo" changes when the foot is where (servo_progress), not the curve in space."""
+def test_servo_profile_walks_the_thesis_path():
+    """The "servo" profile changes when the foot is where (servo_progress), not the curve in space."""
     u = np.linspace(0, 1, 501)
-    np.testing.assert_array_equal(np.array(phase(u, 0.3, "servo")), np.array(phase(u, 0.3, "smooth")))
+    np.testing.assert_array_equal(np.array(phase(u, 0.3, "servo")), np.array(phase(u, 0.3, "thesis")))
 
 
 @pytest.mark.parametrize("ramp", [0.1, RAMP, 0.5])
@@ -126,7 +126,7 @@ def test_servo_progress_spreads_the_joint_motion_evenly_in_time():
     assert u[0] == 0 and u[-1] == 1 and np.all(np.diff(u) >= 0)
     q = angles(u, np.arange(num + 1))
     rate = np.abs(np.diff(q, axis=0)).max(axis=1) * num  # per unit of normalised time
-    assert rate.max() < 1.02 * 1.0 / (1 - RAMP)  # joint path length 1 (sqrt from 0 to 1)
+    assert rate.max() < 1.05 / (1 - RAMP)  # joint path length 1 (sqrt from 0 to 1), within 5 %
     timed = np.abs(np.diff(np.sqrt(np.linspace(0, 1, num + 1)))).max() * num
     assert timed > 5 * rate.max()  # linear timing: the same path peaks far higher
 

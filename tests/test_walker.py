@@ -307,9 +307,9 @@ def test_servo_swing_brings_the_default_and_the_thesis_trial_within_the_servo(ba
 
 
 def test_servo_swing_reports_the_joints_it_cannot_keep_within_the_servo():
-    """T = 0.4 s leaves too little single support for the thesis stride: the plan says which joint
+    """T = 0.3 s leaves too little single support for the thesis stride: the plan says which joint
     and by how much (not a silent clip), and those violations make it unbuildable."""
-    gait = plan(thesis_params(swing_profile="servo", step_period=0.4, num_steps=6))
+    gait = plan(thesis_params(swing_profile="servo", step_period=0.3, num_steps=6))
     fast = [v for v in gait.violations if v.unit == "rad/s"]
     peaks = _peak_speeds(gait)
     names = {v.target for v in fast}

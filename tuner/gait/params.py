@@ -160,7 +160,7 @@ class GaitParams:
     swing_profile: str = _choice(
         "thesis",
         "Swing path: 'thesis' = the three-part ellipse path (§2.3), 'smooth' = minimum-jerk, zero speed at "
-        "lift-off and touch-down, 'servo' = the smooth path re-timed so every joint stays within 0.9 × the "
+        "lift-off and touch-down, 'servo' = the thesis path re-timed so every joint stays within 0.9 × the "
         "MX-28 no-load speed (what cannot is listed as a violation)",
         ("thesis", "smooth", "servo"),
     )

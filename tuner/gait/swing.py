@@ -17,13 +17,16 @@ The ``"smooth"`` profile keeps the three parts but uses minimum-jerk shapes: σ(
 and the height rises/falls with the same shape over α·T_SS, so speed and acceleration are zero
 at lift-off and touch-down.
 
-The ``"servo"`` profile keeps the smooth *path* (the same curve in space, steep lift-off and
-touch-down) but chooses *when* the foot is where from the servos' speed limit (issue 10): the joint
-path length λ = ∫ max_j |∂q_j/∂u| du of the swing leg's joints along the curve (u the path parameter,
-q from the IK with the hip where it is at that sample) is walked with a smooth-trapezoid speed
-profile in time (:func:`trapezoid`), so the leg's fastest joint moves at a nearly constant speed
-λ/((1 − ramp)·T_SS) through single support instead of peaking at lift-off and touch-down. That is the
-lowest peak joint speed the swing time allows for this path; the walker checks the result against
+The ``"servo"`` profile keeps the thesis *path* (the same curve in space: vertical lift-off, the
+ellipse quarters, touch-down while still moving forward) but chooses *when* the foot is where from
+the servos' speed limit (issue 10): the joint path length λ = ∫ max_j |∂q_j/∂u| du of the swing leg
+along the curve (u the path parameter, q from the IK with the hip where it is at that sample) is
+walked with a smooth-trapezoid speed profile in time (:func:`trapezoid`). Re-timed this way the
+path is velocity-continuous (the joins' π/2 jumps are gone) and the fastest joint moves at
+λ/((1 − ramp)·T_SS) — the lowest peak the swing time allows — unless there is time to spare: then
+lift-off and touch-down are walked faster (up to :data:`TARGET_JOINT_SPEED`), because a soft,
+lagging servo under a sagging stance leg lets a slowly lifted foot drag (the "smooth" path, lifted
+at the same planned speeds, scuffs and falls in simulation). The walker checks the result against
 :data:`MAX_JOINT_SPEED` and reports, per joint, what still exceeds it.
 """
 
@@ -41,12 +44,12 @@ SPEED_FRACTION = 0.9
 """Share of the MX-28 no-load speed a planned joint may use (the deploy path refuses more)."""
 MAX_JOINT_SPEED = SPEED_FRACTION * darwin.NO_LOAD_SPEED
 """The planned joint speed bound of the ``"servo"`` profile; rad/s."""
-TARGET_JOINT_SPEED = 0.85 * MAX_JOINT_SPEED
-"""What the ``"servo"`` timing aims lift-off and touch-down at: the rest of the bound is left for the
-hip's own motion under the swing leg; rad/s."""
-MAX_BOOST = 4.0
+TARGET_JOINT_SPEED = 0.95 * MAX_JOINT_SPEED
+"""What the ``"servo"`` timing aims lift-off and touch-down at (the last 5 % of the bound are left for
+the hip's own motion under the swing leg); rad/s."""
+MAX_BOOST = 8.0
 """Lift-off and touch-down move at most this many times faster than midswing."""
-RAMP = 0.15
+RAMP = 0.06
 """Share of single support the ``"servo"`` timing spends speeding up (and again slowing down)."""
 _ITERATIONS = 2
 """Re-timings: the IK's hip position depends on the time a path point is reached."""
@@ -61,13 +64,13 @@ def phase(u: np.ndarray, alpha: float, profile: str) -> tuple[np.ndarray, np.nda
     u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
     initial = u < alpha
     terminal = u > 1.0 - alpha
-    if profile == "thesis":
+    if profile in ("thesis", "servo"):  # "servo" re-times the thesis path (servo_progress)
         w = np.pi / (2.0 * alpha)
         sigma = np.where(initial, alpha * (1.0 - np.cos(w * u)), u)
         sigma = np.where(terminal, 1.0 - alpha * (1.0 - np.sin(w * (u - 1.0 + alpha))), sigma)
         height = np.where(initial, np.sin(w * u), 1.0)
         height = np.where(terminal, np.cos(w * (u - 1.0 + alpha)), height)
-    elif profile in ("smooth", "servo"):  # "servo" re-times this path (servo_progress)
+    elif profile == "smooth":
         sigma = _minimum_jerk(u)
         height = np.where(initial, _minimum_jerk(u / alpha), 1.0)
         height = np.where(terminal, _minimum_jerk((1.0 - u) / alpha), height)
@@ -154,16 +157,19 @@ def servo_progress(
     """
     if num < 2:
         return np.linspace(0.0, 1.0, num + 1)
-    grid = np.linspace(0.0, 1.0, 4 * num + 1)
-    du = 0.25 / num
+    grid = np.linspace(0.0, 1.0, 2 * num + 1)
+    du = 0.5 / num
     samples = np.arange(num + 1)
     goal = trapezoid(samples / num, ramp)
     mid = _midswing_share(grid, alpha)
     u = goal  # first timing: the trapezoid in u itself
     for _ in range(_ITERATIONS):
         at = np.rint(np.interp(grid, u, samples)).astype(int)
-        lo, hi = np.clip(grid - 0.5 * du, 0.0, 1.0), np.clip(grid + 0.5 * du, 0.0, 1.0)
-        rate = np.abs(joint_angles(hi, at) - joint_angles(lo, at)).max(axis=1) / np.maximum(hi - lo, 1e-12)
+        ends = np.clip(np.concatenate([grid - 0.5 * du, grid + 0.5 * du]), 0.0, 1.0)
+        q = joint_angles(ends, np.concatenate([at, at]))  # both ends with the same hip
+        rate = np.abs(q[grid.size :] - q[: grid.size]).max(axis=1) / np.maximum(
+            ends[grid.size :] - ends[: grid.size], 1e-12
+        )
         total, in_mid = np.trapezoid(rate, grid), np.trapezoid(rate * mid, grid)
         if total <= 1e-12:  # the path does not move the joints: any timing will do
             return goal
