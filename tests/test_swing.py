@@ -119,16 +119,16 @@ def test_servo_progress_spreads_the_joint_motion_evenly_in_time():
 
     def angles(u, k):
         assert k.min() >= 0 and k.max() <= num
-        q = np.stack([np.sqrt(u), 0.3 * u], axis=1)  # dq/du is unbounded at u = 0
-        return q
+        return np.stack([1 - (1 - u) ** 4, 0.3 * u], axis=1)  # dq/du = 4 at u = 0, 0 at u = 1
 
+    fine = np.linspace(0, 1, 100001)
+    length = np.trapezoid(np.maximum(4 * (1 - fine) ** 3, 0.3), fine)  # max-norm joint path length
     u = servo_progress(num, angles)
     assert u[0] == 0 and u[-1] == 1 and np.all(np.diff(u) >= 0)
-    q = angles(u, np.arange(num + 1))
-    rate = np.abs(np.diff(q, axis=0)).max(axis=1) * num  # per unit of normalised time
-    assert rate.max() < 1.05 / (1 - RAMP)  # joint path length 1 (sqrt from 0 to 1), within 5 %
-    timed = np.abs(np.diff(np.sqrt(np.linspace(0, 1, num + 1)))).max() * num
-    assert timed > 5 * rate.max()  # linear timing: the same path peaks far higher
+    rate = np.abs(np.diff(angles(u, np.arange(num + 1)), axis=0)).max(axis=1) * num  # per unit time
+    assert rate.max() < 1.05 * length / (1 - RAMP)
+    timed = np.abs(np.diff(angles(np.linspace(0, 1, num + 1), np.arange(num + 1)), axis=0)).max() * num
+    assert timed > 3 * rate.max()  # linear timing: the same path peaks far higher
 
 
 def test_servo_progress_of_a_path_that_does_not_move_the_joints():

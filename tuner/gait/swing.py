@@ -47,9 +47,9 @@ MAX_JOINT_SPEED = SPEED_FRACTION * darwin.NO_LOAD_SPEED
 TARGET_JOINT_SPEED = 0.95 * MAX_JOINT_SPEED
 """What the ``"servo"`` timing aims lift-off and touch-down at (the last 5 % of the bound are left for
 the hip's own motion under the swing leg); rad/s."""
-MAX_BOOST = 8.0
+MAX_BOOST = 16.0
 """Lift-off and touch-down move at most this many times faster than midswing."""
-RAMP = 0.06
+RAMP = 0.03
 """Share of single support the ``"servo"`` timing spends speeding up (and again slowing down)."""
 _ITERATIONS = 2
 """Re-timings: the IK's hip position depends on the time a path point is reached."""
