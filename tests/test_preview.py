@@ -100,3 +100,35 @@ def test_planned_zmp_tracks_the_reference_over_a_walk():
     steady = ~np.asarray(gait.double_support)  # single support: the ZMP should sit near its reference
     assert np.median(err[steady], axis=0).max() < 0.005
     assert np.all(err[-10:] < 1e-4)  # settled at the end of the stand
+
+
+def _track_sample_by_sample(p_ref, num_samples, state, g):
+    """Eq. 2.12 and the cart (Eq. 2.10) one sample at a time, written out: the oracle for track()."""
+    a, b, c = preview.cart_table(g.zc, g.ts)
+    x, e = state.x.copy(), state.error_sum.copy()
+    com, zmp = [], []
+    for k in range(num_samples):
+        p = c @ x
+        com.append(x[0].copy())
+        zmp.append(p)
+        e = e + p - p_ref[k]
+        u = -g.gi * e - g.gx @ x - g.gp @ p_ref[k + 1 : k + 1 + g.horizon]
+        x = a @ x + np.outer(b, u)
+    return np.array(com), np.array(zmp), x, e
+
+
+@pytest.mark.parametrize("num_samples", [1, 31, 32, 33, 100, 517])
+def test_block_recursion_is_the_sample_by_sample_preview_law(num_samples):
+    """track() unrolls the closed loop into cached block matrices; it is the printed law to 1e-12 m,
+    from a moving start state and across block boundaries."""
+    g = preview.gains(0.1748, 0.008, 0.1, 1e-6, 1.6)
+    rng = np.random.default_rng(num_samples)
+    p_ref = np.cumsum(rng.normal(0.0, 0.01, (num_samples + g.horizon, 2)), axis=0)
+    start = preview.PreviewState(x=rng.normal(0.0, 0.05, (3, 2)), error_sum=rng.normal(0.0, 0.01, 2))
+    com, zmp, x, e = _track_sample_by_sample(p_ref, num_samples, start, g)
+    state = preview.PreviewState(x=start.x.copy(), error_sum=start.error_sum.copy())
+    cart = preview.track(p_ref, num_samples, state, g)
+    np.testing.assert_allclose(cart.com, com, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(cart.zmp, zmp, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(state.x, x, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(state.error_sum, e, rtol=0, atol=1e-12)
