@@ -1,4 +1,4 @@
-"""Speed of ``tuner.gait.plan``: the whole 20-step walk end to end (issue 11 target: ≥ 2000 gait-s per wall-s).
+"""Speed of ``tuner.gait.plan``: the whole 20-step walk end to end (issue 11: ≥ 2000 gait-s per wall-s).
 
 Run: ``PYTHONPATH=. python benchmarks/bench_plan.py``. Prints, per gait, the time per plan (median of
 many, wall clock and this process' CPU time: on a shared machine the wall clock also counts the
@@ -55,8 +55,8 @@ def main() -> None:
         duration = plan(p).duration
         wall, cpu = _median_time(lambda p=p: plan(p), 30)
         print(
-            f"  {name}: {1000 * wall:.1f} ms wall, {1000 * cpu:.1f} ms CPU -> {duration / wall:.0f} s of gait "
-            f"per wall second ({duration / cpu:.0f} per CPU second; target >= 2000)"
+            f"  {name}: {1000 * wall:.1f} ms wall, {1000 * cpu:.1f} ms CPU -> {duration / wall:.0f} s of "
+            f"gait per wall second ({duration / cpu:.0f} per CPU second; target >= 2000)"
         )
     g = preview.gains(params.zc, params.sample_time, params.qe, params.r, params.preview_time)
     ref = preview.pad_reference(gait.zmp_ref, g.horizon)
