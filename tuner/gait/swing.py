@@ -49,7 +49,7 @@ TARGET_JOINT_SPEED = 0.95 * MAX_JOINT_SPEED
 the hip's own motion under the swing leg); rad/s."""
 MAX_BOOST = 16.0
 """Lift-off and touch-down move at most this many times faster than midswing."""
-RAMP = 0.03
+RAMP = 0.05
 """Share of single support the ``"servo"`` timing spends speeding up (and again slowing down)."""
 _ITERATIONS = 2
 """Re-timings: the IK's hip position depends on the time a path point is reached."""
