@@ -327,6 +327,7 @@ def _slider(name: str) -> st.SearchStrategy:
     return st.floats(lo, hi)
 
 
+@pytest.mark.slow
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(
     sx=_slider("stride_length"),
