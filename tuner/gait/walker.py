@@ -10,8 +10,11 @@ across steps; at a support change the new stance knee starts from its landing an
 re-derived from the new stance leg (Eq. 3.42 rearranged; errata 10).
 
 The same :class:`Walker` yields a finite walk (``endless=False``: S0, S1, strides, closing step,
-stand — this is :func:`plan`) or an endless one whose parameters may change at every step
-boundary (:meth:`Walker.set_params`) until :meth:`Walker.stop` asks for a clean stop.
+stand) or an endless one whose parameters may change at every step boundary
+(:meth:`Walker.set_params`) until :meth:`Walker.stop` asks for a clean stop. :func:`plan` is the
+finite walk computed at once (issue 11: the planner's cost was its per-step numpy overhead): both
+go through :func:`_solve_steps`, the walker with one step, plan with all of them; plan's steps'
+start values come from a fixed point (:func:`_start_values`) and agree with the walker's to 1e-9 rad.
 """
 
 from __future__ import annotations
