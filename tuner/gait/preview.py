@@ -114,44 +114,88 @@ def preview_gains(
     return g.gi, g.gx, g.gp
 
 
+_BLOCK = 32
+"""Samples per block of :func:`track` (a step is walked in whole blocks, zero-padded)."""
+
+
+@dataclass(frozen=True, eq=False)
+class _BlockResponse:
+    """The closed loop over :data:`_BLOCK` samples as two matrices (see :func:`_block_response`)."""
+
+    free: np.ndarray
+    """M^k for k = 0..B, stacked ((B + 1)·4, 4): the state's response to its start value."""
+    forced: np.ndarray
+    """((B + 1)·4, B·2): the state's response to the inputs [p_ref(i), feedforward(i)] of samples i < k."""
+
+
+@functools.lru_cache(maxsize=16)
+def _block_response(g: PreviewGains) -> _BlockResponse:
+    """The preview law (Eq. 2.12) closed around the cart (Eq. 2.10) as s(k+1) = M s(k) + N w(k).
+
+    s(k) = [Σ_{i<k} (p(i) − p_ref(i)), x, ẋ, ẍ] and w(k) = [p_ref(k), Σ_j G_p(j) p_ref(k+j)]: with
+    e(k) = s_e + c·x − p_ref and u = −G_I e − G_x·x − feedforward, M = [[1, c], [−G_I B, A − B(G_I c + G_x)]]
+    and N = [[−1, 0], [G_I B, −B]]. Unrolled over a block, s(k) = M^k s(0) + Σ_{i<k} M^{k−1−i} N w(i):
+    a lower block-triangular matrix, so zero inputs past the end of a step leave its samples exact.
+    """
+    a, b, c = cart_table(g.zc, g.ts)
+    m = np.zeros((4, 4))
+    m[0, 0], m[0, 1:] = 1.0, c
+    m[1:, 0] = -g.gi * b
+    m[1:, 1:] = a - np.outer(b, g.gi * c + g.gx)
+    n_in = np.zeros((4, 2))
+    n_in[0, 0] = -1.0
+    n_in[1:, 0] = g.gi * b
+    n_in[1:, 1] = -b
+    powers = np.empty((_BLOCK + 1, 4, 4))
+    powers[0] = np.eye(4)
+    for k in range(_BLOCK):
+        powers[k + 1] = m @ powers[k]
+    impulse = powers[:-1] @ n_in  # M^j N, (B, 4, 2)
+    forced = np.zeros((_BLOCK + 1, 4, _BLOCK, 2))
+    for k in range(1, _BLOCK + 1):
+        forced[k, :, :k, :] = np.transpose(impulse[k - 1 :: -1], (1, 0, 2))
+    return _BlockResponse(free=powers.reshape(-1, 4), forced=forced.reshape((_BLOCK + 1) * 4, _BLOCK * 2))
+
+
 def track(p_ref: np.ndarray, num_samples: int, state: PreviewState, g: PreviewGains) -> CartTrack:
     """Run the preview law over ``num_samples`` samples and advance ``state`` in place.
 
     ``p_ref`` (num_samples + N, 2) is the ZMP reference from the first sample on: the law at
-    sample m previews p_ref[m+1 .. m+N]. The preview sum is one vectorised correlation; only the
-    cart recursion itself is a loop, over plain floats for speed.
+    sample m previews p_ref[m+1 .. m+N]. The preview sum is one vectorised correlation and the
+    recursion itself is unrolled into block matrices (:func:`_block_response`): two matrix products
+    for all blocks and a loop over the block boundaries instead of a Python loop per sample.
     """
     n_prev = g.horizon
     if p_ref.shape[0] < num_samples + n_prev:
         raise ValueError(f"p_ref has {p_ref.shape[0]} samples, the preview needs {num_samples + n_prev}")
     windows = np.lib.stride_tricks.sliding_window_view(p_ref[1 : num_samples + n_prev], n_prev, axis=0)
-    feedforward = windows @ g.gp  # (num_samples, 2)
-    ts = g.ts
-    h2, h3 = ts * ts / 2.0, ts**3 / 6.0
+    blocks = -(-num_samples // _BLOCK)
+    inputs = np.zeros((blocks * _BLOCK, 2, 2))  # sample, [p_ref, feedforward], axis; zero-padded
+    inputs[:num_samples, 0] = p_ref[:num_samples]
+    inputs[:num_samples, 1] = windows @ g.gp
+    block = _block_response(g)
+    # Every block's response to its own inputs from a zero state, all blocks in one product ...
+    per_block = inputs.reshape(blocks, 2 * _BLOCK, 2).transpose(1, 0, 2).reshape(2 * _BLOCK, 2 * blocks)
+    forced = (block.forced @ per_block).reshape(_BLOCK + 1, 4, blocks, 2)
+    # ... then only the block boundaries run in sequence: s(b+1) = M^B s(b) + forced end of block b ...
+    starts = np.empty((blocks, 4, 2))
+    s = np.vstack([state.error_sum[None], state.x])  # (4, 2)
+    jump = block.free[4 * _BLOCK :]  # M^B
+    ends = forced[_BLOCK]
+    for b in range(blocks):
+        starts[b] = s
+        s = jump @ s + ends[:, b]
+    # ... and each block's states are its start's free response plus its forced response.
+    free = (block.free @ starts.transpose(1, 0, 2).reshape(4, 2 * blocks)).reshape(_BLOCK + 1, 4, blocks, 2)
+    states = np.empty((blocks * _BLOCK + 1, 4, 2))
+    states[:-1] = (free[:-1] + forced[:-1]).transpose(2, 0, 1, 3).reshape(blocks * _BLOCK, 4, 2)
+    states[-1] = s  # the end of the last block (padded samples only follow it)
+    states = states[: num_samples + 1]
+    state.x = states[-1, 1:].copy()
+    state.error_sum = states[-1, 0].copy()
+    x = states[:-1]
     kz = g.zc / darwin.GRAVITY
-    gi = g.gi
-    g0, g1, g2 = (float(v) for v in g.gx)
-    (x0, y0), (x1, y1), (x2, y2) = state.x.tolist()
-    ex, ey = state.error_sum.tolist()
-    rows: list[list[float]] = [[]] * num_samples
-    ref = p_ref[:num_samples].tolist()
-    ff = feedforward.tolist()
-    for m in range(num_samples):
-        px = x0 - kz * x2
-        py = y0 - kz * y2
-        rows[m] = [x0, y0, x1, y1, x2, y2, px, py]
-        rx, ry = ref[m]
-        fx, fy = ff[m]
-        ex += px - rx
-        ey += py - ry
-        ux = -gi * ex - g0 * x0 - g1 * x1 - g2 * x2 - fx
-        uy = -gi * ey - g0 * y0 - g1 * y1 - g2 * y2 - fy
-        x0, x1, x2 = x0 + ts * x1 + h2 * x2 + h3 * ux, x1 + ts * x2 + h2 * ux, x2 + ts * ux
-        y0, y1, y2 = y0 + ts * y1 + h2 * y2 + h3 * uy, y1 + ts * y2 + h2 * uy, y2 + ts * uy
-    state.x = np.array([[x0, y0], [x1, y1], [x2, y2]])
-    state.error_sum = np.array([ex, ey])
-    out = np.array(rows, dtype=float).reshape(num_samples, 8)
-    return CartTrack(com=out[:, 0:2], com_vel=out[:, 2:4], com_acc=out[:, 4:6], zmp=out[:, 6:8])
+    return CartTrack(com=x[:, 1], com_vel=x[:, 2], com_acc=x[:, 3], zmp=x[:, 1] - kz * x[:, 3])
 
 
 def pad_reference(p_ref: np.ndarray, extra: int) -> np.ndarray:

@@ -16,11 +16,43 @@ continuous: x speed jumps by π/2 at the joins and the foot lifts and lands at c
 The ``"smooth"`` profile keeps the three parts but uses minimum-jerk shapes: σ(u) = 10u³ − 15u⁴ + 6u⁵
 and the height rises/falls with the same shape over α·T_SS, so speed and acceleration are zero
 at lift-off and touch-down.
+
+The ``"servo"`` profile keeps the thesis *path* (the same curve in space: vertical lift-off, the
+ellipse quarters, touch-down while still moving forward) but chooses *when* the foot is where from
+the servos' speed limit (issue 10): the joint path length λ = ∫ max_j |∂q_j/∂u| du of the swing leg
+along the curve (u the path parameter, q from the IK with the hip where it is at that sample) is
+walked with a smooth-trapezoid speed profile in time (:func:`trapezoid`). Re-timed this way the
+path is velocity-continuous (the joins' π/2 jumps are gone) and the fastest joint moves at
+λ/((1 − ramp)·T_SS) — the lowest peak the swing time allows — unless there is time to spare: then
+lift-off and touch-down are walked faster (up to :data:`TARGET_JOINT_SPEED`), because a soft,
+lagging servo under a sagging stance leg lets a slowly lifted foot drag (the "smooth" path, lifted
+at the same planned speeds, scuffs and falls in simulation). The walker checks the result against
+:data:`MAX_JOINT_SPEED` and reports, per joint, what still exceeds it.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
+
+from tuner import darwin
+
+PROFILES = ("thesis", "smooth", "servo")
+"""The swing profiles, in the order the UI lists them."""
+SPEED_FRACTION = 0.9
+"""Share of the MX-28 no-load speed a planned joint may use (the deploy path refuses more)."""
+MAX_JOINT_SPEED = SPEED_FRACTION * darwin.NO_LOAD_SPEED
+"""The planned joint speed bound of the ``"servo"`` profile; rad/s."""
+TARGET_JOINT_SPEED = 0.95 * MAX_JOINT_SPEED
+"""What the ``"servo"`` timing aims lift-off and touch-down at (the last 5 % of the bound are left for
+the hip's own motion under the swing leg); rad/s."""
+MAX_BOOST = 16.0
+"""Lift-off and touch-down move at most this many times faster than midswing."""
+RAMP = 0.05
+"""Share of single support the ``"servo"`` timing spends speeding up (and again slowing down)."""
+_ITERATIONS = 2
+"""Re-timings: the IK's hip position depends on the time a path point is reached."""
 
 
 def _minimum_jerk(u: np.ndarray) -> np.ndarray:
@@ -32,7 +64,7 @@ def phase(u: np.ndarray, alpha: float, profile: str) -> tuple[np.ndarray, np.nda
     u = np.clip(np.asarray(u, dtype=float), 0.0, 1.0)
     initial = u < alpha
     terminal = u > 1.0 - alpha
-    if profile == "thesis":
+    if profile in ("thesis", "servo"):  # "servo" re-times the thesis path (servo_progress)
         w = np.pi / (2.0 * alpha)
         sigma = np.where(initial, alpha * (1.0 - np.cos(w * u)), u)
         sigma = np.where(terminal, 1.0 - alpha * (1.0 - np.sin(w * (u - 1.0 + alpha))), sigma)
@@ -43,31 +75,110 @@ def phase(u: np.ndarray, alpha: float, profile: str) -> tuple[np.ndarray, np.nda
         height = np.where(initial, _minimum_jerk(u / alpha), 1.0)
         height = np.where(terminal, _minimum_jerk((1.0 - u) / alpha), height)
     else:
-        raise ValueError(f"unknown swing profile {profile!r}; use 'thesis' or 'smooth'")
+        raise ValueError(f"unknown swing profile {profile!r}; use one of {', '.join(PROFILES)}")
     # Where initial and terminal overlap (α = 0.5 exactly at u = 0.5) both give the same value.
     return sigma, np.clip(height, 0.0, 1.0)
 
 
-def swing_path(
-    num_samples: int,
-    lift: int,
-    land: int,
-    foot_ref: np.ndarray,
-    stride: np.ndarray,
-    clearance: float,
-    alpha: float,
-    profile: str,
-) -> np.ndarray:
-    """p_swing (num_samples, 3) in the F frame for a step that swings from sample ``lift`` to ``land``.
+def progress(num_samples: int, lift: int, land: int, timing: np.ndarray | None = None) -> np.ndarray:
+    """The path parameter u (num_samples,) of a step that swings from sample ``lift`` to ``land``.
 
-    At ``lift`` the ankle is still at f_ref on the ground; at ``land`` it has arrived at f_ref + S
-    (Eq. 2.30–2.32) and stays there to the end of the step. Heights are of the ankle above the
-    stance ankle's (the floor); m.
+    0 up to ``lift`` (the ankle still at f_ref on the ground), 1 from ``land`` on (it has arrived at
+    f_ref + S, Eq. 2.30–2.32), linear in time between, or ``timing`` (land − lift + 1,) at the
+    samples lift..land (from :func:`servo_progress`).
     """
     m = np.arange(num_samples)
-    span = max(land - lift, 1)
-    sigma, height = phase((m - lift) / span, alpha, profile)
-    path = np.empty((num_samples, 3))
-    path[:, :2] = foot_ref + sigma[:, None] * stride
-    path[:, 2] = clearance * height
-    return path
+    if timing is None:
+        return (m - lift) / max(land - lift, 1)
+    return np.interp(m, np.arange(lift, lift + timing.shape[0]), timing)
+
+
+def path(
+    u: np.ndarray, foot_ref: np.ndarray, stride: np.ndarray, clearance: float, alpha: float, profile: str
+) -> np.ndarray:
+    """p_swing (n, 3) in the F frame at path parameters ``u`` (n,): f_ref + σ·S + c_g·h·k̂.
+
+    ``foot_ref`` and ``stride`` are (2,) or one per sample (n, 2); heights are of the ankle above
+    the stance ankle's (the floor); m.
+    """
+    sigma, height = phase(u, alpha, profile)
+    out = np.empty((sigma.shape[0], 3))
+    out[:, :2] = foot_ref + sigma[:, None] * stride
+    out[:, 2] = clearance * height
+    return out
+
+
+def trapezoid(tau: np.ndarray, ramp: float = RAMP) -> np.ndarray:
+    """A 0 → 1 progress over τ ∈ [0, 1] whose speed ramps up over ``ramp``, holds, and ramps down.
+
+    The ramps are smoothsteps (speed 3x² − 2x³), so speed and acceleration start and end at zero;
+    the held speed is 1/(1 − ramp) (min-jerk peaks at 1.875).
+    """
+    tau = np.clip(np.asarray(tau, dtype=float), 0.0, 1.0)
+    top = 1.0 / (1.0 - ramp)
+
+    def up(x: np.ndarray) -> np.ndarray:  # ∫ smoothstep speed from 0 to x, in units of ramp
+        return ramp * top * x * x * x * (1.0 - 0.5 * x)
+
+    middle = top * (0.5 * ramp + tau - ramp)
+    out = np.where(tau < ramp, up(tau / ramp), middle)
+    return np.where(tau > 1.0 - ramp, 1.0 - up((1.0 - tau) / ramp), out)
+
+
+def _midswing_share(u: np.ndarray, alpha: float) -> np.ndarray:
+    """0 over lift-off and touch-down, 1 in midswing, blended by smoothsteps around u = α and 1 − α."""
+
+    def smoothstep(x: np.ndarray) -> np.ndarray:
+        x = np.clip(x, 0.0, 1.0)
+        return x * x * (3.0 - 2.0 * x)
+
+    return np.minimum(smoothstep((u - 0.5 * alpha) / alpha), smoothstep((1.0 - 0.5 * alpha - u) / alpha))
+
+
+def servo_progress(
+    num: int,
+    joint_angles: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    budget: float | None = None,
+    alpha: float = 0.25,
+    ramp: float = RAMP,
+) -> np.ndarray:
+    """Path parameter u at the ``num`` + 1 samples of single support (0 at lift, 1 at touch-down).
+
+    ``joint_angles(u, k)`` returns the swing leg's joint angles (len(u), j) for path parameters u
+    with the hip as it is at single-support sample k (int array). The path is re-timed so that the
+    joint path length λ(u) (max-norm over the joints) follows :func:`trapezoid` in time; the sample
+    a path point is reached at (and so the hip it is solved with) comes from the previous timing.
+
+    ``budget`` (rad) is the joint path length the single support allows at the target speed
+    (:data:`TARGET_JOINT_SPEED` × T_SS). With time to spare, lift-off and touch-down (the first and
+    last α of the path) are walked up to :data:`MAX_BOOST` × faster than midswing, at most at the
+    target speed: the foot clears the floor early (a soft, lagging servo lifts later than planned)
+    and hovers at c_g in midswing. Without spare time every part moves at the same, lowest speed.
+    """
+    if num < 2:
+        return np.linspace(0.0, 1.0, num + 1)
+    grid = np.linspace(0.0, 1.0, 2 * num + 1)
+    du = 0.5 / num
+    samples = np.arange(num + 1)
+    goal = trapezoid(samples / num, ramp)
+    mid = _midswing_share(grid, alpha)
+    u = goal  # first timing: the trapezoid in u itself
+    for _ in range(_ITERATIONS):
+        at = np.rint(np.interp(grid, u, samples)).astype(int)
+        ends = np.clip(np.concatenate([grid - 0.5 * du, grid + 0.5 * du]), 0.0, 1.0)
+        q = joint_angles(ends, np.concatenate([at, at]))  # both ends with the same hip
+        rate = np.abs(q[grid.size :] - q[: grid.size]).max(axis=1) / np.maximum(
+            ends[grid.size :] - ends[: grid.size], 1e-12
+        )
+        total, in_mid = np.trapezoid(rate, grid), np.trapezoid(rate * mid, grid)
+        if total <= 1e-12:  # the path does not move the joints: any timing will do
+            return goal
+        boost = 1.0
+        if budget is not None and in_mid > 1e-12:
+            # Peak speed ∝ boost·Λ_w with Λ_w = (total − in_mid)/boost + in_mid: solve peak = target.
+            boost = float(np.clip((budget * (1.0 - ramp) - total + in_mid) / in_mid, 1.0, MAX_BOOST))
+        weighted = rate * (1.0 / boost + (1.0 - 1.0 / boost) * mid)
+        length = np.concatenate([[0.0], np.cumsum(0.5 * (weighted[1:] + weighted[:-1]) * np.diff(grid))])
+        u = np.interp(goal * length[-1], length, grid)
+        u[0], u[-1] = 0.0, 1.0
+    return u
