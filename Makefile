@@ -1,20 +1,27 @@
 # Two commands do all the set-up on a fresh machine (see README):
-#   make serve   creates .venv, installs the tuner, runs the browser tuner on 127.0.0.1:8080
-#   make test    the same install plus the test extras and Chromium, then the whole test suite
+#   make serve   creates .venv, installs the tuner with everything it runs on ([all]), serves it on 127.0.0.1:8080
+#   make test    the same plus the test tools ([all,test], versions pinned by constraints.txt) and Chromium,
+#                then lint and the whole test suite
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
-STAMP  := $(VENV)/.installed
 
-.PHONY: serve test lint browser bench
+.PHONY: serve test lint browser bench constraints
 
-$(STAMP): pyproject.toml
+$(BIN)/python:
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip
-	$(BIN)/pip install --quiet -e '.[test]'
+
+# One stamp per set of extras: `make serve` never installs the test tools.
+$(VENV)/.installed-all: pyproject.toml | $(BIN)/python
+	$(BIN)/pip install --quiet -e '.[all]'
 	touch $@
 
-serve: $(STAMP)
+$(VENV)/.installed-test: pyproject.toml constraints.txt | $(BIN)/python
+	$(BIN)/pip install --quiet -c constraints.txt -e '.[all,test]'
+	touch $@ $(VENV)/.installed-all
+
+serve: $(VENV)/.installed-all
 	$(BIN)/gait-tuner serve
 
 # Chromium for the real-browser tests (Debian package; never `playwright install`).
@@ -25,13 +32,17 @@ browser:
 	  else echo "note: Chromium missing and not root: browser tests will be skipped"; fi; \
 	fi
 
-lint: $(STAMP)
+lint: $(VENV)/.installed-test
 	$(BIN)/ruff check tuner tests benchmarks tools
 	$(BIN)/ruff format --check tuner tests benchmarks tools
 	$(BIN)/mypy
 
-test: $(STAMP) browser lint
+test: $(VENV)/.installed-test browser lint
 	MUJOCO_GL=egl $(BIN)/python -m pytest -q
 
-bench: $(STAMP)
+bench: $(VENV)/.installed-all
 	for b in benchmarks/bench_*.py; do echo "== $$b"; MUJOCO_GL=egl $(BIN)/python $$b || exit 1; done
+
+# Re-pin constraints.txt from the current .venv (after raising a bound in pyproject.toml and testing).
+constraints: $(VENV)/.installed-test
+	$(BIN)/pip freeze --exclude-editable --exclude darwin-gait-tuner | sort -f > constraints.txt

@@ -143,7 +143,7 @@ def blueprint() -> rrb.Blueprint:
             ),
             column_shares=[3, 2],
         ),
-        rrb.TimePanel(timeline="sim_time", expanded=True),
+        rrb.TimePanel(timeline="sim_time", state="expanded"),
         collapse_panels=False,
     )
 
