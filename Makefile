@@ -45,4 +45,5 @@ bench: $(VENV)/.installed-all
 
 # Re-pin constraints.txt from the current .venv (after raising a bound in pyproject.toml and testing).
 constraints: $(VENV)/.installed-test
-	$(BIN)/pip freeze --exclude-editable --exclude darwin-gait-tuner | sort -f > constraints.txt
+	{ echo "# Versions CI installs (make test: pip install -c constraints.txt -e '.[all,test]'); re-pin: make constraints"; \
+	  $(BIN)/pip freeze --all --exclude-editable --exclude darwin-gait-tuner --exclude pip | sort -f; } > constraints.txt
