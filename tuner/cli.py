@@ -1,31 +1,92 @@
-"""``gait-tuner serve | plan | simulate | deploy | emulate | review``.
+"""gait-tuner serve | plan | simulate | deploy | emulate | review: the DARwIn-OP gait tuner.
 
 Heavy modules are imported inside each command so that ``deploy`` and ``emulate`` run with only
-numpy and pyserial (the robot's onboard PC) and ``--help`` is instant. A :class:`TunerError` is
-printed as one clear line with exit code 2, never as a traceback.
+numpy and pyserial (the robot's onboard PC, the core install) and ``--help`` is instant. A
+:class:`TunerError` (or an OSError, or a missing optional dependency) is printed as one clear line
+with exit code 2, never as a traceback.
+
+Conventions: results go to stdout (plain text, or JSON with ``--json``); diagnostics go to stderr
+through :mod:`logging` (``-v`` more, ``-q`` only warnings and errors); ``-`` names stdin or stdout
+wherever a file is read or written; SIGTERM ends any command like Ctrl-C does (exit 143).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
+import logging
+import os
+import signal
 import socket
 import sys
-import tomllib
+import tempfile
+import threading
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import IO, Any
 
+import tuner
 from tuner.errors import FileFormatError, TunerError
+
+log = logging.getLogger("tuner")
+
+STDIO = Path("-")
+"""The path that names stdin (where a file is read) or stdout (where one is written)."""
 
 # Short flags for the parameters people type most (the rest use the field name).
 _ALIASES = {"stride_length": "--stride", "stride_width": "--width", "step_period": "--period"}
+
+# The optional dependencies and the extra that brings each (pyproject.toml).
+_EXTRAS = {
+    "scipy": "sim",
+    "mujoco": "sim",
+    "rerun": "sim",
+    "pyarrow": "sim",
+    "tqdm": "sim",
+    "viser": "ui",
+    "trimesh": "ui",
+}
+
+
+class _StderrHandler(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time of each record (pytest swaps it per test)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+
+    @property  # type: ignore[override]
+    def stream(self) -> IO[str]:
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value: IO[str]) -> None:
+        pass
+
+
+class _Formatter(logging.Formatter):
+    """``message`` for information, ``warning: message`` / ``error: message`` above it."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        text = super().format(record)
+        return text if record.levelno < logging.WARNING else f"{record.levelname.lower()}: {text}"
+
+
+def _configure_logging(verbosity: int) -> None:
+    if not any(isinstance(h, _StderrHandler) for h in log.handlers):
+        handler = _StderrHandler()
+        handler.setFormatter(_Formatter("%(message)s"))
+        log.addHandler(handler)
+        log.propagate = False
+    log.setLevel({-1: logging.WARNING, 0: logging.INFO}.get(verbosity, logging.DEBUG))
 
 
 def _add_param_flags(parser: argparse.ArgumentParser) -> None:
     from tuner.gait import GaitParams
 
     group = parser.add_argument_group("gait parameters (SI units, angles in rad)")
-    group.add_argument("--params", type=Path, help="a TOML file of GaitParams fields")
+    group.add_argument("--params", type=Path, help="a TOML file of GaitParams fields ('-': stdin)")
     group.add_argument(
         "--thesis",
         action="store_true",
@@ -48,19 +109,43 @@ def _add_param_flags(parser: argparse.ArgumentParser) -> None:
         )
 
 
+def _read_input(path: Path) -> bytes:
+    """The bytes of ``path``, or of stdin for ``-`` (refused from a terminal: it would wait forever)."""
+    if path != STDIO:
+        return path.read_bytes()
+    if sys.stdin is None or sys.stdin.isatty():
+        raise TunerError("'-' reads from stdin, which is a terminal here: pipe a file in or name it")
+    return sys.stdin.buffer.read()
+
+
 def params_from_args(args: argparse.Namespace):
     """GaitParams: the defaults (or ``--thesis``), then ``--params file.toml``, then the flags."""
     from tuner.gait import GaitParams
-    from tuner.gait.params import THESIS_BEST_TRIAL
+    from tuner.gait.params import THESIS_BEST_TRIAL, read_toml
 
     values: dict[str, object] = dict(THESIS_BEST_TRIAL) if args.thesis else {}
     if args.params is not None:
+        source = "stdin" if args.params == STDIO else str(args.params)
         try:
-            values.update(tomllib.loads(args.params.read_text()))
-        except (OSError, tomllib.TOMLDecodeError) as exc:
-            raise FileFormatError(f"cannot read parameters from {args.params}: {exc}") from exc
+            data = _read_input(args.params)
+        except OSError as exc:
+            raise FileFormatError(f"cannot read parameters from {source}: {exc.strerror or exc}") from exc
+        values.update(read_toml(data, source))
     values.update({k[2:]: v for k, v in vars(args).items() if k.startswith("p_") and v is not None})
     return GaitParams.from_dict(values)
+
+
+@contextlib.contextmanager
+def _spooled_stdin(path: Path, suffix: str) -> Iterator[Path]:
+    """``path`` itself, or for ``-`` a temporary copy of stdin (the loaders take a file name)."""
+    if path != STDIO:
+        yield path
+        return
+    data = _read_input(path)
+    with tempfile.TemporaryDirectory(prefix="gait-tuner-") as folder:
+        copy = Path(folder) / f"stdin{suffix}"
+        copy.write_bytes(data)
+        yield copy
 
 
 def _gait_from_args(args: argparse.Namespace):
@@ -74,45 +159,131 @@ def _gait_from_args(args: argparse.Namespace):
                 f"{args.gait} is simulated as saved; parameter flags {flags} would be "
                 "ignored: give either a gait file or parameters"
             )
-        return Gait.load(args.gait)
+        with _spooled_stdin(args.gait, ".npz") as path:
+            try:
+                return Gait.load(path)
+            except FileFormatError as exc:
+                if args.gait != STDIO:
+                    raise
+                raise FileFormatError(str(exc).replace(str(path), "stdin")) from exc
     return plan(params_from_args(args))
 
 
+def _write_output(path: Path, save: Callable[[Path], None], *, binary: bool) -> None:
+    """``save(path)``; for ``-`` save to a temporary file and copy it to stdout."""
+    if path != STDIO:
+        save(path)
+        log.info("saved %s", path)
+        return
+    if binary and sys.stdout.isatty():
+        raise TunerError("-o - writes a binary .npz to stdout, which is a terminal here: redirect it")
+    with tempfile.TemporaryDirectory(prefix="gait-tuner-") as folder:
+        copy = Path(folder) / "out"
+        save(copy)
+        sys.stdout.flush()
+        sys.stdout.buffer.write(copy.read_bytes())
+        sys.stdout.buffer.flush()
+
+
+def _stdout_users(args: argparse.Namespace) -> list[str]:
+    users = [flag for flag in ("output", "save_params") if getattr(args, flag, None) == STDIO]
+    return [f"--{u.replace('_', '-')} -" for u in users] + ["--json"] * bool(getattr(args, "json", False))
+
+
+def _report_stream(args: argparse.Namespace) -> IO[str]:
+    """stdout for the report, unless a file goes there (then the report goes to stderr)."""
+    users = _stdout_users(args)
+    if len(users) > 1:
+        raise TunerError(f"{' and '.join(users)} would all write to stdout: name a file for all but one")
+    return sys.stderr if users and users[0] != "--json" else sys.stdout
+
+
+def _gait_report(gait) -> dict[str, Any]:
+    return {
+        "steps": gait.num_steps,
+        "duration": gait.duration,
+        "speed": gait.speed,
+        "reach_margin": gait.reach_margin,
+        "buildable": not gait.violations,
+        "violations": [dataclasses.asdict(v) for v in gait.violations],
+        "params": gait.params.to_dict(),
+    }
+
+
+def _print_json(report: dict[str, Any]) -> None:
+    json.dump(report, sys.stdout, indent=2, allow_nan=False)
+    print()
+
+
 def _cmd_plan(args: argparse.Namespace) -> int:
+    out = _report_stream(args)
     gait = _gait_from_args(args)
-    print(gait.summary())
+    if args.save_params is not None:
+        text = gait.params.to_toml()
+        _write_output(args.save_params, lambda p: _write_text(p, text), binary=False)
     if args.output is not None:
-        gait.save(args.output)
-        print(f"saved {args.output}")
+        _write_output(args.output, gait.save, binary=True)
+    if args.json:
+        _print_json({"gait": _gait_report(gait)})
+    else:
+        print(gait.summary(), file=out)
     return 0
 
 
-def _cmd_simulate(args: argparse.Namespace) -> int:
-    from tuner.sim import evaluate_robustness, simulate
+def _write_text(path: Path, text: str) -> None:
+    from tuner.files import write_atomically
 
+    write_atomically(path, lambda fh: fh.write(text.encode()))
+
+
+def _robustness(gait, nominal):
+    """The perturbation set, with a progress bar that only draws on a terminal."""
+    from tqdm import tqdm
+
+    from tuner.sim import evaluate_robustness, perturbation_set
+
+    runs = len(perturbation_set()) - 1
+    with tqdm(
+        total=runs,
+        desc="perturbation set",
+        unit="run",
+        file=sys.stderr,
+        disable=not sys.stderr.isatty() or log.level > logging.INFO,
+        leave=False,
+    ) as bar:
+        return evaluate_robustness(gait, nominal=nominal, on_run=lambda: bar.update())
+
+
+def _cmd_simulate(args: argparse.Namespace) -> int:
+    from tuner.sim import simulate
+
+    out = _report_stream(args)
     gait = _gait_from_args(args)
+    log.debug("simulating %d samples", gait.t.shape[0])
     result = simulate(gait)
-    report = {"verdict": result.verdict.to_dict()}
+    report: dict[str, Any] = {"verdict": result.verdict.to_dict()}
     if args.robust:
-        robustness = evaluate_robustness(gait, nominal=result)
+        robustness = _robustness(gait, result)
         report["robustness"] = robustness.to_dict()
     if args.output is not None:
-        gait.save(args.output, verdict=result.verdict.to_dict(), robustness=report.get("robustness"))
+        _write_output(
+            args.output,
+            lambda p: gait.save(p, verdict=result.verdict.to_dict(), robustness=report.get("robustness")),
+            binary=True,
+        )
     if args.record is not None:
         from tuner.recording import Recording
 
         with Recording(args.record) as rec:
             rec.log_trial(result, robustness=report.get("robustness"))
+        log.info("recorded %s", args.record)
     if args.json:
-        json.dump(report, sys.stdout, indent=2)
-        print()
+        _print_json({"gait": _gait_report(gait), **report})
     else:
-        print(gait.summary())
-        print(result.verdict.describe())
+        print(gait.summary(), file=out)
+        print(result.verdict.describe(), file=out)
         if args.robust:
-            print(robustness.describe())
-        if args.output is not None:
-            print(f"saved {args.output} with its verdict")
+            print(robustness.describe(), file=out)
     return 0 if result.verdict.walked else 1
 
 
@@ -129,7 +300,7 @@ def _check_host(host: str) -> None:
 def tcp_port(text: str) -> int:
     port = int(text)
     if not 0 <= port <= 65535:
-        raise argparse.ArgumentTypeError(f"{port} is not a TCP port (0..65535)")
+        raise argparse.ArgumentTypeError(f"{text[:12]}{'…' * (len(text) > 12)} is not a TCP port (0..65535)")
     return port
 
 
@@ -138,10 +309,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
     from tuner.ui.app import serve
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(
-            f"WARNING: serving on {args.host}: anyone who can reach this machine can move the robot.",
-            file=sys.stderr,
-        )
+        log.warning("serving on %s: anyone who can reach this machine can move the robot.", args.host)
     serve(
         host=args.host,
         port=args.port,
@@ -154,9 +322,14 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 def _cmd_deploy(args: argparse.Namespace) -> int:
     from tuner.robot.deploy import default_log_path, deploy_cli
 
-    log = None if args.no_log else args.log or default_log_path(args.gait)
+    log_path = None if args.no_log else args.log or default_log_path(args.gait)
     return deploy_cli(
-        gait_path=args.gait, port=args.port, offsets=args.offsets, yes=args.yes, force=args.force, log=log
+        gait_path=args.gait,
+        port=args.port,
+        offsets=args.offsets,
+        yes=args.yes,
+        force=args.force,
+        log=log_path,
     )
 
 
@@ -167,9 +340,15 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_review(args: argparse.Namespace) -> int:
-    from tuner.recording import review
+    from tuner.recording import _find_recording, review
 
-    return review(args.file, sessions_dir=args.sessions)
+    if not args.json:
+        return review(args.file, sessions_dir=args.sessions)
+    path = _find_recording(args.file, args.sessions)
+    with contextlib.redirect_stdout(sys.stderr):  # the viewer's instructions are diagnostics here
+        code = review(path, sessions_dir=args.sessions)
+    _print_json({"recording": str(path), "bytes": path.stat().st_size})
+    return code
 
 
 def _emulator_fault_help() -> str:
@@ -182,10 +361,19 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The CLI. Only ``plan`` and ``simulate`` get the GaitParams flags (and the scipy import they
     need), and only ``emulate`` the emulator's help, so each command imports just what it uses."""
     param_flags = command in ("plan", "simulate")
+    common = argparse.ArgumentParser(add_help=False)
+    talk = common.add_mutually_exclusive_group()
+    talk.add_argument("-v", "--verbose", action="count", default=0, help="say more on stderr (-vv: debug)")
+    talk.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors on stderr")
+
     parser = argparse.ArgumentParser(prog="gait-tuner", description=__doc__.split("\n")[0])
+    parser.add_argument("--version", action="version", version=f"%(prog)s {tuner.__version__}")
     sub = parser.add_subparsers(dest="command")
 
-    p = sub.add_parser("serve", help="the browser tuner (default)")
+    def command_parser(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        return sub.add_parser(name, parents=[common], **kwargs)
+
+    p = command_parser("serve", help="the browser tuner (default)")
     p.add_argument("--host", default="127.0.0.1", help="interface to bind (default 127.0.0.1)")
     p.add_argument("--port", type=tcp_port, default=8080)
     p.add_argument("--gaits", type=Path, default=Path("gaits"), help="folder of accepted gaits")
@@ -194,41 +382,50 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--no-record", action="store_true", help="do not record the session")
     p.set_defaults(func=_cmd_serve)
 
-    p = sub.add_parser("plan", help="plan a gait and print its summary")
+    p = command_parser("plan", help="plan a gait and print its summary")
     if param_flags:
         _add_param_flags(p)
-    p.add_argument("-o", "--output", type=Path, help="save the gait as .npz")
+    p.add_argument("-o", "--output", type=Path, help="save the gait as .npz ('-': stdout)")
+    p.add_argument(
+        "--save-params", type=Path, metavar="P.TOML", help="save the parameters as TOML ('-': stdout)"
+    )
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=_cmd_plan, gait=None)
 
-    p = sub.add_parser("simulate", help="simulate a gait in MuJoCo and print the verdict")
-    p.add_argument("gait", type=Path, nargs="?", help="a saved gait (.npz); else plan from the flags")
+    p = command_parser("simulate", help="simulate a gait in MuJoCo and print the verdict")
+    p.add_argument(
+        "gait", type=Path, nargs="?", help="a saved gait (.npz; '-': stdin); else plan from the flags"
+    )
     if param_flags:
         _add_param_flags(p)
-    p.add_argument("--json", action="store_true", help="print the verdict and metrics as JSON")
+    p.add_argument("--json", action="store_true", help="print the gait summary, verdict and metrics as JSON")
     p.add_argument("--robust", action="store_true", help="also run the perturbation set")
     p.add_argument("--record", type=Path, help="record the trial to this .rrd file")
     p.add_argument(
-        "-o", "--output", type=Path, help="save the gait with its simulated verdict (what deploy needs)"
+        "-o",
+        "--output",
+        type=Path,
+        help="save the gait with its simulated verdict (what deploy needs; '-': stdout)",
     )
     p.set_defaults(func=_cmd_simulate)
 
-    p = sub.add_parser("deploy", help="stream a saved gait to a DARwIn-OP over serial")
+    p = command_parser("deploy", help="stream a saved gait to a DARwIn-OP over serial")
     p.add_argument("gait", type=Path, help="a saved gait (.npz) with its simulated verdict")
     p.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
     p.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
     p.add_argument("--force", action="store_true", help="deploy even if the simulated verdict is a fall")
-    logging = p.add_mutually_exclusive_group()
-    logging.add_argument(
+    keep = p.add_mutually_exclusive_group()
+    keep.add_argument(
         "--log",
         type=Path,
         help="save every goal sent and every reading here (.npz; default: "
         "deploy-logs/<gait>-<YYYYmmdd-HHMMSS>.npz next to the gait), also after a fault or Ctrl-C",
     )
-    logging.add_argument("--no-log", action="store_true", help="keep no deployment log")
+    keep.add_argument("--no-log", action="store_true", help="keep no deployment log")
     p.set_defaults(func=_cmd_deploy)
 
-    p = sub.add_parser(
+    p = command_parser(
         "emulate",
         help="a fake CM-730 + 20 MX-28 on a pseudo-terminal",
         epilog=_emulator_fault_help() if command == "emulate" else None,
@@ -238,27 +435,109 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--fault", action="append", default=[], help="inject a fault (grammar below)")
     p.set_defaults(func=_cmd_emulate)
 
-    p = sub.add_parser("review", help="open a session recording in the rerun viewer")
+    p = command_parser("review", help="open a session recording in the rerun viewer")
     p.add_argument("file", type=Path, nargs="?", help="a .rrd file (default: the newest session)")
     p.add_argument("--sessions", type=Path, default=Path("sessions"))
+    p.add_argument("--json", action="store_true", help="print which recording was opened as JSON")
     p.set_defaults(func=_cmd_review)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
-    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help")):
-        argv = ["serve", *argv]
-    # deploy / emulate must run on the robot's PC with only numpy + pyserial: no gait import there.
-    parser = build_parser(argv[0])
-    args = parser.parse_args(argv)
+def _join_negative_values(argv: list[str]) -> list[str]:
+    """``--stride -inf`` → ``--stride=-inf``: argparse takes a value starting with '-' for a flag
+    unless it looks like a plain negative number, so ``-inf``, ``-1e400`` or ``-nan`` would be
+    refused as "expected one argument" while ``--stride=-inf`` is parsed (and then range-checked)."""
+    joined: list[str] = []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if (
+            token.startswith("--")
+            and "=" not in token
+            and i + 1 < len(argv)
+            and _is_negative_number(argv[i + 1])
+        ):
+            joined.append(f"{token}={argv[i + 1]}")
+            i += 2
+        else:
+            joined.append(token)
+            i += 1
+    return joined
+
+
+def _is_negative_number(text: str) -> bool:
+    if not text.startswith("-") or text.startswith("--"):
+        return False
     try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _describe(exc: BaseException) -> str:
+    """One line for a person: an OSError as "path: reason", a missing extra as what to install."""
+    if isinstance(exc, ModuleNotFoundError):
+        root = (exc.name or "").split(".")[0]
+        extra = _EXTRAS.get(root, "all")
+        return f"{root} is not installed; this command needs: pip install 'darwin-gait-tuner[{extra}]'"
+    if isinstance(exc, OSError) and exc.strerror and exc.filename is not None:
+        return f"{exc.filename}: {exc.strerror}"
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the main thread is so that it unwinds like Ctrl-C (robot stopped,
+    workers closed, recording closed whole)."""
+
+
+def _on_sigterm(_signum: int, _frame: object) -> None:
+    raise _Terminated
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version")):
+        argv = ["serve", *argv]
+    argv = _join_negative_values(argv)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main_thread else None
+    _configure_logging(0)
+    try:
+        try:
+            # deploy / emulate must run on the robot's PC with only numpy + pyserial: no gait import there.
+            parser = build_parser(argv[0])
+            args = parser.parse_args(argv)
+        except SystemExit as exc:  # --help, --version, or a usage error (argparse printed it)
+            return exc.code if isinstance(exc.code, int) else 2
+        _configure_logging(-1 if args.quiet else args.verbose)
+        if args.command is None:
+            parser.print_help()
+            return 2
         return args.func(args)
-    except (TunerError, OSError) as exc:  # OSError: an output folder that does not exist, a full disk
-        print(f"error: {exc}", file=sys.stderr)
+    except (TunerError, OSError, ModuleNotFoundError, OverflowError, RecursionError) as exc:
+        # OSError: an output folder that does not exist, a full disk; OverflowError/RecursionError:
+        # a value too large or nested too deep that a check upstream of the one line missed.
+        if isinstance(exc, BrokenPipeError):  # `gait-tuner plan --json | head -1`: not an error
+            _silence_stdout()
+            return 1
+        log.error("%s", _describe(exc))
+        log.debug("details", exc_info=exc)
         return 2
+    except _Terminated:
+        return 128 + signal.SIGTERM
     except KeyboardInterrupt:
         return 130
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _silence_stdout() -> None:
+    """After a broken pipe, point stdout at /dev/null so the interpreter's final flush is quiet."""
+    with contextlib.suppress(OSError, ValueError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
 
 
 if __name__ == "__main__":

@@ -15,12 +15,16 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import BinaryIO
 
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+"""What ``np.load`` looks for at offset 0 (a local file header, or the end record of an empty zip)."""
+
 
 def write_atomically(path: Path | str, write: Callable[[BinaryIO], None]) -> None:
     """Call ``write(fh)`` on a fresh temporary file next to ``path``, fsync it, rename it to ``path``.
 
     The temporary name is unique per call (``.<name>.<uuid>.tmp``, created exclusively, with the
     usual umask permissions), so concurrent writers never share one; it is removed if anything fails.
+    An OSError names ``path``, the file the caller asked for, not the hidden temporary.
     """
     path = Path(path)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex}.tmp")
@@ -30,15 +34,33 @@ def write_atomically(path: Path | str, write: Callable[[BinaryIO], None]) -> Non
             fh.flush()
             os.fsync(fh.fileno())
         os.replace(tmp, path)
+    except OSError as exc:
+        if exc.errno is None:
+            raise OSError(f"cannot write {path}: {exc}") from exc
+        raise OSError(exc.errno, exc.strerror, str(path)) from exc
     finally:
         tmp.unlink(missing_ok=True)
 
 
-def is_npz(path: Path | str) -> bool:
-    """True if ``path`` is a zip archive (what ``np.savez`` writes); OSError if it cannot be opened.
+def npz_problem(path: Path | str) -> str | None:
+    """None if ``path`` is a zip archive ``np.load`` opens as an .npz, else what it is instead (for an
+    error message); OSError if it cannot be opened.
 
-    Checked before ``np.load`` because numpy takes any non-zip file for a pickle and would report a
-    text file as "pickled (object) data".
+    Checked before ``np.load`` because numpy takes any file not starting with a zip header for a
+    pickle, and would report a text file, or a zip with data in front of it, as "pickled data".
     """
     with open(path, "rb") as fh:
-        return zipfile.is_zipfile(fh)
+        head = fh.read(4)
+        if not zipfile.is_zipfile(fh):
+            return "not an .npz archive" if head else "empty, not an .npz archive"
+        if head in _ZIP_MAGIC:
+            return None
+        with zipfile.ZipFile(fh) as archive:
+            infos = archive.infolist()
+        start = min((info.header_offset for info in infos), default=0)
+        return f"a zip archive with data in front of it (its first entry starts at byte {start}), not an .npz"
+
+
+def is_npz(path: Path | str) -> bool:
+    """True if ``path`` is an .npz archive ``np.load`` can open (see :func:`npz_problem`)."""
+    return npz_problem(path) is None

@@ -14,13 +14,15 @@ inputs from :func:`dataclasses.fields`; string fields carry ``"choices"`` instea
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import numbers
+import tomllib
 from dataclasses import dataclass, field
 from typing import Any
 
 from tuner import darwin
-from tuner.errors import ParameterError
+from tuner.errors import FileFormatError, ParameterError
 
 _DEG = math.pi / 180.0
 
@@ -174,15 +176,22 @@ class GaitParams:
     def __post_init__(self) -> None:
         # Store plain Python numbers (numpy scalars, TOML ints, UI floats like 20.0 for an int field),
         # so the parameters stay hashable, comparable and JSON-safe; anything else fails validate().
+        # An int too large for a float (a TOML or CLI 10**400) is left as it is for validate() to refuse.
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
             if f.metadata["range"] is None or isinstance(value, bool) or not isinstance(value, numbers.Real):
                 continue
+            try:
+                as_float = float(value)
+            except OverflowError:
+                continue
             if f.type in (int, "int"):
-                if float(value).is_integer():
-                    object.__setattr__(self, f.name, int(float(value)))
+                if isinstance(value, numbers.Integral):
+                    object.__setattr__(self, f.name, int(value))
+                elif as_float.is_integer():
+                    object.__setattr__(self, f.name, int(as_float))
             else:
-                object.__setattr__(self, f.name, float(value))
+                object.__setattr__(self, f.name, as_float)
         self.validate()
 
     def validate(self) -> None:
@@ -203,7 +212,7 @@ class GaitParams:
                 allowed = f"must be a number within [{lo:g}, {hi:g}] {f.metadata['unit']}".rstrip()
                 if isinstance(value, bool) or not isinstance(value, float):
                     raise ParameterError(f.name, value, allowed)
-            if not (math.isfinite(value) and lo <= value <= hi):
+            if not lo <= value <= hi:  # False for NaN and ±inf; exact for ints of any size
                 raise ParameterError(f.name, value, allowed)
 
     @classmethod
@@ -224,6 +233,24 @@ class GaitParams:
         return dataclasses.asdict(self)
 
     @classmethod
+    def from_toml(cls, data: bytes, source: str = "<toml>") -> GaitParams:
+        """Parameters from the bytes of a TOML file of field names (``--params``; the inverse of
+        :meth:`to_toml`); missing fields keep their defaults. See :func:`read_toml`."""
+        return cls.from_dict(read_toml(data, source))
+
+    def to_toml(self) -> str:
+        """Every field as a TOML file that :meth:`from_toml` reads back to equal parameters; each
+        line is preceded by the field's help (``plan --save-params``, the UI's export)."""
+        lines = ["# DARwIn-OP gait parameters (SI units, angles in rad): gait-tuner plan --params FILE"]
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            # repr() of a float is the shortest string that reads back to the same float, and a valid
+            # TOML float (1e-06, 0.1); the choices are plain ASCII, which json.dumps quotes as TOML does.
+            shown = json.dumps(value) if isinstance(value, str) else repr(value)
+            lines += ["", f"# {f.metadata['doc']}", f"{f.name} = {shown}"]
+        return "\n".join(lines) + "\n"
+
+    @classmethod
     def thesis_best_trial(cls) -> GaitParams:
         """The thesis' best trial (Table 4.2, test 15; DESIGN.md §3), hip yaw held at 0 and the ZMP
         timing rule (Eq. 3.47) — the controller exactly as printed, with the errata applied."""
@@ -233,6 +260,33 @@ class GaitParams:
     def speed(self) -> float:
         """Nominal walking speed S_x/(2T): the body moves half a stride per step; m/s."""
         return self.stride_length / (2.0 * self.step_period)
+
+
+def read_toml(data: bytes, source: str = "<toml>") -> dict[str, Any]:
+    """The mapping a TOML parameters file holds (not yet checked against the fields; the CLI lays it
+    over the defaults or ``--thesis`` before :meth:`GaitParams.from_dict`); ``source`` names the
+    file in errors.
+
+    UTF-8 with or without a byte-order mark. A file that is not UTF-8 text, not TOML, nested deeper
+    than Python's recursion limit, or holds an integer past Python's 4300-digit limit raises
+    :class:`FileFormatError`, one line naming ``source``.
+    """
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(
+            f"cannot read parameters from {source}: not UTF-8 text (byte {exc.start})"
+        ) from exc
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise FileFormatError(f"cannot read parameters from {source}: {exc}") from exc
+    except RecursionError as exc:
+        raise FileFormatError(f"cannot read parameters from {source}: nested too deeply") from exc
+    except ValueError as exc:  # tomllib's int() of more than 4300 digits
+        raise FileFormatError(
+            f"cannot read parameters from {source}: an integer of more than 4300 digits"
+        ) from exc
 
 
 THESIS_BEST_TRIAL: dict[str, Any] = {

@@ -133,12 +133,13 @@ def evaluate_robustness(
     variants: Sequence[ModelVariant] | None = None,
     workers: int | None = None,
     on_nominal: Callable[[SimResult], None] | None = None,
+    on_run: Callable[[], None] | None = None,
 ) -> RobustnessReport:
     """Simulate ``gait`` on every variant (default :func:`perturbation_set`), nominal (``variants[0]``) first.
 
     ``nominal`` reuses an already simulated nominal run; ``on_nominal`` is called with it before the
-    perturbed runs start. ``workers`` (default: every core) forked processes run the rest; with one
-    worker they run in this process.
+    perturbed runs start, and ``on_run`` after each perturbed run (the CLI's progress). ``workers``
+    (default: every core) forked processes run the rest; with one worker they run in this process.
     """
     variants = perturbation_set() if variants is None else tuple(variants)
     if not variants:
@@ -155,8 +156,14 @@ def evaluate_robustness(
     rest = variants[1:]
     jobs = [(gait, v, first.verdict.peak_torque_frac_planned) for v in rest]
     n_workers = min(workers or os.cpu_count() or 1, len(jobs))
+
+    def done(verdict: Verdict) -> Verdict:
+        if on_run is not None:
+            on_run()
+        return verdict
+
     if n_workers <= 1 or not gait.buildable:
-        others = [_verdict(j) for j in jobs]
+        others = [done(_verdict(j)) for j in jobs]
     else:
         # Load every variant's model here, once: the parent's cache outlives this call and the forked
         # workers inherit it, so repeated evaluations (the UI) pay only the fork (~15 ms).
@@ -164,5 +171,5 @@ def evaluate_robustness(
             robot_for(variant)
         context = multiprocessing.get_context("fork")
         with ProcessPoolExecutor(max_workers=n_workers, mp_context=context) as pool:
-            others = list(pool.map(_verdict, jobs))
+            others = [done(v) for v in pool.map(_verdict, jobs)]
     return RobustnessReport(variants=tuple(variants), verdicts=(first.verdict, *others))
