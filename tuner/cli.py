@@ -190,12 +190,15 @@ def _stdout_users(args: argparse.Namespace) -> list[str]:
     return [f"--{u.replace('_', '-')} -" for u in users] + ["--json"] * bool(getattr(args, "json", False))
 
 
-def _report_stream(args: argparse.Namespace) -> IO[str]:
-    """stdout for the report, unless a file goes there (then the report goes to stderr)."""
+def _reporter(args: argparse.Namespace) -> Callable[[str], None]:
+    """Where the plain-text report goes: stdout, unless a file goes there (``-o -``); then it is a
+    diagnostic on stderr, which ``-q`` silences."""
     users = _stdout_users(args)
     if len(users) > 1:
         raise TunerError(f"{' and '.join(users)} would all write to stdout: name a file for all but one")
-    return sys.stderr if users and users[0] != "--json" else sys.stdout
+    if users and users[0] != "--json":
+        return lambda text: log.info("%s", text)
+    return print
 
 
 def _gait_report(gait) -> dict[str, Any]:
@@ -216,7 +219,7 @@ def _print_json(report: dict[str, Any]) -> None:
 
 
 def _cmd_plan(args: argparse.Namespace) -> int:
-    out = _report_stream(args)
+    report_text = _reporter(args)
     gait = _gait_from_args(args)
     if args.save_params is not None:
         text = gait.params.to_toml()
@@ -226,7 +229,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     if args.json:
         _print_json({"gait": _gait_report(gait)})
     else:
-        print(gait.summary(), file=out)
+        report_text(gait.summary())
     return 0
 
 
@@ -257,7 +260,7 @@ def _robustness(gait, nominal):
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tuner.sim import simulate
 
-    out = _report_stream(args)
+    report_text = _reporter(args)
     gait = _gait_from_args(args)
     log.debug("simulating %d samples", gait.t.shape[0])
     result = simulate(gait)
@@ -280,10 +283,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.json:
         _print_json({"gait": _gait_report(gait), **report})
     else:
-        print(gait.summary(), file=out)
-        print(result.verdict.describe(), file=out)
+        report_text(gait.summary())
+        report_text(result.verdict.describe())
         if args.robust:
-            print(robustness.describe(), file=out)
+            report_text(robustness.describe())
     return 0 if result.verdict.walked else 1
 
 
