@@ -25,6 +25,7 @@ import tempfile
 import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from types import FrameType
 from typing import IO, Any
 
 import tuner
@@ -494,7 +495,37 @@ class _Terminated(KeyboardInterrupt):
     workers closed, recording closed whole)."""
 
 
-def _on_sigterm(_signum: int, _frame: object) -> None:
+_TERM_GRACE = 10.0
+"""After SIGTERM, how long the command may take to unwind before it is killed outright; s."""
+
+_watchdogs: list[threading.Timer] = []
+
+
+def _die_by_sigterm() -> None:
+    """End now by SIGTERM's default action: quiet, exit status 143 to the shell."""
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
+def _importing(frame: FrameType | None) -> bool:
+    while frame is not None:
+        if frame.f_code.co_filename.startswith("<frozen importlib"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _on_sigterm(_signum: int, frame: FrameType | None) -> None:
+    """Unwind like Ctrl-C, except inside an import: libraries that catch BaseException around an
+    optional import (trimesh does, in serve's start-up) would swallow the KeyboardInterrupt and fail
+    later with a traceback; an import has done nothing that needs cleaning up, so end at once. A
+    watchdog ends the command by the default action if it has not unwound in ``_TERM_GRACE``."""
+    if _importing(frame):
+        _die_by_sigterm()
+    watchdog = threading.Timer(_TERM_GRACE, _die_by_sigterm)
+    watchdog.daemon = True
+    watchdog.start()
+    _watchdogs.append(watchdog)
     raise _Terminated
 
 
@@ -534,6 +565,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         if previous is not None:
             signal.signal(signal.SIGTERM, previous)
+        while _watchdogs:  # unwound in time (main() also runs inside tests: never kill them later)
+            _watchdogs.pop().cancel()
 
 
 def _silence_stdout() -> None:
