@@ -308,8 +308,23 @@ def tcp_port(text: str) -> int:
     return port
 
 
+def _check_package_data() -> None:
+    """Refuse to start (before a session recording is opened) if the model or a web asset is missing
+    from the installation: a half-started serve would leave an empty session .rrd behind."""
+    from tuner.sim.model import ROBOT_XML, SCENE_XML
+    from tuner.ui.panels import WEB_ASSETS
+
+    needed = [SCENE_XML, ROBOT_XML, *(WEB_ASSETS / n for n in ("help.toml", "theme.toml", "logo.svg"))]
+    missing = [str(p) for p in needed if not p.is_file()]
+    if missing:
+        raise TunerError(
+            f"this installation of the tuner is incomplete ({', '.join(missing)} missing): reinstall it"
+        )
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     _check_host(args.host)
+    _check_package_data()
     from tuner.ui.app import serve
 
     if args.host not in ("127.0.0.1", "localhost", "::1"):
