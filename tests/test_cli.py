@@ -1,14 +1,30 @@
 """The command line: the README's commands work, bad input is one clear line, deploy stays light."""
 
+import contextlib
+import dataclasses
+import fcntl
+import io
 import json
+import os
+import pty
+import signal
+import struct
 import subprocess
 import sys
+import termios
 import textwrap
+import time
 
 import pytest
 
+import tuner
 from tuner.cli import main
-from tuner.gait import Gait
+from tuner.gait import Gait, GaitParams
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ENV = {**os.environ, "PYTHONPATH": ROOT}
+"""Subprocesses run in other folders import this checkout (PYTHONPATH=. would point elsewhere)."""
+NUMERIC = [f for f in dataclasses.fields(GaitParams) if f.metadata["range"] is not None]
 
 
 def test_plan_prints_a_summary_and_saves_a_gait_that_loads(tmp_path, capsys):
@@ -63,26 +79,39 @@ def test_simulate_json_reports_the_verdict_of_the_saved_gait(tmp_path, capsys):
     assert report["verdict"]["steps_completed"] >= 1
 
 
-def test_deploy_and_emulate_parse_without_the_simulation_stack():
-    """The robot's onboard PC has numpy + pyserial only: the CLI must not import the rest there."""
+def test_the_core_install_runs_deploy_and_emulate_and_names_the_extra_for_the_rest():
+    """The robot's onboard PC has the core install (numpy + pyserial): every core module imports,
+    deploy/emulate parse, and a command that needs an extra says which one instead of a traceback."""
     script = textwrap.dedent(
         """
-        import sys
+        import pkgutil, sys
         class Block:
             def find_spec(self, name, path=None, target=None):
-                if name.split(".")[0] in ("scipy", "mujoco", "viser", "rerun"):
-                    raise ImportError(f"{name} is not on the robot")
+                if name.split(".")[0] in (
+                    "scipy", "mujoco", "viser", "rerun", "pyarrow", "trimesh", "tqdm"
+                ):
+                    raise ModuleNotFoundError(f"No module named {name!r}", name=name)
         sys.meta_path.insert(0, Block())
-        from tuner.cli import build_parser
+        import tuner.robot
+        for module in pkgutil.iter_modules(tuner.robot.__path__, "tuner.robot."):
+            __import__(module.name)
+        import tuner.darwin, tuner.files, tuner.errors, tuner.quaternion
+        from tuner.cli import build_parser, main
         build_parser("deploy").parse_args(["deploy", "walk.npz", "--port", "/dev/null", "--yes"])
         build_parser("emulate").parse_args(["emulate", "--fault", "drop:0.01"])
-        import tuner.robot.deploy, tuner.robot.emulator
+        assert main(["deploy", "--help"]) == 0 and main(["emulate", "--help"]) == 0
+        assert main(["plan"]) == 2 and main(["serve"]) == 2
         print("ok")
         """
     )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stderr
-    assert done.stdout.strip() == "ok"
+    assert done.stdout.strip().endswith("ok")
+    assert (
+        "error: scipy is not installed; this command needs: pip install 'darwin-gait-tuner[sim]'"
+        in done.stderr
+    )
+    assert "Traceback" not in done.stderr
 
 
 def test_simulate_output_saves_the_verdict_that_deploy_reads(tmp_path, capsys):
@@ -104,3 +133,164 @@ def test_thesis_flag_starts_from_the_thesis_best_trial_and_flags_still_win(tmp_p
     params = Gait.load(out).params
     assert params.stride_length == 0.104 and params.step_period == 0.536 and params.timing == "zmp"
     assert params.num_steps == 4
+
+
+def test_version_and_python_dash_m_and_help_without_markup(capsys):
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out.strip() == f"gait-tuner {tuner.__version__}"
+    done = subprocess.run(
+        [sys.executable, "-m", "tuner", "--help"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=True,
+        env=ENV,
+    )
+    assert "gait-tuner serve | plan" in done.stdout and "``" not in done.stdout
+
+
+def test_a_gait_piped_from_plan_into_simulate(tmp_path):
+    """plan -o - writes the .npz to stdout (the summary goes to stderr); simulate - reads it."""
+    planned = subprocess.run(
+        [sys.executable, "-m", "tuner", "plan", "--num-steps", "4", "-o", "-"],
+        capture_output=True,
+        timeout=120,
+        cwd=tmp_path,
+        env=ENV,
+    )
+    assert planned.returncode == 0 and planned.stdout.startswith(b"PK\x03\x04"), planned.stderr
+    assert b"4 steps" in planned.stderr and not (tmp_path / "-").exists()
+    simulated = subprocess.run(
+        [sys.executable, "-m", "tuner", "simulate", "-", "--json"],
+        input=planned.stdout,
+        capture_output=True,
+        timeout=300,
+        cwd=tmp_path,
+        env=ENV,
+    )
+    report = json.loads(simulated.stdout)
+    assert simulated.returncode == (0 if report["verdict"]["walked"] else 1), simulated.stderr
+    assert report["gait"]["steps"] == 4
+    junk = subprocess.run(
+        [sys.executable, "-m", "tuner", "simulate", "-"],
+        input=b"no gait",
+        capture_output=True,
+        timeout=120,
+        env=ENV,
+    )
+    assert junk.returncode == 2 and junk.stderr.decode().startswith("error: stdin is not a gait file")
+
+
+def test_params_from_stdin_and_save_params_round_trip(tmp_path, capsys, monkeypatch):
+    saved = tmp_path / "p.toml"
+    assert main(["plan", "--stride", "0.07", "--thesis", "--save-params", str(saved), "-q"]) == 0
+    assert capsys.readouterr().err == ""  # -q: not even "saved p.toml"
+    params = GaitParams.from_toml(saved.read_bytes())
+    assert params == dataclasses.replace(GaitParams.thesis_best_trial(), stride_length=0.07)
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(saved.read_bytes())))
+    assert main(["plan", "--params", "-", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["gait"]["params"] == params.to_dict()
+
+
+def test_two_outputs_on_stdout_are_refused(capsys):
+    assert main(["plan", "-o", "-", "--save-params", "-"]) == 2
+    assert "would all write to stdout" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("value", ["-inf", "-1e400", "-nan", "-0.5"])
+def test_a_negative_value_after_a_flag_is_a_value_then_range_checked(value, capsys):
+    assert main(["plan", "--stride", value]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: stride_length=") and "is not allowed" in err
+
+
+def test_a_negative_value_in_range_is_accepted(capsys):
+    assert main(["plan", "--stride", "-0.05", "--num-steps", "4", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["gait"]["params"]["stride_length"] == -0.05
+
+
+HUGE = "1" + "0" * 400
+
+
+@pytest.mark.parametrize("flag", [f"--{f.name.replace('_', '-')}" for f in NUMERIC])
+@pytest.mark.parametrize("sign", ["", "-"])
+def test_huge_integers_on_every_numeric_flag_are_one_line(flag, sign, capsys):
+    assert main(["plan", flag, sign + HUGE]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") <= 2 and "Traceback" not in err and "not allowed" in err, err
+    assert HUGE not in err  # the number is named by its size, not printed whole
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        (b"\x89PNG\r\n\x1a\n\x00\x00", "not UTF-8 text"),
+        ("stride_length = 0.05  # caf\xe9".encode("latin-1"), "not UTF-8 text"),
+        (b"a = " + b"[" * 5000 + b"]" * 5000, "nested too deeply"),
+        (b"num_steps = " + b"1" * 5000, "more than 4300 digits"),
+        (b"num_steps = " + HUGE.encode(), "num_steps=<an integer of ~401 digits> is not allowed"),
+        (b"zmp_offset = -" + HUGE.encode(), "zmp_offset=-<an integer of ~401 digits> is not allowed"),
+        (b"[stride_length]\nx = 1", "stride_length={'x': 1} is not allowed"),
+    ],
+    ids=["binary", "latin-1", "deep", "4300-digits", "huge-int", "huge-negative", "table"],
+)
+def test_bad_toml_files_are_one_line(tmp_path, capsys, content, message):
+    toml = tmp_path / "p.toml"
+    toml.write_bytes(content)
+    assert main(["plan", "--params", str(toml)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+
+
+def test_a_toml_file_with_a_byte_order_mark_is_read(tmp_path):
+    toml = tmp_path / "p.toml"
+    toml.write_bytes("num_steps = 4\n".encode("utf-8-sig"))
+    out = tmp_path / "w.npz"
+    assert main(["plan", "--params", str(toml), "-o", str(out)]) == 0
+    assert Gait.load(out).params.num_steps == 4
+
+
+def test_an_output_error_names_the_users_path_not_the_temporary(capsys):
+    assert main(["plan", "-o", "no-such-folder/walk.npz"]) == 2
+    err = capsys.readouterr().err
+    assert err == "error: no-such-folder/walk.npz: No such file or directory\n"
+
+
+def test_sigterm_ends_a_command_quietly(tmp_path):
+    run = subprocess.Popen(
+        [sys.executable, "-m", "tuner", "simulate", "--num-steps", "200"],
+        cwd=tmp_path,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    time.sleep(3.0)
+    run.send_signal(signal.SIGTERM)
+    _out, err = run.communicate(timeout=60)
+    # 143: unwound like Ctrl-C; -15: ended by the signal's default action inside an import
+    assert run.returncode in (143, -signal.SIGTERM) and "Traceback" not in err, err
+
+
+@pytest.mark.slow
+def test_robust_progress_draws_only_on_a_terminal(tmp_path):
+    """tqdm redraws with \r on a terminal; a pipe (here stdout) never gets a \r."""
+    leader, follower = pty.openpty()
+    fcntl.ioctl(follower, termios.TIOCSWINSZ, struct.pack("HHHH", 24, 100, 0, 0))  # a 100-column terminal
+    run = subprocess.Popen(
+        [sys.executable, "-m", "tuner", "simulate", "--num-steps", "4", "--robust"],
+        cwd=tmp_path,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=follower,
+    )
+    os.close(follower)
+    drawn = b""
+    with contextlib.suppress(OSError):  # EIO once the child has closed the terminal
+        while chunk := os.read(leader, 4096):
+            drawn += chunk
+    out, _ = run.communicate(timeout=300)
+    os.close(leader)
+    assert run.returncode in (0, 1), drawn.decode(errors="replace")
+    assert b"perturbation set" in drawn and b"\r" in drawn
+    assert b"\r" not in out and b"perturbation set" not in out and b"robust" in out.lower()
