@@ -5,6 +5,7 @@ import dataclasses
 import fcntl
 import io
 import json
+import math
 import os
 import pty
 import signal
@@ -16,6 +17,8 @@ import textwrap
 import time
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 import tuner
 from tuner.cli import main
@@ -294,3 +297,49 @@ def test_robust_progress_draws_only_on_a_terminal(tmp_path):
     assert run.returncode in (0, 1), drawn.decode(errors="replace")
     assert b"perturbation set" in drawn and b"\r" in drawn
     assert b"\r" not in out and b"perturbation set" not in out and b"robust" in out.lower()
+
+
+NUMBERS = st.one_of(
+    st.sampled_from(
+        ["inf", "-inf", "nan", "-nan", "1e400", "-1e400", HUGE, "-" + HUGE, "0x10", "", " ", "1_0"]
+    ),
+    st.integers(-(10**30), 10**30).map(str),
+    st.floats(allow_nan=True, allow_infinity=True).map(repr),
+    st.text(max_size=12),
+)
+TOML_VALUES = st.recursive(
+    st.one_of(
+        st.integers(-(10**400), 10**400).map(str),
+        st.floats().map(lambda x: repr(x) if math.isfinite(x) else ("inf" if x > 0 else "-inf")),
+        st.sampled_from(['"zmp"', '"fixed"', "true", "nan", "1979-05-27", '"\\u00e9"', "-0.0"]),
+    ),
+    lambda inner: st.lists(inner, max_size=3).map(lambda xs: f"[{', '.join(xs)}]"),
+    max_leaves=6,
+)
+PARAM_NAMES = [f.name for f in dataclasses.fields(GaitParams)]
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    flags=st.lists(st.tuples(st.sampled_from(PARAM_NAMES), NUMBERS), max_size=4),
+    toml=st.one_of(
+        st.none(),
+        st.binary(max_size=64),
+        st.lists(st.tuples(st.sampled_from([*PARAM_NAMES, "strde"]), TOML_VALUES), max_size=4).map(
+            lambda kv: "\n".join(f"{k} = {v}" for k, v in kv).encode()
+        ),
+    ),
+    bom=st.booleans(),
+)
+def test_fuzzed_flags_and_toml_files_exit_0_1_or_2_without_a_traceback(tmp_path, capsys, flags, toml, bom):
+    argv = ["plan", "--num-steps", "2"]  # first, so that a fuzzed --num-steps wins
+    for name, value in flags:
+        argv += [f"--{name.replace('_', '-')}", value]
+    if toml is not None:
+        path = tmp_path / "fuzz.toml"
+        path.write_bytes(b"\xef\xbb\xbf" * bom + toml)
+        argv += ["--params", str(path)]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code in (0, 1, 2), (argv, err)
+    assert "Traceback" not in err and (code == 0 or "error" in err), (argv, err)

@@ -11,9 +11,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tuner.errors import ParameterError, TunerError
+from tuner.errors import FileFormatError, ParameterError, TunerError
 from tuner.gait import GaitParams
-from tuner.gait.params import THESIS_BEST_TRIAL, pendulum_height
+from tuner.gait.params import THESIS_BEST_TRIAL, pendulum_height, read_toml
 
 FIELDS = dataclasses.fields(GaitParams)
 NUMERIC = [f for f in FIELDS if f.metadata["range"] is not None]
@@ -119,3 +119,43 @@ def test_numpy_and_integral_numbers_are_stored_as_plain_python_numbers():
     p = GaitParams(stride_length=np.float32(0.05), num_steps=np.int64(7), step_period=1)
     assert type(p.stride_length) is float and type(p.num_steps) is int and type(p.step_period) is float
     assert json.loads(json.dumps(p.to_dict()))["num_steps"] == 7
+
+
+@settings(max_examples=50, deadline=None)
+@given(st.data())
+def test_toml_export_reads_back_to_equal_parameters(data):
+    """plan --save-params: every float survives (repr is the shortest round-tripping form)."""
+    kwargs = {}
+    for f in NUMERIC:
+        lo, hi = f.metadata["range"]
+        kwargs[f.name] = data.draw(st.integers(lo, hi) if isinstance(f.default, int) else st.floats(lo, hi))
+    for f in FIELDS:
+        if f.metadata["range"] is None:
+            kwargs[f.name] = data.draw(st.sampled_from(f.metadata["choices"]))
+    p = GaitParams(**kwargs)
+    text = p.to_toml()
+    assert GaitParams.from_toml(text.encode()) == p
+    assert GaitParams.from_toml(text.encode("utf-8-sig")) == p  # a byte-order mark is no error
+    assert all(f"# {f.metadata['doc']}" in text for f in FIELDS)
+
+
+@pytest.mark.parametrize("f", NUMERIC, ids=[f.name for f in NUMERIC])
+@pytest.mark.parametrize("huge", [10**400, -(10**400), 10**5000], ids=["1e400", "-1e400", "1e5000"])
+def test_integers_too_large_for_a_float_are_refused_by_size(f, huge):
+    with pytest.raises(ParameterError, match=rf"{f.name}=-?<an integer of ~\d+ digits> is not allowed"):
+        GaitParams(**{f.name: huge})
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (b"\xff\xfe\x00", "not UTF-8 text"),
+        (b"x = " + b"{a = " * 3000, "nested too deeply"),
+        (b"x = " + b"9" * 4301, "more than 4300 digits"),
+        (b"x = = 1", "Invalid value"),
+    ],
+)
+def test_read_toml_refuses_with_one_line_naming_the_source(data, message):
+    with pytest.raises(FileFormatError, match=message) as err:
+        read_toml(data, "p.toml")
+    assert str(err.value).startswith("cannot read parameters from p.toml: ") and "\n" not in str(err.value)
