@@ -19,7 +19,7 @@ _ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
 """What ``np.load`` looks for at offset 0 (a local file header, or the end record of an empty zip)."""
 
 
-def write_atomically(path: Path | str, write: Callable[[BinaryIO], None]) -> None:
+def write_atomically(path: Path | str, write: Callable[[BinaryIO], object]) -> None:
     """Call ``write(fh)`` on a fresh temporary file next to ``path``, fsync it, rename it to ``path``.
 
     The temporary name is unique per call (``.<name>.<uuid>.tmp``, created exclusively, with the
