@@ -343,3 +343,17 @@ def test_fuzzed_flags_and_toml_files_exit_0_1_or_2_without_a_traceback(tmp_path,
     err = capsys.readouterr().err
     assert code in (0, 1, 2), (argv, err)
     assert "Traceback" not in err and (code == 0 or "error" in err), (argv, err)
+
+
+def test_review_json_names_the_recording_and_keeps_stdout_for_the_json(tmp_path, capsys, monkeypatch):
+    from tuner.recording import Recording
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with Recording(tmp_path / "s" / "one.rrd"):
+        pass
+    assert main(["review", "--sessions", str(tmp_path / "s"), "--json"]) == 0
+    captured = capsys.readouterr()
+    report = json.loads(captured.out)
+    assert report["recording"] == str(tmp_path / "s" / "one.rrd") and report["bytes"] > 0
+    assert "no display here" in captured.err
