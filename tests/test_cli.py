@@ -9,6 +9,7 @@ import math
 import os
 import pty
 import signal
+import socket
 import struct
 import subprocess
 import sys
@@ -357,3 +358,16 @@ def test_review_json_names_the_recording_and_keeps_stdout_for_the_json(tmp_path,
     report = json.loads(captured.out)
     assert report["recording"] == str(tmp_path / "s" / "one.rrd") and report["bytes"] > 0
     assert "no display here" in captured.err
+
+
+def test_serve_refuses_a_port_in_use_before_starting_anything(tmp_path, capsys):
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        assert main(["serve", "--port", str(port), "--sessions", str(tmp_path / "s")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: cannot serve on port {port} of 127.0.0.1: it is in use (another gait-tuner?); " + (
+        "choose another with --port\n"
+    )
+    assert not (tmp_path / "s").exists()

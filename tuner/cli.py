@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import dataclasses
+import errno
 import json
 import logging
 import os
@@ -291,14 +292,25 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0 if result.verdict.walked else 1
 
 
-def _check_host(host: str) -> None:
-    """Refuse a host this machine cannot bind (viser would retry the next port forever)."""
+def _check_address(host: str, port: int) -> None:
+    """Refuse a host this machine cannot bind (viser would retry the next port forever) and a port
+    in use (viser would quietly serve on the next free one, not the one asked for), before anything
+    is started or recorded."""
     try:
-        family, kind, _proto, _name, address = socket.getaddrinfo(host, 0, type=socket.SOCK_STREAM)[0]
-        with socket.socket(family, kind) as probe:
-            probe.bind(address)
+        family, kind, _proto, _name, address = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)[0]
     except OSError as exc:
         raise TunerError(f"cannot serve on --host {host}: {exc}") from exc
+    with socket.socket(family, kind) as probe:
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the server does
+        try:
+            probe.bind(address)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise TunerError(
+                    f"cannot serve on port {port} of {host}: it is in use (another gait-tuner?); "
+                    "choose another with --port"
+                ) from exc
+            raise TunerError(f"cannot serve on --host {host}: {exc}") from exc
 
 
 def tcp_port(text: str) -> int:
@@ -323,7 +335,7 @@ def _check_package_data() -> None:
 
 
 def _cmd_serve(args: argparse.Namespace) -> int:
-    _check_host(args.host)
+    _check_address(args.host, args.port)
     _check_package_data()
     from tuner.ui.app import serve
 
