@@ -247,26 +247,34 @@ def _robustness(gait, nominal):
 
     from tuner.sim import evaluate_robustness, perturbation_set
 
-    runs = len(perturbation_set()) - 1
+    variants = perturbation_set(nominal.variant.profile)  # what evaluate_robustness would run
     with tqdm(
-        total=runs,
+        total=len(variants) - 1,
         desc="perturbation set",
         unit="run",
         file=sys.stderr,
         disable=not sys.stderr.isatty() or log.level > logging.INFO,
         leave=False,
     ) as bar:
-        return evaluate_robustness(gait, nominal=nominal, on_run=lambda: bar.update())
+        return evaluate_robustness(gait, nominal=nominal, variants=variants, on_run=lambda: bar.update())
+
+
+def _robot(args: argparse.Namespace):
+    """The ``--robot`` profile (default: the shipped one)."""
+    from tuner.profile import RobotProfile
+
+    return RobotProfile.default() if args.robot is None else RobotProfile.load(args.robot)
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    from tuner.sim import simulate
+    from tuner.sim import ModelVariant, simulate
 
     report_text = _reporter(args)
     gait = _gait_from_args(args)
-    log.debug("simulating %d samples", gait.t.shape[0])
-    result = simulate(gait)
-    report: dict[str, Any] = {"verdict": result.verdict.to_dict()}
+    profile = _robot(args)
+    log.debug("simulating %d samples on the robot profile %s", gait.t.shape[0], profile.name)
+    result = simulate(gait, ModelVariant(profile=profile))
+    report: dict[str, Any] = {"robot_profile": profile.name, "verdict": result.verdict.to_dict()}
     if args.robust:
         robustness = _robustness(gait, result)
         report["robustness"] = robustness.to_dict()
@@ -286,6 +294,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         _print_json({"gait": _gait_report(gait), **report})
     else:
         report_text(gait.summary())
+        report_text(f"robot profile: {profile.name}")
         report_text(result.verdict.describe())
         if args.robust:
             report_text(robustness.describe())
@@ -346,6 +355,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
         port=args.port,
         gaits_dir=args.gaits,
         recording=None if args.no_record else (args.record or args.sessions),
+        profile=_robot(args),
     )
     return 0
 
@@ -367,7 +377,13 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from tuner.robot.emulator import emulate_cli
 
-    return emulate_cli(wire_time=args.wire_time, faults=args.fault)
+    return emulate_cli(
+        wire_time=args.wire_time,
+        faults=args.fault,
+        physics=args.physics,
+        hang=args.hang,
+        lockstep=args.lockstep,
+    )
 
 
 def _cmd_review(args: argparse.Namespace) -> int:
@@ -411,6 +427,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
     p.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
     p.add_argument("--no-record", action="store_true", help="do not record the session")
+    p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.set_defaults(func=_cmd_serve)
 
     p = command_parser("plan", help="plan a gait and print its summary")
@@ -431,6 +448,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         _add_param_flags(p)
     p.add_argument("--json", action="store_true", help="print the gait summary, verdict and metrics as JSON")
     p.add_argument("--robust", action="store_true", help="also run the perturbation set")
+    p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.add_argument("--record", type=Path, help="record the trial to this .rrd file")
     p.add_argument(
         "-o",
@@ -464,6 +482,17 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     )
     p.add_argument("--wire-time", action="store_true", help="delay replies by their 1 Mbps wire time")
     p.add_argument("--fault", action="append", default=[], help="inject a fault (grammar below)")
+    p.add_argument(
+        "--physics", action="store_true", help="the servos and IMU are the MuJoCo robot, stepped in real time"
+    )
+    p.add_argument(
+        "--hang", action="store_true", help="with --physics: the robot hangs by its torso, feet free"
+    )
+    p.add_argument(
+        "--lockstep",
+        action="store_true",
+        help="with --physics: the physics clock follows the bus (8 ms per goal SYNC_WRITE), deterministic",
+    )
     p.set_defaults(func=_cmd_emulate)
 
     p = command_parser("review", help="open a session recording in the rerun viewer")
