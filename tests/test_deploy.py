@@ -1,6 +1,5 @@
 """Deploying a gait over a real pty to the emulator: what is streamed, what is refused, how it stops."""
 
-import json
 import math
 import os
 import re
@@ -16,32 +15,25 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import tuner.robot.deploy as deploy
-from tuner.cli import main
+import tuner.robot.checks as checks
+import tuner.robot.stream as stream
+from tuner import gaitfile
+from tuner.cli import DEPLOY_COMPLETED, DEPLOY_LOG_LOST, DEPLOY_MOVED, DEPLOY_NOT_MOVED, main
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.errors import FileFormatError
-from tuner.robot.deploy import (
-    GAIT_FORMAT,
-    LOG_FOLDER,
-    DeployConfig,
-    DeployLog,
-    Deployment,
-    DeployRefused,
-    GaitFrames,
-    check_gait,
-    connect,
-    deploy_cli,
-    list_ports,
-    load_gait,
-    ramp,
-    sync_write_packet,
-)
+from tuner.robot.checks import DeployConfig, DeployRefused, GaitFrames, check_gait, ramp
+from tuner.robot.connect import connect, list_ports
 from tuner.robot.devices import MX28, word, word_bytes
 from tuner.robot.emulator import Emulator
+from tuner.robot.log import LOG_FOLDER, DeployLog, Journal, journal_path
+from tuner.robot.stream import Deployment, sync_write_packet
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST = DeployConfig(ramp_min_duration=0.2, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3)
-"""Short ramp, no power wait; patient timeouts (a loaded CI machine may deschedule the emulator)."""
+FAST = DeployConfig(
+    ramp_min_duration=0.2, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3, lock_memory=False
+)
+"""Short ramp, no power wait; patient timeouts (a loaded CI machine may deschedule the emulator);
+no mlockall of the test process (the numpy-only CLI subprocess test locks, as deploy does)."""
 EMULATOR_PRIORITY = 30
 """The in-process emulator thread answers under SCHED_RR where allowed, as hardware would."""
 MAX_TICKS_PER_TICK = FAST.speed_fraction * NO_LOAD_SPEED * FAST.period / RAD_PER_TICK + 1
@@ -121,6 +113,11 @@ def test_streamed_goals_are_the_gait_in_ticks_plus_offsets(emulator: Emulator) -
     assert np.median(np.diff(log.t[1:])) == pytest.approx(0.008, abs=5e-4)
     assert (log.present_ticks >= 0).sum(axis=1).max() == 1  # one servo's state read per row
     assert any("torque on" in text for _, text in log.events)
+    # One line says what real-time treatment the stream got (granted or not, and why).
+    assert re.fullmatch(
+        r"streaming thread: (SCHED_RR priority 31|real-time .*); memory (locked|not locked .*)",
+        log.events[0][1],
+    )
 
 
 def test_real_planned_gait_is_checked_and_deployed(emulator: Emulator) -> None:
@@ -204,7 +201,8 @@ def test_offsets_outside_the_tick_range_are_refused() -> None:
 
 def test_force_waives_only_the_verdict() -> None:
     fell = replace(synthetic_gait(), verdict={"walked": False, "fall_time": 1.0})
-    assert check_gait(fell, force=True).shape == (100, 20)
+    checked = check_gait(fell, force=True)
+    assert checked.goals.shape == (100, 20) and "forced" in (checked.warning or "")
     with pytest.raises(DeployRefused, match="above its limits"):
         check_gait(_with(fell, R_KNEE, 3, 3.0), force=True)
 
@@ -239,7 +237,7 @@ def test_servo_angle_limits_are_respected(emulator: Emulator) -> None:
     ("fault", "reason"),
     [
         ("mute:13@0.4", r"ID 13 failed 2 reads in a row"),
-        ("low-voltage:0.4", r"low voltage: \d\.\d V, minimum 10\.0 V"),
+        ("low-voltage:0.4", r"low voltage: supply 9\.\d\d V is below the 10\.0 V minimum"),
         ("fall:0.4", r"fall: tilted \d+° forward"),
         ("close:0.4", r"serial port lost"),
         ("drop:0.7@0.4", r"failed 2 reads in a row: no reply|no valid CM-730 reading for 0\.3"),
@@ -251,7 +249,8 @@ def test_each_fault_stops_the_stream_without_a_jump(fault: str, reason: str) -> 
         _, log = run(emu, synthetic_gait(1.5))
         assert log.outcome == "fault"
         assert re.search(reason, log.reason), log.reason
-        assert 0.4 < log.t[-1] - log.t[0] < 1.4  # stopped soon after the fault, well before the end
+        # stopped at the fault (a port closed at 0.4 s fails the next write: the last row is before it)
+        assert 0.35 < log.t[-1] - log.t[0] < 1.4
         assert "holding" not in log.reason and log.events[-1][1].startswith("fault")
         if not fault.startswith("close"):
             assert_no_jump(log, emu, unreachable=(12,) if fault.startswith("mute") else ())
@@ -294,39 +293,46 @@ def test_sync_write_packet_is_the_framework_cycle() -> None:
     assert packet[7:14] == bytes((1, 0, 0, 8, 0, 0x00, 0x08))  # ID 1: D, I, P=8 (arm), 0, goal 2048
 
 
-def _save(path: Path, frames: GaitFrames, **extra) -> Path:
-    np.savez(path, format=np.array(GAIT_FORMAT), t=frames.t, q=frames.q, params=np.array("{}"), **extra)
+WALKED = {"walked": True}
+
+
+def save_frames(path: Path, frames: GaitFrames, verdict: dict | None = None) -> Path:
+    """``frames`` as a complete saved gait (tuner.gaitfile), the planner's other arrays zero."""
+    n = len(frames.t)
+    arrays = {
+        spec.name: np.zeros((n,) if spec.width is None else (n, spec.width), spec.dtype)
+        for spec in gaitfile.SAMPLE_ARRAYS
+    }
+    arrays.update(t=frames.t, q=frames.q, footprints=np.zeros((0, 4)))
+    gaitfile.write(path, gaitfile.GaitFile(arrays, params={}, verdict=verdict))
     return path
 
 
-def test_load_gait_reads_t_q_and_verdict(tmp_path: Path) -> None:
+def test_gait_frames_read_t_q_and_verdict_through_the_gait_file_module(tmp_path: Path) -> None:
     frames = synthetic_gait()
-    path = _save(
-        tmp_path / "walk.npz", frames, verdict_json=np.array(json.dumps({"walked": True, "speed": 0.1}))
-    )
-    loaded = load_gait(path)
+    loaded = GaitFrames.read(save_frames(tmp_path / "walk.npz", frames, {"walked": True, "speed": 0.1}))
     np.testing.assert_array_equal(loaded.q, frames.q)
     assert loaded.verdict == {"walked": True, "speed": 0.1} and loaded.name == "walk"
-    assert load_gait(_save(tmp_path / "plain.npz", frames)).verdict is None
-    with pytest.raises(FileFormatError, match="walked"):
-        load_gait(_save(tmp_path / "bad.npz", frames, verdict_json=np.array("[1]")))
+    assert GaitFrames.read(save_frames(tmp_path / "plain.npz", frames)).verdict is None
     np.savez(tmp_path / "foreign.npz", t=frames.t, q=frames.q)
-    with pytest.raises(FileFormatError, match="not a saved gait"):
-        load_gait(tmp_path / "foreign.npz")
+    with pytest.raises(FileFormatError, match="not a gait file"):
+        GaitFrames.read(tmp_path / "foreign.npz")
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
-    with pytest.raises(FileFormatError, match=r"junk\.npz is not a saved gait \(not an \.npz archive\)"):
-        load_gait(tmp_path / "junk.npz")
+    with pytest.raises(FileFormatError, match=r"junk\.npz is not a gait file \(not an \.npz archive\)"):
+        GaitFrames.read(tmp_path / "junk.npz")
     with pytest.raises(FileFormatError, match="cannot read"):
-        load_gait(tmp_path / "missing.npz")
+        GaitFrames.read(tmp_path / "missing.npz")
 
 
-def test_cli_refuses_before_connecting_and_without_a_terminal(tmp_path: Path) -> None:
-    fell = _save(tmp_path / "fell.npz", synthetic_gait(), verdict_json=np.array('{"walked": false}'))
-    with pytest.raises(DeployRefused, match="fell"):
-        deploy_cli(fell, "/dev/no-such-port", None, yes=True, force=False)  # no port is ever opened
-    ok = _save(tmp_path / "ok.npz", synthetic_gait(0.2), verdict_json=np.array('{"walked": true}'))
-    with Emulator() as emu, pytest.raises(DeployRefused, match="stdin is not a terminal"):
-        deploy_cli(ok, emu.port, None, yes=False, force=False)
+def test_cli_refuses_before_connecting_and_without_a_terminal(tmp_path: Path, capsys) -> None:
+    fell = save_frames(tmp_path / "fell.npz", synthetic_gait(), {"walked": False})
+    assert main(["deploy", str(fell), "--port", "/dev/no-such-port", "--yes"]) == DEPLOY_NOT_MOVED
+    assert "fell" in capsys.readouterr().err  # refused on the gait: no port is ever opened
+    ok = save_frames(tmp_path / "ok.npz", synthetic_gait(0.2), WALKED)
+    with Emulator() as emu:
+        assert main(["deploy", str(ok), "--port", emu.port, "--no-log"]) == DEPLOY_NOT_MOVED
+        assert emu.goal_log == []
+    assert "stdin is not a terminal" in capsys.readouterr().err
 
 
 BLOCK = """
@@ -341,20 +347,21 @@ BLOCKER = (
     BLOCK
     + """
 import numpy as np
-import tuner.robot.deploy as deploy
+import tuner.robot.checks as checks
+from tuner.cli import main
 from tuner.robot import Emulator
-from tuner.robot.deploy import DeployConfig, deploy_cli
+from tuner.robot.checks import DeployConfig
 # Defaults except patience: the emulator shares this process (and its GIL) on a loaded CI machine.
-deploy.CLI_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+checks.DEFAULT_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
 with Emulator(realtime_priority=30) as emu:
-    code = deploy_cli(sys.argv[1], emu.port, sys.argv[2], yes=True, force=False)
+    code = main(["deploy", sys.argv[1], "--port", emu.port, "--offsets", sys.argv[2], "--yes", "--no-log"])
 print("exit", code)
 """
 )
 
 
 def test_deploy_cli_runs_with_numpy_and_pyserial_only(tmp_path: Path) -> None:
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.3), verdict_json=np.array('{"walked": true}'))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.3), WALKED)
     ini = tmp_path / "config.ini"
     ini.write_text("[Offset]\nID_13=5\n")
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -367,6 +374,8 @@ def test_deploy_cli_runs_with_numpy_and_pyserial_only(tmp_path: Path) -> None:
     )
     assert out.returncode == 0, out.stderr
     assert "exit 0" in out.stdout and "completed" in out.stdout, out.stdout
+    locked = "memory locked" if os.geteuid() == 0 else "memory not locked"
+    assert re.search(rf"^streaming thread: .*; {locked}", out.stdout, re.MULTILINE), out.stdout
 
 
 def assert_logs_equal(saved: DeployLog, kept: DeployLog) -> None:
@@ -388,7 +397,7 @@ def test_cli_deploy_keeps_its_log_next_to_the_gait(
     faults: tuple[str, ...], outcome: str, code: int, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:
     """Issue 6: every command sent and every reading is kept, also when the stream ends in a fault."""
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(1.2), verdict_json=np.array('{"walked": true}'))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(1.2), WALKED)
     kept: list[Deployment] = []
 
     class Kept(Deployment):
@@ -396,8 +405,8 @@ def test_cli_deploy_keeps_its_log_next_to_the_gait(
             super().__init__(*args, **kwargs)
             kept.append(self)
 
-    monkeypatch.setattr(deploy, "CLI_CONFIG", FAST)
-    monkeypatch.setattr(deploy, "Deployment", Kept)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    monkeypatch.setattr(stream, "Deployment", Kept)
     with Emulator(faults=list(faults), seed=3, realtime_priority=EMULATOR_PRIORITY) as emu:
         assert main(["deploy", str(gait), "--port", emu.port, "--yes"]) == code
         received = emulator_goals(emu)
@@ -421,16 +430,17 @@ INTERRUPTED = (
     BLOCK
     + """
 import os, signal, threading
-import tuner.robot.deploy as deploy
+import tuner.robot.checks as checks
+import tuner.robot.stream as stream
 from tuner.cli import main
 from tuner.robot import Emulator
-from tuner.robot.deploy import DeployConfig
-deploy.CLI_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
-started = deploy.Deployment.start
+from tuner.robot.checks import DeployConfig
+checks.DEFAULT_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+started = stream.Deployment.start
 def start_then_ctrl_c(self):
     started(self)
     threading.Timer(0.8, os.kill, (os.getpid(), signal.SIGINT)).start()
-deploy.Deployment.start = start_then_ctrl_c
+stream.Deployment.start = start_then_ctrl_c
 with Emulator(realtime_priority=30) as emu:
     code = main(["deploy", sys.argv[1], "--port", emu.port, "--yes", "--log", sys.argv[2]])
 print("exit", code)
@@ -439,7 +449,7 @@ print("exit", code)
 
 
 def test_ctrl_c_stops_the_stream_and_the_log_is_still_written(tmp_path: Path) -> None:
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(3.0), verdict_json=np.array('{"walked": true}'))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(3.0), WALKED)
     log = tmp_path / "elsewhere.npz"
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     out = subprocess.run(
@@ -460,8 +470,8 @@ def test_ctrl_c_stops_the_stream_and_the_log_is_still_written(tmp_path: Path) ->
 def test_no_log_keeps_nothing_and_an_unwritable_log_refuses_before_connecting(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
 ) -> None:
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.2), verdict_json=np.array('{"walked": true}'))
-    monkeypatch.setattr(deploy, "CLI_CONFIG", FAST)
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.2), WALKED)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
     with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
         assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == 0
     assert [p.name for p in tmp_path.iterdir()] == ["walk.npz"]
@@ -496,14 +506,260 @@ def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) 
     )
     empty.save(path)
     assert_logs_equal(DeployLog.load(path), empty)
-    gait = _save(tmp_path / "walk.npz", synthetic_gait(0.1))
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.1))
     with pytest.raises(FileFormatError, match="is not a deployment log"):
         DeployLog.load(gait)
     (tmp_path / "notes.txt").write_text("a deployment, honest")
-    with pytest.raises(FileFormatError, match=r"not a deployment log \(not an \.npz archive\)"):
+    with pytest.raises(FileFormatError, match=r"not a deployment log \(\.npz\) nor its journal"):
         DeployLog.load(tmp_path / "notes.txt")
     with np.load(path) as data:
         arrays = {k: data[k] for k in data.files}
     np.savez(tmp_path / "short.npz", **{**arrays, "accel": np.zeros((1, 3))})
     with pytest.raises(FileFormatError, match=r"accel has shape \(1, 3\), expected \(0, 3\)"):
         DeployLog.load(tmp_path / "short.npz")
+
+
+# -- issue 14: nothing unchecked reaches a servo -------------------------------------------------
+
+
+def lie_about(emulator: Emulator, servo_id: int, ticks: int) -> None:
+    """Servo ``servo_id``'s position sensor reports ``ticks`` whatever the servo does."""
+    servo = emulator.servos[servo_id]
+    real = servo.refresh
+
+    def lying(now: float) -> None:
+        real(now)
+        servo.table[MX28.PRESENT_POSITION : MX28.PRESENT_POSITION + 2] = word_bytes(ticks)
+
+    servo.refresh = lying  # type: ignore[method-assign]
+
+
+def test_a_lying_position_sensor_refuses_before_any_goal_is_sent(emulator: Emulator) -> None:
+    """The issue's reproduction: r_hip_yaw reads 3900 while it sits at 2048; the first SYNC_WRITE
+    used to send ID 7 to 3900 (a 163° step at full speed) and the deploy said "completed"."""
+    lie_about(emulator, 7, 3900)
+    deployment, log = run(emulator, synthetic_gait())
+    assert log.outcome == "refused" and not deployment.moved
+    assert re.search(r"r_hip_yaw \(ID 7\) is at 3900 ticks .*outside its allowed goals", log.reason)
+    assert emulator.goal_log == [] and all(s.table[MX28.TORQUE_ENABLE] == 0 for s in emulator.servos.values())
+    assert "nothing was moved" in deployment.status
+
+
+def test_two_reads_that_disagree_refuse(emulator: Emulator) -> None:
+    """A sensor that flickers between two readings (every refresh alternates) is not trusted."""
+    servo = emulator.servos[13]
+    real, flips = servo.refresh, iter(range(10**9))
+
+    def flicker(now: float) -> None:
+        real(now)
+        value = 2100 if next(flips) % 2 else 2048
+        servo.table[MX28.PRESENT_POSITION : MX28.PRESENT_POSITION + 2] = word_bytes(value)
+
+    servo.refresh = flicker  # type: ignore[method-assign]
+    _, log = run(emulator, synthetic_gait())
+    assert log.outcome == "refused", log.reason
+    assert re.search(r"r_knee \(ID 13\) read (2048 then 2100|2100 then 2048) ticks", log.reason)
+    assert emulator.goal_log == []
+
+
+def test_offsets_that_put_the_present_pose_outside_the_limits_refuse(emulator: Emulator) -> None:
+    offsets = np.zeros(20, dtype=np.int64)
+    offsets[8] = 900  # r_hip_roll: its allowed goals become 2436..3619; it sits at 2048
+    _, log = run(emulator, synthetic_gait(), offsets)
+    assert log.outcome == "refused" and "r_hip_roll (ID 9) is at 2048 ticks" in log.reason
+    assert emulator.goal_log == []
+
+
+@pytest.mark.slow
+@settings(max_examples=25, deadline=None)
+@given(
+    offsets=st.lists(st.integers(-1023, 1023) | st.just(0), min_size=20, max_size=20),
+    start=st.lists(st.floats(-0.2, 1.2), min_size=20, max_size=20),
+)
+def test_no_goal_packet_ever_leaves_the_limits_or_steps_too_far(
+    offsets: list[int], start: list[float]
+) -> None:
+    """For any offsets file and start pose the emulator accepts: every goal packet the servos
+    receive is inside the joint limits + offset (and 0..4095), and no step exceeds the per-period
+    limit. ``start`` is a fraction of each servo's allowed range (outside 0..1: outside the limits)."""
+    text = "[Offset]\n" + "".join(f"ID_{i + 1:02d}={o}\n" for i, o in enumerate(offsets))
+    calibration = checks_offsets(text)
+    lo, hi = checks.goal_limits(calibration)
+    pose = np.clip(np.rint(lo + np.array(start) * (hi - lo)), 0, 4095)
+    config = replace(FAST, ramp_min_duration=0.05, ramp_speed_fraction=0.9)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        for servo, ticks in zip(emu.servos.values(), pose, strict=True):
+            servo.position = float(ticks)
+            servo.refresh(time.perf_counter())
+        robot = connect(emu.port, config)
+        try:
+            try:
+                deployment = Deployment(robot, synthetic_gait(0.1), offsets=calibration, config=config)
+            except DeployRefused:
+                return  # the gait + offsets leave 0..4095: refused before anything is sent
+            deployment.start()
+            assert deployment.wait(20.0)
+        finally:
+            robot.close()
+        received = emulator_goals(emu)
+    inside = ((pose >= lo) & (pose <= hi)).all()
+    # (a loaded machine may end a stream in a timing fault, even while reading the present pose:
+    # the property is about the packets, which still count)
+    if not inside:
+        assert deployment.log.outcome in ("refused", "fault") and len(received) == 0, deployment.log.reason
+        return
+    assert deployment.log.outcome != "refused", deployment.log.reason
+    assert ((received >= lo) & (received <= hi)).all()
+    assert np.abs(np.diff(received, axis=0)).max() <= config.max_step_ticks
+
+
+def checks_offsets(text: str) -> np.ndarray:
+    from tuner.robot.calibration import parse_offsets
+
+    return parse_offsets(text, "config.ini")
+
+
+def test_low_supply_and_a_wrong_cm730_refuse_before_torque_on(emulator: Emulator) -> None:
+    emulator._supply[0] = 9.5
+    robot = connect(emulator.port, FAST)
+    try:
+        with pytest.raises(DeployRefused, match=r"^supply 9\.5 V is below the 10\.5 V minimum"):
+            Deployment(robot, synthetic_gait(), config=FAST)
+    finally:
+        robot.close()
+    assert emulator.goal_log == [] and all(s.table[MX28.TORQUE_ENABLE] == 0 for s in emulator.servos.values())
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as other:
+        other.cm730.table[0:2] = word_bytes(0x1234)
+        with pytest.raises(DeployRefused, match=r"ID 200 .* reports model 0x1234, not a CM-730 \(0x7300\)"):
+            connect(other.port, FAST)
+        assert not other.cm730.bus_powered  # refused before the Dynamixel bus was powered
+
+
+@pytest.mark.parametrize("sample_time", [0.001, 0.003, 0.005, 0.008, 0.009, 0.016, 0.02])
+def test_resampling_plays_the_gait_at_its_planned_speed(sample_time: float) -> None:
+    """Streamed duration == planned duration (n·Ts, to within half a period) for every allowed
+    sample time, and row k is the gait at t = k·8 ms."""
+    t = np.arange(0.0, 1.0, sample_time)
+    frames = synthetic_gait()
+    q = np.stack([np.interp(t, frames.t, frames.q[:, i]) for i in range(20)], axis=1)
+    goals = check_gait(GaitFrames(t, q, WALKED), config=FAST).goals
+    planned = len(t) * sample_time
+    assert abs(len(goals) * FAST.period - planned) <= FAST.period / 2
+    at = np.arange(len(goals)) * FAST.period
+    expected = np.stack([np.interp(at, t, q[:, i]) for i in range(20)], axis=1)
+    np.testing.assert_array_equal(goals, angle_to_ticks(expected))
+
+
+# -- the log survives a crash and a full disk ---------------------------------------------------
+
+
+def test_a_torn_journal_reads_up_to_the_tear(emulator: Emulator, tmp_path: Path) -> None:
+    path = tmp_path / "log.npz.journal"
+    journal = Journal(path, emulator.port, "synthetic")
+    robot = connect(emulator.port, FAST)
+    try:
+        deployment = Deployment(robot, synthetic_gait(0.4), config=FAST, journal=journal)
+        deployment.start()
+        assert deployment.wait(20.0)
+    finally:
+        robot.close()
+    whole = DeployLog.load(path)
+    assert_logs_equal(whole, deployment.log)
+    data = path.read_bytes()
+    for cut in (len(data) // 3, len(data) // 2 + 7, len(data) - 5):
+        path.write_bytes(data[:cut])
+        torn = DeployLog.load(path)
+        k = len(torn.t)
+        assert 0 < k <= len(whole.t) and torn.outcome == "running"
+        np.testing.assert_array_equal(torn.goal_ticks, whole.goal_ticks[:k])
+        np.testing.assert_array_equal(torn.voltage, whole.voltage[:k])
+
+
+KILLED = (
+    BLOCK
+    + """
+import os, signal, threading
+import tuner.robot.checks as checks
+import tuner.robot.stream as stream
+from tuner.cli import main
+from tuner.robot import Emulator
+from tuner.robot.checks import DeployConfig
+checks.DEFAULT_CONFIG = DeployConfig(ramp_min_duration=0.5, sensor_timeout=0.5, usb_allowance=0.1)
+started = stream.Deployment.start
+def start_then_kill(self):
+    started(self)
+    threading.Timer(1.0, os.kill, (os.getpid(), signal.SIGKILL)).start()
+stream.Deployment.start = start_then_kill
+with Emulator(realtime_priority=30) as emu:
+    main(["deploy", sys.argv[1], "--port", emu.port, "--yes", "--log", sys.argv[2]])
+"""
+)
+
+
+def test_kill_9_mid_stream_keeps_what_was_streamed(tmp_path: Path) -> None:
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(3.0), WALKED)
+    log = tmp_path / "log.npz"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, "-c", KILLED, str(gait), str(log)], env=env, timeout=60)
+    assert out.returncode == -9
+    assert not log.exists()
+    kept = DeployLog.load(journal_path(log))
+    assert kept.outcome == "running" and 50 < len(kept.t) < 375  # ~1 s of 8 ms rows, then the kill
+    assert np.abs(np.diff(kept.goal_ticks, axis=0)).max() <= MAX_TICKS_PER_TICK
+
+
+@pytest.fixture
+def tiny_disk(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Path]:
+    """A tmpfs of ``request.param`` kB: room for a journal's first chunks, not for a long stream (root)."""
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    size = f"size={request.param}k"
+    done = subprocess.run(["mount", "-t", "tmpfs", "-o", size, "tmpfs", str(mount)], capture_output=True)
+    if done.returncode:
+        pytest.skip(f"cannot mount a small tmpfs here: {done.stderr.decode().strip()}")
+    try:
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=True)
+
+
+@pytest.mark.parametrize(
+    ("tiny_disk", "seconds", "code", "kept"),
+    [(24, 1.2, DEPLOY_COMPLETED, "log.npz"), (12, 4.0, DEPLOY_LOG_LOST, "log.npz.journal")],
+    indirect=["tiny_disk"],
+    ids=["npz-replaces-the-torn-journal", "nothing-fits"],
+)
+def test_a_full_disk_after_motion_never_reads_as_a_refusal(
+    tiny_disk: Path, seconds: float, code: int, kept: str, tmp_path: Path, monkeypatch, capsys
+) -> None:
+    """The journal fills the disk mid-stream (the stream goes on). If the compressed .npz fits in
+    the journal's room it replaces it (exit 0, the log whole); if not, the torn journal stays,
+    readable up to the tear, and the exit code is 3 — the robot moved — never 2."""
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(seconds), WALKED)
+    log = tiny_disk / "log.npz"
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--log", str(log)]) == code
+        received = emulator_goals(emu)
+    out = capsys.readouterr()
+    assert "completed" in out.out and [p.name for p in tiny_disk.iterdir()] == [kept]
+    saved = DeployLog.load(tiny_disk / kept)
+    if code == DEPLOY_COMPLETED:
+        assert saved.outcome == "completed" and len(saved.t) == len(received)
+        assert any("journal" in text and "stopped" in text for _, text in saved.events)
+    else:
+        assert "cannot keep the whole deployment log" in out.err and "stopped early" in out.err
+        assert 0 < len(saved.t) < len(received) and saved.outcome == "running"
+    np.testing.assert_array_equal(saved.goal_ticks, received[: len(saved.t)])
+
+
+def test_exit_codes_say_whether_the_robot_moved(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.3), WALKED)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        lie_about(emu, 7, 3900)
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == DEPLOY_NOT_MOVED
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == DEPLOY_COMPLETED
+    with Emulator(faults=["fall:0.2"], realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--no-log"]) == DEPLOY_MOVED

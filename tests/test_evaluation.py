@@ -99,4 +99,5 @@ def test_simulate_refuses_a_saved_one_sample_gait_in_one_line(tmp_path, capsys) 
     sim_gaits.sliced(sim_gaits.standing(0.3), slice(0, 1)).save(path)
     assert main(["simulate", str(path)]) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and err[0].startswith("error:") and "t must be (n,) with n >= 2" in err[0], err
+    # refused by the strict gait-file reader, or (a gait made in memory) by the verdict: one line
+    assert len(err) == 1 and err[0].startswith("error:") and "(1,)" in err[0], err

@@ -7,9 +7,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tuner.gait.swing import phase, swing_path
+from tuner.gait.swing import MAX_BOOST, RAMP, path, phase, progress, servo_progress, trapezoid
 
-PROFILES = ("thesis", "smooth")
+
+def swing_path(n, lift, land, foot_ref, stride, clearance, alpha, profile):
+    """p_swing of one step laid out in time (what the walker does for each swinging step)."""
+    return path(progress(n, lift, land), foot_ref, stride, clearance, alpha, profile)
+
+
+PROFILES = ("thesis", "smooth", "servo")
 F_REF = np.array([-0.052, 0.074])
 
 
@@ -85,3 +91,66 @@ def test_x_and_y_follow_the_same_phase_for_any_stride(sx, sy, alpha, profile):
 def test_unknown_profile_is_refused():
     with pytest.raises(ValueError, match="swing profile"):
         phase(np.array([0.5]), 0.25, "spline")
+
+
+def test_servo_profile_walks_the_thesis_path():
+    """The "servo" profile changes when the foot is where (servo_progress), not the curve in space."""
+    u = np.linspace(0, 1, 501)
+    np.testing.assert_array_equal(np.array(phase(u, 0.3, "servo")), np.array(phase(u, 0.3, "thesis")))
+
+
+@pytest.mark.parametrize("ramp", [0.1, RAMP, 0.5])
+def test_trapezoid_starts_and_ends_at_rest_and_holds_its_top_speed(ramp):
+    tau = np.linspace(0, 1, 200001)
+    x = trapezoid(tau, ramp)
+    speed = np.gradient(x, tau[1] - tau[0])
+    assert x[0] == 0 and x[-1] == pytest.approx(1.0, abs=1e-15) and np.all(np.diff(x) >= 0)
+    assert abs(speed[0]) < 1e-3 and abs(speed[-1]) < 1e-3
+    assert speed.max() == pytest.approx(1 / (1 - ramp), rel=1e-6)
+    assert np.abs(np.diff(speed)).max() < 1e-3  # continuous speed: no jump at the joins
+    np.testing.assert_allclose(speed[(tau > ramp) & (tau < 1 - ramp)], 1 / (1 - ramp), rtol=1e-6)
+
+
+def test_servo_progress_spreads_the_joint_motion_evenly_in_time():
+    """A joint that moves fast near u = 0 (like the knee at lift-off) is given the time it needs: its
+    speed through the swing follows the trapezoid, and its peak is the least the swing time allows
+    for that path (joint path length / ((1 − ramp) · T_SS))."""
+    num = 120
+
+    def angles(u, k):
+        assert k.min() >= 0 and k.max() <= num
+        return np.stack([1 - (1 - u) ** 4, 0.3 * u], axis=1)  # dq/du = 4 at u = 0, 0 at u = 1
+
+    fine = np.linspace(0, 1, 100001)
+    length = np.trapezoid(np.maximum(4 * (1 - fine) ** 3, 0.3), fine)  # max-norm joint path length
+    u = servo_progress(num, angles)
+    assert u[0] == 0 and u[-1] == 1 and np.all(np.diff(u) >= 0)
+    rate = np.abs(np.diff(angles(u, np.arange(num + 1)), axis=0)).max(axis=1) * num  # per unit time
+    assert rate.max() < 1.05 * length / (1 - RAMP)
+    timed = np.abs(np.diff(angles(np.linspace(0, 1, num + 1), np.arange(num + 1)), axis=0)).max() * num
+    assert timed > 3 * rate.max()  # linear timing: the same path peaks far higher
+
+
+def test_servo_progress_of_a_path_that_does_not_move_the_joints():
+    u = servo_progress(50, lambda u, k: np.zeros((u.shape[0], 3)))
+    assert u[0] == 0 and u[-1] == 1 and np.all(np.diff(u) >= 0)
+    np.testing.assert_array_equal(servo_progress(1, lambda u, k: u[:, None]), [0.0, 1.0])
+
+
+def test_servo_progress_lifts_off_faster_when_the_swing_has_time_to_spare():
+    """With a speed budget to spare, the first and last α of the path (lift-off, touch-down) are
+    walked faster than midswing, at most MAX_BOOST × and never above the budget's speed."""
+    num, alpha = 100, 0.25
+
+    def angles(u, k):
+        return u[:, None] * np.ones((1, 2))  # one unit of joint path, evenly along the path
+
+    even = servo_progress(num, angles)
+    spare = servo_progress(num, angles, budget=10.0, alpha=alpha)
+    tight = servo_progress(num, angles, budget=1.0 / (1 - RAMP), alpha=alpha)  # exactly the even speed
+    np.testing.assert_allclose(tight, even, atol=1e-12)
+    lifted = lambda u: np.searchsorted(u, alpha)  # noqa: E731  sample where the lift-off part ends
+    assert lifted(spare) < 0.75 * lifted(even)
+    rate = np.diff(spare) * num
+    assert 2.5 < rate.max() / rate[num // 2] <= MAX_BOOST * 1.01  # the ramp hides part of the boost
+    assert rate.max() <= 10.0

@@ -8,7 +8,6 @@ goals never jump, nothing is sent after it — and find the deployment in the se
 
 from __future__ import annotations
 
-import json
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -16,18 +15,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser
+from test_deploy import save_frames
 from test_recording import read
 
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.gait import GaitParams, plan
 from tuner.recording import Recording
-from tuner.robot.deploy import GAIT_FORMAT, DeployConfig
+from tuner.robot.checks import DeployConfig, GaitFrames
 from tuner.robot.emulator import Emulator
 from tuner.sim import simulate
 from tuner.ui import trials
 from tuner.ui.deploy_panel import NO_GAITS, DeployPanel
 
-FAST = DeployConfig(ramp_min_duration=0.3, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3)
+FAST = DeployConfig(
+    ramp_min_duration=0.3, power_wait=0.0, usb_allowance=0.1, sensor_timeout=0.3, lock_memory=False
+)
 """Short ramp, no power wait; patient timeouts (a loaded CI machine may deschedule the emulator)."""
 MAX_TICKS_PER_TICK = FAST.speed_fraction * NO_LOAD_SPEED * FAST.period / RAD_PER_TICK + 1
 """Largest goal change between two streamed rows the checks allow (+1 for rounding); ticks."""
@@ -78,13 +80,7 @@ def fell_gait(folder: Path) -> None:
         q[:, JOINT_INDEX[name]] = angle
     verdict = {"walked": False, "fell": True, "fall_time": 1.25, "fall_direction": "forward"}
     folder.mkdir(parents=True, exist_ok=True)
-    np.savez(
-        folder / "tips-over.npz",
-        format=np.array(GAIT_FORMAT),
-        t=t,
-        q=q,
-        verdict_json=np.array(json.dumps(verdict)),
-    )
+    save_frames(folder / "tips-over.npz", GaitFrames(t, q), verdict)
 
 
 def test_connect_deploy_stop_mid_stream_and_the_deployment_is_recorded(server, emulator, two_steps, tmp_path):

@@ -74,7 +74,7 @@ from tuner.errors import FileFormatError, TunerError
 from tuner.files import write_atomically
 
 if TYPE_CHECKING:
-    from tuner.robot.deploy import DeployLog
+    from tuner.robot.log import DeployLog
     from tuner.sim import SimResult
     from tuner.sim.model import BodyGeometry, ModelVariant
 

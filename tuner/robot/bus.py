@@ -9,14 +9,24 @@ One I/O owner: every transaction (write the instruction, collect its replies) ru
 lock, so two threads can never interleave bytes on the half-duplex bus. During a deployment the
 streaming thread is the only user; anything else that calls the bus simply waits its turn.
 
-Waiting uses ``select`` on the port's file descriptor (Linux and macOS, where the robot PC and
-USB2Dynamixel users are); the port is opened non-blocking and read whatever has arrived.
+Waiting never blocks in the tty layer (Linux and macOS, where the robot PC and USB2Dynamixel
+users are): the port is opened non-blocking, a reply is looked for every ``POLL_INTERVAL`` by
+asking how many bytes have arrived (FIONREAD) and reading exactly those, and a write waits only
+for bytes the driver did not take. Why not ``select`` and ``read(4096)``: both wait inside the
+kernel for the tty flip-buffer worker whenever bytes are in flight (``n_tty_poll`` /
+``n_tty_read`` → ``tty_buffer_flush_work``), and that worker runs at normal priority, so on a
+busy machine the real-time stream thread sat behind it for tens of milliseconds and overran its
+cycle (issue 14: p99 period error 4–6 ms at load 15, now 0.04–0.2 ms; benchmarks/bench_deploy.py).
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import fcntl
 import os
 import select
+import struct
 import termios
 import threading
 import time
@@ -49,6 +59,10 @@ DEFAULT_USB_ALLOWANCE = 3e-3
 PTY_ALLOWANCE = 50e-3
 """Allowance on a pseudo-terminal: the "device" is a process (the emulator) that a busy machine
 may not schedule for several milliseconds; s."""
+POLL_INTERVAL = 1e-4
+"""How often a reply is looked for while it is awaited (a FIONREAD each time); s."""
+WRITE_TIMEOUT = 0.1
+"""Longest wait for the port to take a packet before it counts as gone; s."""
 WIRE_MARGIN = 1.5
 """Multiplier on wire time (the framework budgets 12 bit-times per 10-bit byte; we add more)."""
 
@@ -64,15 +78,28 @@ class BusTimeout(BusError):
     ``received`` holds the data of the devices that did answer before it (a BULK_READ)."""
 
     def __init__(
-        self, device_id: int, what: str, timeout: float, partial: int = 0, received: Sequence[bytes] = ()
+        self,
+        device_id: int,
+        what: str,
+        timeout: float,
+        partial: int = 0,
+        received: Sequence[bytes] = (),
+        *,
+        pty: bool = False,
     ) -> None:
+        """``pty``: the link is a pseudo-terminal (the emulator), so the hint names a busy machine,
+        not a USB adapter's latency timer."""
         self.device_id = device_id
         self.timeout = timeout
         self.received = tuple(received)
         garbled = f"; {partial} unusable bytes arrived" if partial else ""
+        hint = (
+            "is the emulator running? a busy machine may not schedule it in time"
+            if pty
+            else "is it connected and powered? is the USB latency timer at 1 ms? see docs/robot.md"
+        )
         super().__init__(
-            f"no reply from ID {device_id} to {what} within {timeout * 1e3:.1f} ms{garbled} "
-            "(is it connected and powered? is the USB latency timer at 1 ms? see docs/robot.md)"
+            f"no reply from ID {device_id} to {what} within {timeout * 1e3:.1f} ms{garbled} ({hint})"
         )
 
 
@@ -94,12 +121,16 @@ class Bus:
         """Human-readable remarks from opening the port (latency timer)."""
         self._lock = threading.Lock()
         try:
-            self._serial = serial.Serial(port, BAUDRATE, timeout=0, write_timeout=0.1, exclusive=True)
+            self._serial = serial.Serial(
+                port, BAUDRATE, timeout=0, write_timeout=WRITE_TIMEOUT, exclusive=True
+            )
         except (serial.SerialException, OSError, ValueError) as exc:
             raise PortGone(f"cannot open serial port {port!r}: {exc}") from exc
         self._fd = self._serial.fileno()
+        self.is_pty = _is_pty(self._fd)
+        """The link is a pseudo-terminal (an emulator), not a USB serial adapter."""
         if usb_allowance is None:
-            usb_allowance = PTY_ALLOWANCE if _is_pty(self._fd) else DEFAULT_USB_ALLOWANCE
+            usb_allowance = PTY_ALLOWANCE if self.is_pty else DEFAULT_USB_ALLOWANCE
         self.usb_allowance = usb_allowance
         self._set_low_latency()
 
@@ -187,14 +218,40 @@ class Bus:
             try:
                 # Discard stale bytes (a late reply) by reading them, not with tcflush: on a pty,
                 # tcflush can wait for the kernel's tty worker, which a busy machine may delay.
-                self._serial.read(4096)
-                self._serial.write(packet)
+                self._read_available()
+                self._write(packet)
             except _PORT_FAILURES as exc:
                 raise PortGone(f"serial port {self.port} failed on {what}: {exc}") from exc
             if not expect:
                 return []
             timeout = self.reply_timeout(len(packet), expect)
             return self._collect(expect, timeout if budget is None else min(timeout, budget), what)
+
+    def _read_available(self) -> bytes:
+        """The bytes already received, read without waiting: exactly as many as FIONREAD reports.
+
+        A tty read that asks for more than is there waits in the kernel for the flip-buffer worker
+        (see the module docstring). A port whose other end hung up fails the ioctl (EIO: PortGone).
+        """
+        count = struct.unpack("i", fcntl.ioctl(self._fd, termios.FIONREAD, b"\0\0\0\0"))[0]
+        return os.read(self._fd, count) if count > 0 else b""
+
+    def _write(self, packet: bytes) -> None:
+        """Write ``packet`` to the non-blocking port, waiting (up to WRITE_TIMEOUT) only for bytes
+        the driver did not take. pyserial's own write waits for writability after every write, even a
+        complete one: on a pty that wait follows a kernel worker the stream's priority cannot speed up."""
+        deadline = time.perf_counter() + WRITE_TIMEOUT
+        view = memoryview(packet)
+        while view:
+            try:
+                view = view[os.write(self._fd, view) :]
+            except BlockingIOError:
+                pass
+            if not view:
+                return
+            remaining = deadline - time.perf_counter()
+            if remaining <= 0 or not select.select([], [self._fd], [], remaining)[1]:
+                raise serial.SerialTimeoutException(f"write timeout ({WRITE_TIMEOUT * 1e3:.0f} ms)")
 
     def _collect(self, expect: list[tuple[int, int]], timeout: float, what: str) -> list[bytes]:
         deadline = time.perf_counter() + timeout
@@ -212,17 +269,22 @@ class Bus:
                 if len(out) == len(expect):
                     return out
             if last_look:
-                raise BusTimeout(expect[len(out)][0], what, timeout, len(buf), out)
+                raise BusTimeout(expect[len(out)][0], what, timeout, len(buf), out, pty=self.is_pty)
             remaining = deadline - time.perf_counter()
             # Past the deadline, look once more without waiting: if this process was descheduled,
             # the reply may be sitting in the buffer already.
             last_look = remaining <= 0
+            # Poll, don't select: select on a tty waits in the kernel for the normal-priority
+            # flip-buffer worker whenever bytes are in flight (n_tty_poll), so a real-time thread
+            # overran its budget by tens of ms on a busy machine. Polling keeps the deadline.
             try:
-                ready, _, _ = select.select([self._fd], [], [], max(remaining, 0.0))
-                if ready:
-                    buf += self._serial.read(4096)
+                chunk = self._read_available()
             except _PORT_FAILURES as exc:
                 raise PortGone(f"serial port {self.port} vanished during {what}: {exc}") from exc
+            if chunk:
+                buf += chunk
+            elif not last_look:
+                time.sleep(min(POLL_INTERVAL, remaining))
 
     @staticmethod
     def _check(p: Packet, length: int, what: str) -> bytes:
@@ -259,6 +321,39 @@ def raise_thread_priority(priority: int) -> str:
     except (AttributeError, OSError) as exc:
         return f"real-time priority unavailable ({exc}); normal scheduling"
     return f"SCHED_RR priority {priority}"
+
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+"""mlockall(2) flags (Linux)."""
+
+
+def _libc() -> ctypes.CDLL | None:
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    except OSError:
+        return None
+
+
+def lock_memory() -> str:
+    """Lock the process's pages in RAM (``mlockall``, current and future); says what happened.
+
+    Why: a page of the stream's code or data swapped out (a busy robot PC with little RAM) costs a
+    disk read inside an 8 ms cycle. Needs root, CAP_IPC_LOCK or a large RLIMIT_MEMLOCK; released by
+    :func:`unlock_memory` when the stream ends, so a long-running browser tuner does not keep it.
+    """
+    libc = _libc()
+    if libc is None or not hasattr(libc, "mlockall"):
+        return "memory not locked (no mlockall here)"
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        return f"memory not locked ({os.strerror(ctypes.get_errno())})"
+    return "memory locked"
+
+
+def unlock_memory() -> None:
+    """Undo :func:`lock_memory` (harmless if it had failed)."""
+    libc = _libc()
+    if libc is not None and hasattr(libc, "munlockall"):
+        libc.munlockall()
 
 
 SPIN = 2e-4
