@@ -13,6 +13,7 @@ import numpy as np
 
 from tuner import darwin
 from tuner.gait import Gait, GaitParams, plan
+from tuner.gaitfile import SAMPLE_ARRAYS
 
 TS = 0.008
 """Control tick of the hand-made gaits; s."""
@@ -86,11 +87,6 @@ def topple(lean_start: float, duration: float, lean: float) -> Gait:
 
 
 def sliced(gait: Gait, rows: slice) -> Gait:
-    """``gait`` with only ``rows`` of every per-sample array (its (n, …) fields, not the footprints)."""
-    n = len(gait.t)
-    arrays = {
-        f.name: getattr(gait, f.name)[rows]
-        for f in dataclasses.fields(gait)
-        if isinstance(getattr(gait, f.name), np.ndarray) and len(getattr(gait, f.name)) == n
-    }
+    """``gait`` with only ``rows`` of every per-sample array (as the gait file declares them)."""
+    arrays = {spec.name: getattr(gait, spec.name)[rows] for spec in SAMPLE_ARRAYS}
     return dataclasses.replace(gait, **arrays)

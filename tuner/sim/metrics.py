@@ -8,13 +8,14 @@ constants, each with the reason for its value.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from tuner.darwin import NO_LOAD_SPEED, NUM_JOINTS, STALL_TORQUE
+from tuner.darwin import NO_LOAD_SPEED, STALL_TORQUE
 from tuner.errors import TunerError
+from tuner.gaitfile import SAMPLE_ARRAYS
 from tuner.sim.contact import signed_distance_to_polygon
 
 if TYPE_CHECKING:
@@ -93,17 +94,18 @@ def check_gait(gait: Gait) -> None:
             f" params.sample_time = {ts:g} s from 0)"
         )
     n = t.size
-    for name in _per_sample_arrays(gait):
+    for spec in SAMPLE_ARRAYS:  # the per-sample arrays, as the gait file declares them
         try:
-            values = np.asarray(getattr(gait, name), dtype=float)
+            values = np.asarray(getattr(gait, spec.name), dtype=float)
         except (TypeError, ValueError) as exc:
-            raise NotAGaitError(f"not a gait: {name} is not numbers ({exc})") from exc
-        if values.ndim < 1 or values.shape[0] != n:
-            raise NotAGaitError(f"not a gait: {name} has shape {values.shape}; it needs {n} rows, one per t")
+            raise NotAGaitError(f"not a gait: {spec.name} is not numbers ({exc})") from exc
+        shape = (n,) if spec.width is None else (n, spec.width)
+        if values.shape != shape:
+            raise NotAGaitError(
+                f"not a gait: {spec.name} has shape {values.shape}; it needs {shape}, one row per t"
+            )
         if not np.isfinite(values).all():
-            raise NotAGaitError(f"not a gait: {name} has values that are not finite (NaN or inf)")
-    if np.shape(gait.q) != (n, NUM_JOINTS):
-        raise NotAGaitError(f"not a gait: q has shape {np.shape(gait.q)}; it needs ({n}, {NUM_JOINTS})")
+            raise NotAGaitError(f"not a gait: {spec.name} has values that are not finite (NaN or inf)")
     if not np.isin(np.asarray(gait.stance), (-1, 0, 1)).all():
         raise NotAGaitError("not a gait: stance has values other than +1 (left), -1 (right) and 0 (both)")
     feet = np.asarray(gait.footprints, dtype=float)
@@ -112,12 +114,6 @@ def check_gait(gait: Gait) -> None:
             f"not a gait: footprints must be (k, 4) finite rows, k >= 2 (the feet at the start);"
             f" they are {feet.shape}"
         )
-
-
-def _per_sample_arrays(gait: Gait) -> list[str]:
-    """The names of Gait's (n, …) arrays other than t: its array fields, as Gait declares them."""
-    arrays = [f.name for f in fields(gait) if f.type in ("np.ndarray", np.ndarray)]
-    return [name for name in arrays if name not in ("t", "footprints")]
 
 
 @dataclass(frozen=True)
