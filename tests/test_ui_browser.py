@@ -193,13 +193,48 @@ def test_the_r_slider_moves_in_decades_and_shows_the_actual_weight(page, tuner):
 
 
 def test_an_infeasible_value_shows_a_message_not_a_traceback(page, tuner):
-    tuner._on_controls({**tuner.controls.values(), "num_steps": 0})
+    tuner._on_controls({**tuner.controls.values(), "step_period": 5.0})
     page.get_by_text(re.compile("Not evaluated")).wait_for(timeout=10000)
-    page.get_by_text(re.compile(r"num_steps=0 is not allowed")).wait_for(timeout=10000)
+    page.get_by_text(re.compile(r"step_period=5.0 is not allowed")).wait_for(timeout=10000)
     assert "Traceback" not in page.content()
     tuner.controls.show(tuner.current.params)
     tuner.submit(ui_app.Request(tuner.current.params))
     page.get_by_text(re.compile("Not evaluated")).wait_for(state="hidden", timeout=20000)
+
+
+def number_box(pg, label: str):
+    """The number box next to the slider whose label starts with ``label``."""
+    target = pg.locator("label", has_text=re.compile("^" + re.escape(label))).first.get_attribute("for")
+    return pg.locator(f'[id="{target}"]').locator(
+        "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input[contains(@class, 'NumberInput')]"
+    )
+
+
+def test_garbage_and_out_of_range_numbers_evaluate_nothing_and_box_equals_slider(page, tuner):
+    """The issue's sequence in the stride box: -1000, abc, 1e3, 500 — each refused next to the box
+    with the range in mm; no trial runs; the box and the slider show the evaluated stride."""
+    assert tuner.wait_idle(60)
+    index, evaluated = tuner.current.index, tuner.worker.stats.submitted
+    shown = f"{tuner.current.params.stride_length * 1000:g}"
+    box, thumb = number_box(page, "Stride length"), slider(page, "Stride length")
+    for typed in ("-1000", "abc", "1e3", "500"):
+        box.click()
+        box.fill(typed)
+        box.press("Enter")
+        note = page.get_by_text(re.compile(r"allowed -120 to 200 mm|within \[-120, 200\] mm")).first
+        note.wait_for(timeout=10000)
+        assert _wait(
+            lambda: box.input_value() == shown and thumb.get_attribute("aria-valuenow") == shown, 5
+        ), (
+            typed,
+            box.input_value(),
+            thumb.get_attribute("aria-valuenow"),
+        )
+    page.mouse.click(700, 860)  # blur the box
+    time.sleep(1.0)
+    assert box.input_value() == shown == thumb.get_attribute("aria-valuenow")
+    assert tuner.current.index == index and tuner.worker.stats.submitted == evaluated, "nothing was evaluated"
+    assert f"{tuner.controls.handles['stride_length'].value:g}" == shown
 
 
 def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
@@ -224,6 +259,36 @@ def _wait(predicate, timeout: float = 10.0) -> bool:
             return True
         time.sleep(0.05)
     return predicate()
+
+
+def _in_viewport(pg, selector: str) -> bool:
+    """The element is drawn wholly inside the viewport (measured in one step in the page: the strip is
+    redrawn at 10 Hz while a robot streams)."""
+    return pg.evaluate(
+        """(sel) => { const e = document.querySelector(sel); if (!e) return false;
+        const r = e.getBoundingClientRect();
+        return r.width > 0 && r.height > 0 && r.left >= 0 && r.top >= 0 &&
+               r.right <= innerWidth && r.bottom <= innerHeight; }""",
+        selector,
+    )
+
+
+def _deploy_from_the_page(pg, tuner):
+    """Deploy → confirm in the page; the running Deployment."""
+    previous = tuner.deploy.deployment
+    pg.get_by_role("button", name="Deploy", exact=True).click()
+    pg.get_by_text("This moves the robot.").wait_for(timeout=10000)
+    assert tuner.deploy.deployment is previous, "nothing starts before the confirmation"
+    pg.get_by_role("button", name="Move the robot").click()
+    assert _wait(
+        lambda: (
+            tuner.deploy.deployment is not previous
+            and tuner.deploy.deployment is not None
+            and tuner.deploy.deployment.progress > 0
+        ),
+        10,
+    )
+    return tuner.deploy.deployment
 
 
 def test_deploy_panel_connect_confirm_and_stop(page, tuner):
@@ -252,21 +317,30 @@ def test_deploy_panel_connect_confirm_and_stop(page, tuner):
         page.get_by_text(re.compile("20 of 20 servos")).wait_for(timeout=20000)
         stop = page.get_by_role("button", name="STOP ROBOT")
         assert stop.is_visible() and stop.is_disabled()
-        page.get_by_role("button", name="Deploy", exact=True).click()
-        page.get_by_text("This moves the robot.").wait_for(timeout=10000)
-        assert tuner.deploy.deployment is None, "nothing starts before the confirmation"
-        page.get_by_role("button", name="Move the robot").click()
-        assert _wait(lambda: tuner.deploy.deployment is not None and tuner.deploy.deployment.progress > 0, 10)
-        assert _wait(lambda: stop.is_enabled(), 10)
-        deployment = tuner.deploy.deployment
-        assert not deployment.done, f"the stream ended before STOP: {deployment.status}"
-        stop.click(force=True, timeout=10000)
-        assert _wait(lambda: deployment.done, 10), "STOP did not end the stream"
-        page.get_by_text(re.compile("STOPPED")).wait_for(timeout=10000)
-        page.get_by_text(re.compile("last deployment: browser-walk stopped")).wait_for(timeout=10000)
-        log = deployment.log
-        assert log.outcome == "stopped", deployment.status
-        assert log.t[-1] < tuner.current.gait.duration, "stopped before the walk's end"
+        for size, how in (((1400, 900), "Esc"), ((1280, 720), "strip")):
+            page.set_viewport_size({"width": size[0], "height": size[1]})
+            deployment = _deploy_from_the_page(page, tuner)
+            strip_stop = page.locator("#tuner-strip-stop")
+            assert _wait(lambda: strip_stop.is_enabled(), 10)
+            assert _in_viewport(page, "#tuner-strip-stop"), f"the strip's STOP is off screen at {size}"
+            assert _in_viewport(page, "#tuner-strip"), size
+            page.screenshot(path=f"/work/wt/ux/shots/deploy_{size[0]}.png")
+            page.get_by_text(re.compile("STREAMING")).first.wait_for(timeout=10000)
+            assert not deployment.done, f"the stream ended before STOP: {deployment.status}"
+            if how == "Esc":
+                page.mouse.click(size[0] // 2, size[1] - 40)  # focus on the 3D view, not a control
+                page.keyboard.press("Escape")
+            else:
+                strip_stop.click(force=True, timeout=10000)
+            assert _wait(lambda deployment=deployment: deployment.done, 10), f"{how} did not stop the stream"
+            page.get_by_text(re.compile("STOPPED")).first.wait_for(timeout=10000)
+            page.get_by_text(re.compile("last deployment: browser-walk stopped")).first.wait_for(
+                timeout=10000
+            )
+            log = deployment.log
+            assert log.outcome == "stopped", deployment.status
+            assert log.t[-1] < tuner.current.gait.duration, "stopped before the walk's end"
         assert "Traceback" not in page.content()
+        page.set_viewport_size({"width": 1600, "height": 1000})
         page.get_by_role("button", name="Disconnect").click()
         assert _wait(lambda: tuner.deploy.robot is None)

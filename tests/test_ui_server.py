@@ -543,13 +543,42 @@ def test_out_of_range_values_show_a_message_and_the_ui_keeps_working(server, tmp
     try:
         before = counting.plans
         app._on_controls({**app.controls.values(), "step_period": 5.0})
-        assert app.message.visible and "step_period" in app.message.content
-        assert "Traceback" not in app.message.content
+        note = app.controls.notes["step_period"]
+        assert note.visible and "step_period" in note.content  # next to its control
+        assert "Traceback" not in note.content
         assert counting.plans == before
         app.controls.handles["stride_length"].value = 80.0
         assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.08))
         assert app.wait_idle(10)
         assert not app.message.visible
+    finally:
+        app.close()
+
+
+def test_a_typed_value_out_of_range_is_refused_in_the_units_shown_and_the_box_gets_it_back(server, tmp_path):
+    """What the browser sends for "-1000" or "500" typed into the stride box (mm): refused next to the
+    box with the range in mm, nothing evaluated, box and slider back on the evaluated value."""
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        assert app.wait_idle(10)
+        before, index = counting.plans, app.current.index
+        stride = app.controls.handles["stride_length"]
+        shown = stride.value
+        for typed in (-1000.0, 500.0, float("nan")):
+            stride.value = typed
+            note = app.controls.notes["stride_length"]
+            assert note.visible and "allowed -120 to 200 mm" in note.content, note.content
+            assert "Not evaluated" in note.content and " m." not in note.content
+            assert stride.value == shown
+        time.sleep(0.3)
+        assert counting.plans == before and app.current.index == index
+        stride.value = shown  # the same value again: nothing new to evaluate
+        time.sleep(0.3)
+        assert counting.plans == before
+        stride.value = 100.0
+        assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.1))
+        assert not app.controls.notes["stride_length"].visible
     finally:
         app.close()
 
@@ -753,7 +782,7 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
         assert not app.load_button.disabled and app.saved.value == "first-gait"
         assert app.deploy.gait.value == "first-gait", "the Deploy panel offers the gait just accepted"
         assert app.deploy.deploy_button.disabled, "not connected: nothing to deploy to"
-        assert app.accept("bad/name") is None and "Not saved" in app.message.content
+        assert app.accept("bad/name") is None and "Not saved" in app.trials_message.content
 
         loaded = trials.SavedGait(
             path=path,

@@ -34,6 +34,7 @@ from tuner.ui import panels, scene, trials
 from tuner.ui.deploy_panel import DeployPanel
 from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
+from tuner.ui.strip import RobotLine, StatusStrip
 from tuner.ui.trials import Pipeline, Request, Trial, TrialHistory
 from tuner.ui.worker import CancelToken, LatestWorker
 
@@ -92,7 +93,7 @@ class TunerApp:
         self.controls.show(self.defaults)
         self._build_playback()
         self._build_trials()
-        self.deploy = DeployPanel(server, self.gaits_dir, recording)
+        self.deploy = DeployPanel(server, self.gaits_dir, recording, on_robot=self._robot_changed)
         self._build_help()
         self.scene = scene.WalkScene(server, self.pipeline.geometry())
         self._build_plots()
@@ -141,6 +142,7 @@ class TunerApp:
 
     def _build_status(self) -> None:
         gui = self.server.gui
+        self.strip = StatusStrip(self.server)
         with gui.add_folder("Verdict", order=0):
             self.progress = gui.add_progress_bar(100.0, animated=True, visible=True)
             self.status = gui.add_markdown("Planning and simulating the default gait…")
@@ -201,6 +203,7 @@ class TunerApp:
                 disabled=not saved,
                 hint="Simulate the saved gait exactly as it was saved.",
             )
+            self.trials_message = gui.add_markdown("", visible=False)
             self.gaits_info = gui.add_markdown(f"Gaits folder: `{self.gaits_dir}`")
             rec_path = getattr(self.recording, "path", None)
             gui.add_markdown(f"Recording: `{rec_path}`" if rec_path else "Recording: off")
@@ -232,8 +235,13 @@ class TunerApp:
         except TunerError as exc:
             self.worker.cancel()
             self.robust_worker.cancel()
-            self._message(f"**Not evaluated:** {exc}")
+            field = getattr(exc, "field", None)
+            if field in self.controls.notes:
+                self.controls.note(field, f"Not evaluated: {exc}")
+            else:
+                self._message(f"**Not evaluated:** {exc}")
             return
+        self._message(None)
         self.submit(Request(params))
 
     def submit(self, request: Request) -> int:
@@ -246,13 +254,20 @@ class TunerApp:
         self.submit(Request(self.defaults))
 
     def _evaluate(self, request: Request, token: CancelToken) -> Trial:
-        return trials.evaluate(self.pipeline, self.history.next_index(), request, token.stale)
+        return trials.evaluate(self.pipeline, 0, request, token.stale)
+
+    def _show_verdict(self, trial: Trial) -> None:
+        """The verdict folder and the status strip's line for the trial on screen."""
+        self.verdict.content = panels.verdict_html(trial)
+        self.strip.set_trial(panels.verdict_line(trial))
 
     def _show_trial(self, _generation: int, _request: Request, trial: Trial) -> None:
+        # numbered only when shown: superseded evaluations never use up a number (no gaps)
+        trial = dataclasses.replace(trial, index=self.history.next_index())
         self.history.add(trial)
         with self._lock:
             self.current = trial
-        self.verdict.content = panels.verdict_html(trial)
+        self._show_verdict(trial)
         if trial.error:
             self._message(f"**Trial #{trial.index} failed:** {trial.error}")
         else:
@@ -285,6 +300,7 @@ class TunerApp:
 
             def progress(k: int, n: int) -> None:
                 self.status.content = f"Running the perturbation set… {k}/{n}"
+                self.strip.set_work(f"perturbation set {k}/{n}", k / n if n else None)
 
             verdicts = self.pipeline.run_variants(trial.gait, variants[1:], token.stale, progress)
             if verdicts is None or token.stale():
@@ -317,7 +333,7 @@ class TunerApp:
                 return
             self.current = dataclasses.replace(self.current, robustness=report)
             current = self.current
-        self.verdict.content = panels.verdict_html(current)
+        self._show_verdict(current)
         if updated is not None:
             self._relabel_history(updated)
 
@@ -331,14 +347,25 @@ class TunerApp:
         self.progress.color = "blue" if nominal else "gray"
         if nominal:
             self.status.content = "Planning and simulating…"
+            self.strip.set_work("planning and simulating…")
         elif robust:
             self.status.content = "Running the perturbation set…"
+            self.strip.set_work("perturbation set…")
         else:
             self.status.content = "Up to date."
+            self.strip.set_work(None)
+
+    def _robot_changed(self, robot: RobotLine | None) -> None:
+        self.strip.set_robot(robot)
 
     def _message(self, text: str | None) -> None:
         self.message.content = text or ""
         self.message.visible = bool(text)
+
+    def _trials_message(self, text: str | None) -> None:
+        """A message under the Trials folder's buttons (accept, load, restore): next to what was clicked."""
+        self.trials_message.content = text or ""
+        self.trials_message.visible = bool(text)
 
     # -- history, accept, load ---------------------------------------------------------------------
     def _add_history_button(self, trial: Trial) -> None:
@@ -366,7 +393,7 @@ class TunerApp:
         """Show trial ``index`` again: its parameters, and its replay (re-simulated if dropped)."""
         trial = self.history.get(index)
         if trial is None:
-            self._message(f"Trial #{index} is not in this session's history.")
+            self._trials_message(f"Trial #{index} is not in this session's history.")
             return
         self.controls.show(trial.params)
         if trial.complete:
@@ -374,7 +401,7 @@ class TunerApp:
             self.robust_worker.cancel()
             with self._lock:
                 self.current = trial
-            self.verdict.content = panels.verdict_html(trial)
+            self._show_verdict(trial)
             self._message(None)
             self.presenter.publish(trial)
             self._mark_current(trial.index)
@@ -388,20 +415,20 @@ class TunerApp:
         with self._lock:
             trial = self.current
         if trial is None:
-            self._message("Nothing to accept yet: wait for the first trial.")
+            self._trials_message("Nothing to accept yet: wait for the first trial.")
             return None
         try:
             path = trials.save_gait(self.gaits_dir, name, trial)
         except Exception as exc:  # the panel shows every failure to save; the session goes on
             kind = "" if isinstance(exc, TunerError) else f"{type(exc).__name__}: "
-            self._message(f"**Not saved:** {kind}{exc}")
+            self._trials_message(f"**Not saved:** {kind}{exc}")
             return None
         recorded = self._log(trial.index)
         if recorded is not None:
             self.recording.mark_accepted(recorded, path.stem)
         self.history.update(trial.index, accepted_as=path.stem)
         self._refresh_saved(path.stem)
-        self._message(f"Saved trial #{trial.index} to `{path}`.")
+        self._trials_message(f"Saved trial #{trial.index} to `{path}`.")
         return path
 
     def _refresh_saved(self, select: str | None = None) -> None:
@@ -419,12 +446,12 @@ class TunerApp:
         try:
             saved = trials.load_gait(self.gaits_dir / f"{trials.check_name(name)}.npz")
         except (TunerError, OSError) as exc:
-            self._message(f"**Not loaded:** {exc}")
+            self._trials_message(f"**Not loaded:** {exc}")
             return
         self.controls.show(saved.gait.params)
         verdict = saved.verdict or {}
         outcome = "walked" if verdict.get("walked") else "did not walk" if verdict else "no saved verdict"
-        self._message(f"Loaded `{saved.path.name}` (saved verdict: {outcome}); simulating it again…")
+        self._trials_message(f"Loaded `{saved.path.name}` (saved verdict: {outcome}); simulating it again…")
         self.submit(Request(saved.gait.params, gait=saved.gait, source=f"loaded {saved.path.name}"))
 
     # -- playback ----------------------------------------------------------------------------------

@@ -44,6 +44,7 @@ from tuner.robot.deploy import (
     load_offsets,
 )
 from tuner.ui import trials
+from tuner.ui.strip import RobotLine
 
 POLL_PERIOD = 0.1
 """How often the monitor copies a running deployment's status and progress into the panel; s."""
@@ -122,8 +123,11 @@ class DeployPanel:
         *,
         config: DeployConfig | None = None,
         order: float = 35,
+        on_robot: Callable[[RobotLine | None], None] | None = None,
     ) -> None:
-        """``config`` defaults to the margins ``gait-tuner deploy`` uses; ``order`` places the folder."""
+        """``config`` defaults to the margins ``gait-tuner deploy`` uses; ``order`` places the folder;
+        ``on_robot`` hears the robot's state (None: not connected) for the status strip."""
+        self._on_robot = on_robot
         self.server = server
         self.gaits_dir = Path(gaits_dir)
         self.recording = recording
@@ -148,7 +152,7 @@ class DeployPanel:
         """STOP and the stream's progress, at the top of the control panel, outside every folder."""
         gui = self.server.gui
         self.stop_button = gui.add_button(
-            "STOP ROBOT",
+            "STOP ROBOT (Esc)",
             color="red",
             icon=viser.Icon.HAND_STOP,
             order=-10,
@@ -384,6 +388,7 @@ class DeployPanel:
         if deployment is not None:
             deployment.stop()
             self.strip_status.content = "**Stopping…** the robot holds its last commanded pose."
+            self._tell_robot("stopping… the robot holds its last commanded pose")
 
     def _watch(self, deployment: Deployment) -> None:
         """Monitor thread: mirror status and progress; at the end show the outcome and record it."""
@@ -391,6 +396,7 @@ class DeployPanel:
         while not deployment.wait(POLL_PERIOD):
             self.stream_progress.value = round(100.0 * deployment.progress, 1)
             self.strip_status.content = f"**Deploying {name}:** {deployment.status}"
+            self._tell_robot()
         log = deployment.log
         logged = self._record(log)
         detail = deployment.status.removeprefix(f"{log.outcome}: ")
@@ -440,6 +446,25 @@ class DeployPanel:
             self.offsets.disabled = streaming
             self.gait.disabled = streaming or self.gait.value == NO_GAITS
             self.deploy_button.disabled = not connected or streaming or self.gait.value == NO_GAITS
+            self._tell_robot()
+
+    def _tell_robot(self, text: str | None = None) -> None:
+        """Hand the robot's state to the status strip (``on_robot``)."""
+        if self._on_robot is None:
+            return
+        with self._lock:
+            robot, deployment, streaming = self.robot, self.deployment, self._streaming
+            outcome = self._last_outcome
+        if robot is None and not streaming:
+            self._on_robot(None)
+            return
+        port = robot.port if robot is not None else deployment.robot.port
+        if streaming and deployment is not None:
+            status = text or f"{deployment.frames.name}: {deployment.status}"
+            line = RobotLine(port, True, deployment.progress, status)
+        else:
+            line = RobotLine(port, False, 0.0, text or outcome)
+        self._on_robot(line)
 
     def _say(self, text: str | None, raw: bool = False) -> None:
         """Show a message under the Deploy button (plain text is escaped; ``raw`` is trusted HTML)."""

@@ -243,7 +243,13 @@ def _nice_step(raw: float) -> float:
 
 
 class Controls:
-    """The parameter controls; ``on_change(values)`` fires for user edits only (SI dict)."""
+    """The parameter controls; ``on_change(values)`` fires for user edits only (SI dict).
+
+    Every slider has a note under it (hidden until needed): a value typed into its number box that is
+    outside the allowed range is refused there, in the units shown, nothing is evaluated and the box
+    and slider get the last accepted value back, so both always show what was evaluated. (Text that
+    is not a number never reaches the server: ``web_assets/page.js`` refuses it in the box.)
+    """
 
     def __init__(
         self,
@@ -256,6 +262,7 @@ class Controls:
         self._params_cls = params_cls
         self._on_change = on_change
         self._quiet = threading.local()
+        self._lock = threading.Lock()
         self.specs = {s.name: s for s in control_specs(params_cls, help_text)}
         self._int = {
             f.name
@@ -265,26 +272,30 @@ class Controls:
         }
         defaults = params_cls()
         self.handles: dict[str, viser.GuiInputHandle] = {}
+        self.notes: dict[str, viser.GuiMarkdownHandle] = {}
+        self._accepted: dict[str, object] = {}
+        """The last value of each control that was accepted (display units)."""
         with server.gui.add_folder("Gait", order=10):
             for spec in self.specs.values():
                 if not spec.advanced:
-                    self.handles[spec.name] = self._add(server, spec, getattr(defaults, spec.name))
+                    self._add(server, spec, getattr(defaults, spec.name))
             self.reset_button = server.gui.add_button(
                 "Reset to defaults", icon=viser.Icon.RESTORE, hint="Back to the documented default gait."
             )
         with server.gui.add_folder("Advanced", order=11, expand_by_default=False):
             for spec in self.specs.values():
                 if spec.advanced:
-                    self.handles[spec.name] = self._add(server, spec, getattr(defaults, spec.name))
+                    self._add(server, spec, getattr(defaults, spec.name))
         self.reset_button.on_click(lambda _e: on_reset())
         for name, handle in self.handles.items():
+            self._accepted[name] = handle.value
             handle.on_update(self._changed_callback(name))
 
-    def _add(self, server: viser.ViserServer, spec: ControlSpec, default) -> viser.GuiInputHandle:
+    def _add(self, server: viser.ViserServer, spec: ControlSpec, default) -> None:
         value = spec.to_display(default)
         if spec.is_slider:
             value = min(max(value, spec.lo), spec.hi)
-            return server.gui.add_slider(
+            handle = server.gui.add_slider(
                 spec.live_label(default),
                 min=spec.lo,
                 max=spec.hi,
@@ -292,22 +303,70 @@ class Controls:
                 initial_value=value,
                 hint=spec.hint,
             )
-        if spec.kind == "dropdown":
-            return server.gui.add_dropdown(spec.label, spec.choices, initial_value=value, hint=spec.hint)
-        return server.gui.add_checkbox(spec.label, initial_value=bool(value), hint=spec.hint)
+            self.notes[spec.name] = server.gui.add_markdown("", visible=False)
+        elif spec.kind == "dropdown":
+            handle = server.gui.add_dropdown(spec.label, spec.choices, initial_value=value, hint=spec.hint)
+        else:
+            handle = server.gui.add_checkbox(spec.label, initial_value=bool(value), hint=spec.hint)
+        self.handles[spec.name] = handle
+
+    def refusal(self, name: str, shown) -> str | None:
+        """Why a value shown in control ``name`` is refused (in its display unit), or None if allowed."""
+        spec = self.specs[name]
+        if not spec.is_slider:
+            return None
+        unit = "" if spec.kind == "log10" else f" {spec.unit.label}".rstrip()
+        lo, hi = (spec.lo, spec.hi) if spec.kind == "log10" else _display_range(spec)
+        try:
+            value = float(shown)
+        except (TypeError, ValueError):
+            return f"{shown!r} is not a number: allowed {lo:g} to {hi:g}{unit}. Not evaluated."
+        if not (math.isfinite(value) and lo - 1e-9 <= value <= hi + 1e-9):
+            what = "log10 value " if spec.kind == "log10" else ""
+            return f"{what}{value:g}{unit} is out of range: allowed {lo:g} to {hi:g}{unit}. Not evaluated."
+        return None
+
+    def note(self, name: str, text: str | None) -> None:
+        """Show (or, with None, hide) a message under control ``name``."""
+        note = self.notes.get(name)
+        if note is None:
+            return
+        note.content = f"<span style='color:#b00020;font-size:0.85em'>{html.escape(text or '')}</span>"
+        note.visible = bool(text)
 
     def _changed_callback(self, name: str):
-        spec = self.specs[name]
-
         def changed(_event) -> None:
-            if spec.kind == "log10":
-                handle = self.handles[name]
-                handle.label = spec.live_label(spec.to_si(handle.value, False))
+            handle = self.handles[name]
             if getattr(self._quiet, "on", False):
+                self._relabel(name)
                 return
+            problem = self.refusal(name, handle.value)
+            if problem is not None:
+                self.note(name, problem)
+                self._set_quietly(name, self._accepted[name])
+                return
+            self.note(name, None)
+            with self._lock:
+                if handle.value == self._accepted[name]:
+                    return  # the box got the value it already had: nothing new to evaluate
+                self._accepted[name] = handle.value
+            self._relabel(name)
             self._on_change(self.values())
 
         return changed
+
+    def _relabel(self, name: str) -> None:
+        spec = self.specs[name]
+        if spec.kind == "log10":
+            handle = self.handles[name]
+            handle.label = spec.live_label(spec.to_si(handle.value, False))
+
+    def _set_quietly(self, name: str, value) -> None:
+        self._quiet.on = True
+        try:
+            self.handles[name].value = value
+        finally:
+            self._quiet.on = False
 
     def values(self) -> dict:
         """The shown values, in SI units, keyed by GaitParams field."""
@@ -323,8 +382,19 @@ class Controls:
                 if spec.is_slider:  # widen rather than clamp: the next change must not alter it
                     handle.min, handle.max = min(handle.min, value), max(handle.max, value)
                 handle.value = value
+                with self._lock:
+                    self._accepted[name] = value
+                self.note(name, None)
         finally:
             self._quiet.on = False
+
+
+def _display_range(spec: ControlSpec) -> tuple[float, float]:
+    """A slider's allowed range in its display unit (the parameter's range, not the slider's)."""
+    if spec.si_range is None:
+        return float(spec.lo), float(spec.hi)
+    lo, hi = spec.si_range
+    return round(lo * spec.unit.factor, 9), round(hi * spec.unit.factor, 9)
 
 
 # -- verdict --------------------------------------------------------------------------------------
@@ -422,3 +492,31 @@ def robustness_line(report) -> str:
     text = report.describe().strip().splitlines()
     first = text[0] if text else f"walked {report.walked} of {report.total}"
     return first.removeprefix("robustness:").strip()
+
+
+def verdict_line(trial: Trial) -> str:
+    """The status strip's one line for a trial: outcome, speed, k of N, the worst failure (HTML)."""
+    esc = html.escape
+    head = f"<b>Trial #{trial.index}</b>"
+    v = trial.verdict
+    if v is None:
+        return f"{head} <b style='color:#b00020'>NOT SIMULATED</b> {esc(trial.error or '')}"
+    if v.unbuildable:
+        return f"{head} <b style='color:#b00020'>NOT BUILDABLE</b> {esc(v.unbuildable)}"
+    if v.walked:
+        badge = "<b style='color:#1a7f37'>WALKED</b>"
+    elif v.fell:
+        badge = f"<b style='color:#b00020'>FELL {esc(v.fall_direction or '')} at {v.fall_time:.2f} s</b>"
+    else:
+        badge = "<b style='color:#9a6700'>DID NOT WALK</b>"
+    parts = [f"{head} {badge}", f"{v.speed:.3f} m/s"]
+    report = trial.robustness
+    if report is not None:
+        colour = "#1a7f37" if report.walked == report.total else "#b00020" if not report.walked else "#9a6700"
+        parts.append(f"<span style='color:{colour}'>walked {report.walked} of {report.total}</span>")
+    reasons = [r for r in getattr(v, "reasons", ()) if not r.startswith("fell ")]
+    if reasons:
+        parts.append(f"<span style='color:#9a6700'>{esc(reasons[0])}</span>")
+    elif report is not None and report.walked < report.total:
+        parts.append(f"worst: {esc(report.variants[report.worst_index].name)}")
+    return " · ".join(parts)
