@@ -206,7 +206,8 @@ def number_box(pg, label: str):
     """The number box next to the slider whose label starts with ``label``."""
     target = pg.locator("label", has_text=re.compile("^" + re.escape(label))).first.get_attribute("for")
     return pg.locator(f'[id="{target}"]').locator(
-        "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]//input[contains(@class, 'NumberInput')]"
+        "xpath=ancestor::div[contains(@class, 'mantine-Flex-root')][1]"
+        "//input[contains(@class, 'NumberInput')]"
     )
 
 
@@ -321,7 +322,7 @@ def test_deploy_panel_connect_confirm_and_stop(page, tuner):
             page.set_viewport_size({"width": size[0], "height": size[1]})
             deployment = _deploy_from_the_page(page, tuner)
             strip_stop = page.locator("#tuner-strip-stop")
-            assert _wait(lambda: strip_stop.is_enabled(), 10)
+            assert _wait(strip_stop.is_enabled, 10)
             assert _in_viewport(page, "#tuner-strip-stop"), f"the strip's STOP is off screen at {size}"
             assert _in_viewport(page, "#tuner-strip"), size
             page.screenshot(path=f"/work/wt/ux/shots/deploy_{size[0]}.png")

@@ -679,6 +679,55 @@ def test_clock_plays_loops_and_stops():
     assert clock.t == 0.0
 
 
+def test_a_looping_replay_holds_the_fallen_pose_before_it_starts_again():
+    clock = playback.PlaybackClock(duration=1.0, end_hold=0.5)
+    clock.advance(1.2)
+    assert clock.t == 1.0, "the last (fallen) frame is shown, not wrapped past"
+    clock.advance(0.3)
+    assert clock.t == 1.0
+    clock.advance(0.3)
+    assert clock.t == 0.0 and clock.playing
+    clock.advance(0.25)
+    assert clock.t == pytest.approx(0.25)
+
+
+def falling_simulate(gait: FakeGait) -> FakeResult:
+    """A simulation that ends with a fall at 0.5 s (of a 0.8 s plan)."""
+    result = fake_simulate(gait)
+    k = int(np.searchsorted(result.t, 0.55))
+    arrays = {
+        f.name: getattr(result, f.name)[:k]
+        for f in dataclasses.fields(result)
+        if f.name not in ("gait", "verdict")
+    }
+    return dataclasses.replace(result, **arrays, verdict=make_verdict(0.01, walked=False))
+
+
+def test_a_fall_is_marked_on_the_timeline_and_the_charts_which_end_with_the_simulation(server, tmp_path):
+    counting = Counting()
+    pipeline = counting.pipeline()
+    pipeline.simulate = falling_simulate
+    app = ui_app.TunerApp(server, tmp_path / "gaits", None, pipeline=pipeline)
+    try:
+        assert app.wait_idle(20)
+        assert wait_for(lambda: app.plots.fall_time == pytest.approx(0.5) and app.scrubber._marks)
+        marks = {m.label: m.value for m in app.scrubber._marks}
+        assert marks["fell 0.5 s"] == pytest.approx(0.5), marks
+        t = app.plots.zmp["x"].data[0]
+        assert t[-1] <= 0.55 < app.current.gait.t[-1], "the charts stop where the simulation stopped"
+        for chart in (app.plots.zmp["x"], app.plots.zmp["y"], app.plots.com, app.plots.joint):
+            fell = chart.data[-2]  # the 'fell' series: a spike at the fall
+            assert t[int(np.argmax(fell))] == pytest.approx(0.5, abs=0.01) and fell.max() > 1
+        assert app.clock.end_hold == playback.FALL_HOLD
+        app.seek(0.52)
+        assert wait_for(lambda: app.scene.robot._tinted), "the robot is tinted after the fall"
+        app.seek(0.1)
+        assert wait_for(lambda: not app.scene.robot._tinted)
+        assert "FELL left at 0.50 s" in app.strip.content
+    finally:
+        app.close()
+
+
 def test_play_pause_and_the_presenter_cadence(server, tmp_path):
     counting = Counting()
     app = make_app(server, tmp_path, counting)
@@ -932,7 +981,7 @@ def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):
     counting = Counting()
     app = make_app(server, tmp_path, counting)
     try:
-        assert wait_for(lambda: app.replay is not None and app.replay.source == "simulated")
+        assert wait_for(lambda: app.plots._trial is not None and app.replay.source == "simulated")
         app.source.value = "planned (kinematic)"
         assert wait_for(lambda: app.replay.source == "planned")
         app.speed.value = "2×"
@@ -942,7 +991,8 @@ def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):
         app.plots.joint_dropdown.value = "l_knee"
         j = darwin.JOINT_INDEX["l_knee"]
         commanded = app.plots.joint.data[1]
-        np.testing.assert_allclose(commanded, np.degrees(app.current.gait.q[:: app.plots._trial[2], j]))
+        _gait, _result, n, stride = app.plots._trial
+        np.testing.assert_allclose(commanded, np.degrees(app.current.gait.q[:n:stride, j]))
         assert app.plots.joint.title == "l_knee [deg]"
         app.controls.handles["step_period"].value = 0.6
         assert wait_for(lambda: app.current.params.step_period == pytest.approx(0.6)) and app.wait_idle(10)

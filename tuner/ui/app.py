@@ -28,11 +28,12 @@ import tomllib
 from pathlib import Path
 
 import viser
+from viser._messages import GuiSliderMark
 
 from tuner.errors import TunerError
 from tuner.ui import panels, scene, trials
 from tuner.ui.deploy_panel import DeployPanel
-from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
+from tuner.ui.playback import FALL_HOLD, SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
 from tuner.ui.strip import RobotLine, StatusStrip
 from tuner.ui.trials import Pipeline, Request, Trial, TrialHistory
@@ -44,6 +45,10 @@ HISTORY_BUTTONS = 10
 """Newest trials listed with a restore button; count."""
 VERDICT_FIRST = 0.06
 """Delay between showing a trial's verdict and sending its replay and chart data; s."""
+STEP_SECONDS = 0.04
+"""One step of the Step buttons and the arrow keys (5 control ticks); s."""
+STEP_BACK, STEP_FORWARD = "◀ step", "step ▶"
+"""The Step buttons' labels (web_assets/page.js clicks them for the arrow keys)."""
 SCRUBBER_PERIOD = 0.2
 """Minimum wall time between two updates of the time scrubber while playing; s."""
 
@@ -171,6 +176,9 @@ class TunerApp:
                 initial_value=0.0,
                 hint="Drag to scrub through the walk.",
             )
+            self.step_buttons = gui.add_button_group(
+                "Step", (STEP_BACK, STEP_FORWARD), hint=f"Pause and step {STEP_SECONDS:g} s (keys ← →)."
+            )
             self.loop = gui.add_checkbox("Loop", initial_value=True)
             self.quality = gui.add_dropdown(
                 "Rendering",
@@ -183,6 +191,7 @@ class TunerApp:
         self.speed.on_update(lambda _e: self._speed_changed())
         self.loop.on_update(lambda _e: self._loop_changed())
         self.scrubber.on_update(self._scrubbed)
+        self.step_buttons.on_click(lambda e: self.step(-1 if e.target.value == STEP_BACK else 1))
 
     def _build_trials(self) -> None:
         gui = self.server.gui
@@ -464,6 +473,12 @@ class TunerApp:
         self.play_button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
         self.presenter.redraw()
 
+    def step(self, direction: int) -> None:
+        """Pause and move the replay by one STEP_SECONDS back (-1) or forward (+1)."""
+        if self.clock.playing:
+            self.set_playing(False)
+        self.seek(self.clock.t + direction * STEP_SECONDS)
+
     def seek(self, t: float) -> None:
         with self.presenter.lock:
             self.clock.seek(t)
@@ -505,8 +520,13 @@ class TunerApp:
             return
         with self.presenter.lock:
             self.clock.duration = replay.duration
+            self.clock.end_hold = FALL_HOLD if replay.fall_time is not None else 0.0
             self.clock.seek(self.clock.t)
         self.scrubber.max = max(replay.duration, 0.008)
+        marks = [(0.0, "0"), (round(replay.duration, 3), f"{replay.duration:.1f} s")]
+        if replay.fall_time is not None:  # the fall on the timeline
+            marks.insert(1, (round(replay.fall_time, 3), f"fell {replay.fall_time:.1f} s"))
+        self.scrubber._marks = tuple(GuiSliderMark(value, label) for value, label in marks)
 
     def _draw(self, t: float) -> None:
         replay = self.replay

@@ -513,10 +513,8 @@ def verdict_line(trial: Trial) -> str:
     report = trial.robustness
     if report is not None:
         colour = "#1a7f37" if report.walked == report.total else "#b00020" if not report.walked else "#9a6700"
-        parts.append(f"<span style='color:{colour}'>walked {report.walked} of {report.total}</span>")
+        parts.append(f"<span style='color:{colour}'>{esc(robustness_line(report))}</span>")
     reasons = [r for r in getattr(v, "reasons", ()) if not r.startswith("fell ")]
     if reasons:
         parts.append(f"<span style='color:#9a6700'>{esc(reasons[0])}</span>")
-    elif report is not None and report.walked < report.total:
-        parts.append(f"worst: {esc(report.variants[report.worst_index].name)}")
     return " · ".join(parts)

@@ -25,6 +25,9 @@ FRAME_RATE = 50.0
 """Pose updates sent per second while playing (viser coalesces at ~60/s); Hz."""
 SPEEDS = (0.25, 0.5, 1.0, 1.5, 2.0)
 """Playback speeds offered; × real time."""
+FALL_HOLD = 2.0
+"""How long a looping replay holds the fallen pose before it starts again; s of wall time. Long
+enough to read as "it fell here" rather than a flash of the last frame."""
 
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
@@ -140,6 +143,10 @@ class Replay:
         self._zmp_ref = np.asarray(gait.zmp_ref, float)[gi]
         self._zmp_plan = np.asarray(gait.zmp_plan, float)[gi]
         self._gait_index = gi
+        verdict = getattr(result, "verdict", None) if source == "simulated" else None
+        fell = verdict is not None and verdict.fell and verdict.fall_time is not None
+        self.fall_time: float | None = float(verdict.fall_time) - float(self.t[0]) if fell else None
+        """When the simulated robot fell, from the replay's start; None if it did not (or planned); s."""
 
     @property
     def duration(self) -> float:
@@ -168,6 +175,7 @@ class Replay:
             zmp_plan_trail=trail(self._zmp_plan, i),
             cop_trail=cop,
             com=self._com[i],
+            fallen=self.fall_time is not None and t >= self.fall_time,
         )
 
 
@@ -183,21 +191,34 @@ class PlaybackClock:
     speed: float = 1.0
     """× real time."""
     loop: bool = True
+    end_hold: float = 0.0
+    """When looping, hold the last frame this long before starting again (a fallen pose); s wall."""
+    held: float = 0.0
+    """Wall time the last frame has been held so far; s."""
 
     def advance(self, wall_dt: float) -> None:
-        """Move on by ``wall_dt`` seconds of wall time (at ``speed``); stop or wrap at the end."""
+        """Move on by ``wall_dt`` seconds of wall time (at ``speed``); stop, hold or wrap at the end."""
         if not self.playing or self.duration <= 0:
+            return
+        if self.t >= self.duration and self.loop and self.held < self.end_hold:
+            self.held += wall_dt
+            if self.held < self.end_hold:
+                return
+            self.t, self.held = 0.0, 0.0
             return
         self.t += wall_dt * self.speed
         if self.t > self.duration:
-            if self.loop:
+            if self.loop and self.end_hold <= 0:
                 self.t %= self.duration
+            elif self.loop:
+                self.t, self.held = self.duration, 0.0
             else:
                 self.t = self.duration
                 self.playing = False
 
     def seek(self, t: float) -> None:
         self.t = min(max(float(t), 0.0), self.duration)
+        self.held = 0.0
 
 
 class Presenter:

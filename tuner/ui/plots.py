@@ -1,5 +1,7 @@
 """uPlot charts of a trial: ZMP x and y, the CoM, and one joint's commanded vs simulated angle.
 
+The charts end where the simulation ended; a fall is a dashed dark-red line on every chart.
+
 The ZMP charts put the three ZMPs the thesis distinguishes side by side — the reference p_ref the
 footsteps define (Eq. 3.9), the cart-table ZMP the preview controller plans (Eq. 2.11) and the centre
 of pressure measured from the simulated contact forces (Eq. 1.1) — inside the band of the support
@@ -41,7 +43,7 @@ def _series(
     return s
 
 
-def _phase_series() -> tuple[uplot.Series, uplot.Series]:
+def _phase_series() -> tuple[uplot.Series, uplot.Series, uplot.Series]:
     ds = uplot.Series(
         label="double support",
         scale=_PHASE,
@@ -51,8 +53,9 @@ def _phase_series() -> tuple[uplot.Series, uplot.Series]:
         fillTo=0.0,
         auto=False,
     )
+    fell = _series("fell", "#7a0016", 3.0, (3, 3), scale=_PHASE, auto=False)
     now = uplot.Series(label="now", scale=_PHASE, stroke="rgba(200,0,0,0.85)", width=2, auto=False)
-    return ds, now
+    return ds, fell, now
 
 
 def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
@@ -67,7 +70,7 @@ class Plots:
 
     def __init__(self, server: viser.ViserServer) -> None:
         self._server = server
-        ds, now = _phase_series()
+        ds, fell, now = _phase_series()
         legend = uplot.Legend(live=False)
         common = dict(
             scales={"x": _X_SCALE, "y": {"auto": True}, _PHASE: _HIDDEN_SCALE}, height=190, legend=legend
@@ -83,6 +86,7 @@ class Plots:
                 _series("ZMP planned", "#28aa5a", 2.0),
                 _series("CoP measured", "#dc283c", 1.5),
                 ds,
+                fell,
                 now,
             )
             self.zmp[axis] = server.gui.add_uplot(
@@ -98,6 +102,7 @@ class Plots:
             _series("CoM y simulated", "#dc283c", 1.5),
             _series("CoM height simulated", "#444", 1.0, (4, 3), scale="z"),
             ds,
+            fell,
             now,
         )
         self.com = server.gui.add_uplot(
@@ -120,6 +125,7 @@ class Plots:
             _series("commanded", "#28aa5a", 2.0),
             _series("simulated", "#dc283c", 1.5),
             ds,
+            fell,
             now,
         )
         self.joint = server.gui.add_uplot(
@@ -134,6 +140,8 @@ class Plots:
         self._t = np.zeros(0)
         self._base: dict[str, tuple[np.ndarray, ...]] = {}
         self._trial = None
+        self.fall_time: float | None = None
+        """When the charted trial fell (its marker is drawn on every chart); None if it did not; s."""
         self._last_cursor = 0.0
         self._cursor_index = -1
 
@@ -144,12 +152,15 @@ class Plots:
             self._set_trial(gait, result)
 
     def _set_trial(self, gait, result) -> None:
-        stride = max(1, int(np.ceil(len(gait.t) / MAX_POINTS)))
         t_gait = np.asarray(gait.t, float)
-        t = t_gait[::stride]
-        ds = (np.asarray(gait.double_support, bool) | (np.asarray(gait.stance) == 0))[::stride].astype(float)
+        # the charts end where the simulation ended (a fall at 3.7 s: no 20 s axis of planned curves)
+        n = len(t_gait) if result is None else int(np.searchsorted(t_gait, float(result.t[-1]), "right"))
+        n = max(n, 2)
+        stride = max(1, int(np.ceil(n / MAX_POINTS)))
+        t = t_gait[:n:stride]
+        ds = (np.asarray(gait.double_support, bool) | (np.asarray(gait.stance) == 0))[:n:stride].astype(float)
         mm = 1000.0
-        plan_bounds = planned_support_bounds(gait)[::stride]
+        plan_bounds = planned_support_bounds(gait)[:n:stride]
         if result is not None:
             t_sim = np.asarray(result.t, float)
             bounds = np.column_stack([_resample(t_sim, b, t) for b in measured_support_bounds(result).T])
@@ -168,8 +179,13 @@ class Plots:
             bounds = plan_bounds
             cop_xy = [np.full(len(t), np.nan)] * 2
             com_y_sim = com_z_sim = np.full(len(t), np.nan)
-        zmp_ref = np.asarray(gait.zmp_ref, float)[::stride]
-        zmp_plan = np.asarray(gait.zmp_plan, float)[::stride]
+        zmp_ref = np.asarray(gait.zmp_ref, float)[:n:stride]
+        zmp_plan = np.asarray(gait.zmp_plan, float)[:n:stride]
+        verdict = getattr(result, "verdict", None)
+        fell = np.full(len(t), -1.0)
+        if verdict is not None and verdict.fell and verdict.fall_time is not None:
+            fell[min(int(np.searchsorted(t, verdict.fall_time)), len(t) - 1)] = 2.0  # a vertical line
+        self.fall_time = None if fell.max() < 0 else float(verdict.fall_time)
         for k, axis in enumerate(("x", "y")):
             lo, hi = bounds[:, 2 * k], bounds[:, 2 * k + 1]
             self._base[f"zmp_{axis}"] = (
@@ -180,11 +196,12 @@ class Plots:
                 zmp_plan[:, k] * mm,
                 cop_xy[k] * mm,
                 ds,
+                fell,
             )
-        com_plan = np.asarray(gait.com, float)[::stride]
-        self._base["com"] = (t, com_plan[:, 1] * mm, com_y_sim * mm, com_z_sim * mm, ds)
+        com_plan = np.asarray(gait.com, float)[:n:stride]
+        self._base["com"] = (t, com_plan[:, 1] * mm, com_y_sim * mm, com_z_sim * mm, ds, fell)
         self._t = t
-        self._trial = (gait, result, stride)
+        self._trial = (gait, result, n, stride)
         self._cursor_index = -1
         self._joint_base()
         self._send(force_index=0)
@@ -192,18 +209,18 @@ class Plots:
     def _joint_base(self) -> None:
         if self._trial is None:
             return
-        gait, result, stride = self._trial
+        gait, result, n, stride = self._trial
         j = darwin.JOINT_INDEX[self.joint_dropdown.value]
         t = self._t
-        commanded = np.degrees(np.asarray(gait.q, float)[::stride, j])
+        commanded = np.degrees(np.asarray(gait.q, float)[:n:stride, j])
         if result is not None:
             simulated = np.degrees(
                 _resample(np.asarray(result.t, float), np.asarray(result.q, float)[:, j], t)
             )
         else:
             simulated = np.full(len(t), np.nan)
-        ds = self._base["com"][-1]
-        self._base["joint"] = (t, commanded, simulated, ds)
+        ds, fell = self._base["com"][-2:]
+        self._base["joint"] = (t, commanded, simulated, ds, fell)
 
     def _refresh_joint(self) -> None:
         with self._lock:

@@ -37,6 +37,9 @@ COLOR_ZMP_PLAN = (40, 170, 90)
 COLOR_COP = (220, 40, 60)
 COLOR_COM = (150, 60, 200)
 COLOR_SUPPORT = (20, 20, 20)
+COLOR_FALLEN = np.array((220, 40, 60), float)
+FALLEN_TINT = 0.55
+"""Share of COLOR_FALLEN mixed into the robot's colours after a fall; 0..1."""
 
 
 @dataclass(frozen=True)
@@ -91,6 +94,20 @@ class RobotMirror:
                 receive_shadow=False,
             )
             self._batches.append(_Batch(handle, idx))
+        self._colors = colors_arr
+        self._tinted = False
+
+    def set_tint(self, fallen: bool) -> None:
+        """Tint the robot red after a fall (sent only when it changes)."""
+        if fallen == self._tinted:
+            return
+        self._tinted = fallen
+        colors = self._colors.astype(float)
+        if fallen:
+            colors = (1.0 - FALLEN_TINT) * colors + FALLEN_TINT * COLOR_FALLEN
+        colors = np.clip(colors, 0, 255).astype(np.uint8)
+        for batch in self._batches:
+            batch.handle.batched_colors = colors[batch.geoms]
 
     def set_shadows(self, on: bool) -> None:
         for batch in self._batches:
@@ -197,6 +214,8 @@ class Frame:
     """(TRAIL_SAMPLES,2) measured CoP up to now (empty in planned playback); m."""
     com: np.ndarray
     """CoM in N (3,); m."""
+    fallen: bool = False
+    """The simulated robot has fallen by now (it is drawn tinted)."""
 
 
 class WalkScene:
@@ -298,6 +317,7 @@ class WalkScene:
         """Draw one instant (call from the one presenter thread, paced ≤ 60 Hz)."""
         with self._server.atomic():
             self.robot.set_pose(frame.body_pos, frame.body_quat)
+            self.robot.set_tint(frame.fallen)
             self._support.points = closed_segments(frame.support_xy, POLYGON_VERTICES).astype(np.float32)
             for key, pts in (
                 ("zmp_ref", frame.zmp_ref_trail),
