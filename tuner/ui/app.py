@@ -27,11 +27,13 @@ import time
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import viser
 from viser._messages import GuiSliderMark
 
 from tuner.errors import TunerError
 from tuner.ui import panels, scene, trials
+from tuner.ui.camera import CameraFollow
 from tuner.ui.deploy_panel import DeployPanel
 from tuner.ui.playback import FALL_HOLD, SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
@@ -101,6 +103,9 @@ class TunerApp:
         self.deploy = DeployPanel(server, self.gaits_dir, recording, on_robot=self._robot_changed)
         self._build_help()
         self.scene = scene.WalkScene(server, self.pipeline.geometry())
+        self.camera = CameraFollow(
+            server, np.subtract(_theme()["camera_position"], _theme()["camera_look_at"])
+        )
         self._build_plots()
         self.quality.on_update(lambda _e: self.scene.set_quality(QUALITIES[self.quality.value]))
         self.clock = PlaybackClock()
@@ -180,6 +185,16 @@ class TunerApp:
                 "Step", (STEP_BACK, STEP_FORWARD), hint=f"Pause and step {STEP_SECONDS:g} s (keys ← →)."
             )
             self.loop = gui.add_checkbox("Loop", initial_value=True)
+            self.follow = gui.add_checkbox(
+                "Camera follows the robot",
+                initial_value=True,
+                hint="Keep the robot in the middle of the free part of the view; off: the view stays put.",
+            )
+            self.frame_button = gui.add_button(
+                "Frame the whole walk",
+                icon=viser.Icon.ZOOM_OUT_AREA,
+                hint="Show the whole walk at once (turns following off).",
+            )
             self.quality = gui.add_dropdown(
                 "Rendering",
                 tuple(QUALITIES),
@@ -191,6 +206,8 @@ class TunerApp:
         self.speed.on_update(lambda _e: self._speed_changed())
         self.loop.on_update(lambda _e: self._loop_changed())
         self.scrubber.on_update(self._scrubbed)
+        self.follow.on_update(lambda _e: self._follow_changed())
+        self.frame_button.on_click(lambda _e: self.frame_walk())
         self.step_buttons.on_click(lambda e: self.step(-1 if e.target.value == STEP_BACK else 1))
 
     def _build_trials(self) -> None:
@@ -531,7 +548,27 @@ class TunerApp:
     def _draw(self, t: float) -> None:
         replay = self.replay
         if replay is not None:
-            self.scene.show(replay.frame(t))
+            frame = replay.frame(t)
+            self.scene.show(frame)
+            self.camera.follow(frame.com)
+
+    def _follow_changed(self) -> None:
+        self.camera.enabled = bool(self.follow.value)
+        self.presenter.redraw()
+
+    def frame_walk(self) -> None:
+        """Show the whole walk of the trial on screen in every tab (following off)."""
+        with self._lock:
+            trial = self.current
+        if trial is None or trial.gait is None:
+            return
+        xy = np.asarray(trial.gait.footprints, float)[:, :2]
+        if not len(xy):
+            xy = np.asarray(trial.gait.com, float)[:, :2]
+        lo = np.array([*xy.min(axis=0), 0.0])
+        hi = np.array([*xy.max(axis=0), 0.3])
+        self.follow.value = False  # its callback turns following off
+        self.camera.frame_walk(lo, hi)
 
     def _on_tick(self, t: float, playing: bool) -> None:
         self.plots.set_cursor(t, force=not playing)
@@ -558,6 +595,7 @@ class TunerApp:
         self.worker.close()
         self.robust_worker.close()
         self.presenter.close()
+        self.camera.close()
         self.pipeline.close()
         if self._unlogged:
             self._log(max(self._unlogged))
