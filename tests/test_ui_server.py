@@ -919,6 +919,20 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
         app.close()
 
 
+def test_serve_refuses_a_busy_port_naming_it(tmp_path):
+    """viser would silently move to the next port; the tuner says which port is busy instead."""
+    import socket
+
+    from tuner.errors import TunerError
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(TunerError, match=f"port {port} on 127.0.0.1 is busy"):
+            ui_app.serve("127.0.0.1", port, tmp_path / "gaits", None)
+
+
 @pytest.mark.parametrize("stop_signal", ["SIGINT", "SIGTERM"])
 def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c_or_kill(tmp_path, stop_signal):
     """Ctrl-C and ``kill PID`` both end the session cleanly: exit 0, the recording closed whole."""

@@ -20,7 +20,9 @@ camera is per client.
 from __future__ import annotations
 
 import base64
+import contextlib
 import dataclasses
+import io
 import signal
 import threading
 import time
@@ -616,14 +618,23 @@ def serve(host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gai
     """Run the tuner until Ctrl-C; ``recording`` is a .rrd path, a sessions folder, or None."""
     from tuner.recording import Recording
 
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's own banner: one URL is printed, below
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    if port and server.get_port() != port:  # viser silently moves on to the next free port
+        moved = server.get_port()
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
+        raise TunerError(
+            f"port {port} on {host} is busy (another tuner running?): stop it, or choose a free port "
+            f"with --port (e.g. --port {moved}, which is free)"
+        )
     if threading.current_thread() is threading.main_thread():
         # `kill PID` (SIGTERM) ends the session like Ctrl-C: workers stopped, the recording closed whole
         signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         with Recording(_recording_path(recording)) as rec:
             app = TunerApp(server, gaits_dir, rec)
-            app.worker.wait_idle(60.0)  # the page opens on the default gait planned and simulated
+            app.worker.wait_idle(60.0)  # the URL only once the page opens on the simulated default gait
             shown = "localhost" if host in ("127.0.0.1", "::1") else host
             print(f"DARwIn-OP gait tuner: http://{shown}:{server.get_port()}/", flush=True)
             if rec.path is not None:
