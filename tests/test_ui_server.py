@@ -498,6 +498,8 @@ def test_labels_write_every_subscript_the_same_way():
 
 
 def test_verdict_panel_explains_swing_load_and_the_zmp_margins():
+    from html import unescape
+
     verdict = dataclasses.replace(
         make_verdict(0.1),
         zmp_margin_min=-0.00001,
@@ -508,16 +510,17 @@ def test_verdict_panel_explains_swing_load_and_the_zmp_margins():
         swing_load_max=0.56,
         swing_drag_fraction=0.21,
     )
-    text = panels.verdict_html(trials.Trial(1, DEFAULT, verdict=verdict))
+    text = unescape(panels.verdict_html(trials.Trial(1, DEFAULT, verdict=verdict)))
     assert "WALKED" in text
-    assert "max 56 % of weight; loaded 21 % of a single support" in text
-    assert "CoP min 0.0 / p5 0.0 mm · multibody ZMP min -12.3 / p5 1.0 mm · on sole edge 31 %" in text
+    assert "loaded 21 % of a single support (red > 25%); max 56 % of weight" in text
+    assert "CoP min 0.0 / p5 0.0 mm · multibody ZMP min -12.3 / p5 1.0 mm" in text
+    assert "31 % of ticks (green ≤ 10 %, red > 30 %)" in text
     assert "-0.0" not in text
     missing = dataclasses.replace(
         verdict, zmp_margin_multibody_min=None, zmp_margin_multibody_p5=None, cop_edge_fraction=None
     )
-    text = panels.verdict_html(trials.Trial(1, DEFAULT, verdict=missing))
-    assert "multibody ZMP min — / p5 — mm · on sole edge —" in text
+    text = unescape(panels.verdict_html(trials.Trial(1, DEFAULT, verdict=missing)))
+    assert "multibody ZMP min — / p5 — mm" in text and "— of ticks" in text
 
 
 # -- app state --------------------------------------------------------------------------------------
@@ -1053,3 +1056,25 @@ def test_an_unbuildable_gait_is_a_clear_verdict_and_replays_without_errors(serve
         assert "Trial #1 failed" not in app.message.content
     finally:
         app.close()
+
+
+def test_the_verdict_colours_rows_against_its_thresholds_flags_planned_overloads_and_says_what_to_move():
+    v = dataclasses.replace(
+        make_verdict(0.05),
+        walked=False,
+        swing_drag_fraction=0.4,
+        peak_torque_frac_planned=1.34,
+        reasons=("the swing foot dragged",),
+    )
+    trial = trials.Trial(index=3, params=DEFAULT, verdict=v)
+    text = panels.verdict_html(trial)
+    assert "The swing foot drags (loaded for 40% of single support): raise the ground clearance" in text
+    assert "⚠ planned over 100 %" in text
+    assert panels.grade("peak torque", 1.34) == panels.RED
+    assert panels.grade("peak torque", 0.9) == panels.AMBER
+    assert panels.grade("peak torque", 0.5) == panels.GREEN
+    assert panels.grade("multibody ZMP p5 margin", -0.001) == panels.RED
+    assert panels.grade("IK reach margin", 0.01) == panels.GREEN
+    assert "<details" in text, "the rest of the numbers are behind a toggle"
+    fell = dataclasses.replace(make_verdict(0.05, walked=False), fall_direction="forward")
+    assert "lower the body pitch" in panels.advice(fell)

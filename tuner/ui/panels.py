@@ -23,6 +23,7 @@ from pathlib import Path
 
 import viser
 
+from tuner.sim.metrics import MAX_DRAG_FRACTION, MIN_DISTANCE_FRACTION
 from tuner.ui.trials import Trial
 
 WEB_ASSETS = Path(__file__).resolve().parents[1] / "web_assets"
@@ -418,64 +419,169 @@ def _pct(x: float | None) -> str:
     return "—" if x is None else f"{x * 100:.0f} %"
 
 
+GREEN, AMBER, RED = "#1a7f37", "#9a6700", "#b00020"
+
+THRESHOLDS: dict[str, tuple[float, float, bool]] = {
+    "multibody ZMP p5 margin": (0.005, 0.0, True),
+    "CoP on a sole edge": (0.10, 0.30, False),
+    "peak torque": (0.80, 1.00, False),
+    "peak speed": (0.80, 1.00, False),
+    "foot slip": (0.005, 0.015, False),
+    "swing foot loaded": (0.05, MAX_DRAG_FRACTION, False),
+    "lateral drift": (0.03, 0.08, False),
+    "IK reach margin": (0.005, 0.0, True),
+}
+"""Row colours: (green up to, amber up to, higher is better) per verdict row, SI (m, fractions).
+Green is comfortable, amber works but has little room, red is what fails (or would on the robot):
+a torque or speed over 100 % of the MX-28's, drag over the verdict's own limit (tuner.sim.metrics),
+a ZMP outside the support polygon."""
+
+
+def grade(row: str, value: float | None) -> str:
+    """GREEN / AMBER / RED for a verdict row's value against THRESHOLDS (grey when unknown)."""
+    if value is None or not math.isfinite(value):
+        return "#5a6470"
+    good, limit, higher_better = THRESHOLDS[row]
+    if higher_better:
+        return GREEN if value >= good else AMBER if value >= limit else RED
+    return GREEN if value <= good else AMBER if value <= limit else RED
+
+
+def advice(v) -> str:
+    """One plain sentence from the measured failure mode: what went wrong and which slider to move."""
+    if v.fell:
+        direction = v.fall_direction or ""
+        if "forward" in direction:
+            what = "lower the body pitch θ_bp or shorten the stride"
+        elif "backward" in direction:
+            what = "raise the body pitch θ_bp or the ZMP offset δ"
+        else:
+            what = "lengthen the step period T or move the CoM offset ν"
+        return f"It fell {direction} at {v.fall_time:.1f} s after {v.steps_completed} steps: {what}."
+    if v.swing_drag_fraction > MAX_DRAG_FRACTION:
+        return (
+            f"The swing foot drags (loaded for {v.swing_drag_fraction:.0%} of single support): "
+            "raise the ground clearance or lengthen the step period T."
+        )
+    if v.distance < MIN_DISTANCE_FRACTION * v.planned_distance:
+        return (
+            f"It covered {v.distance:.2f} m of {v.planned_distance:.2f} m: the feet slip or shuffle — "
+            "shorten the stride or raise the knee flexion."
+        )
+    planned = max(v.peak_torque_frac_planned or 0.0, v.peak_speed_frac_planned or 0.0)
+    if planned > 1.0:
+        return (
+            f"It walks, but the plan asks {planned:.0%} of what an MX-28 can do: lengthen the step "
+            "period T or shorten the stride before deploying."
+        )
+    if v.walked:
+        return "It walks; the rows below show how much room is left."
+    return "It did not walk: " + "; ".join(getattr(v, "reasons", ()) or ("see the rows below",)) + "."
+
+
+def _row(label: str, text: str, colour: str = "#1f2328", flag: str = "") -> str:
+    dot = f"<span style='color:{colour}'>●</span>"
+    flag_html = f" <b style='color:{RED}'>{html.escape(flag)}</b>" if flag else ""
+    return (
+        f"<tr><td style='padding-right:4px'>{dot}</td><td style='color:#5a6470;padding-right:8px'>"
+        f"{label}</td><td>{html.escape(text)}{flag_html}</td></tr>"
+    )
+
+
+def _over(planned: float | None) -> str:
+    return "⚠ planned over 100 %" if planned is not None and planned > 1.0 else ""
+
+
 def verdict_html(trial: Trial) -> str:
-    """The verdict panel for one trial: the outcome first, then the numbers that explain it."""
+    """The verdict panel for one trial: the outcome, a sentence saying what to change, the rows that
+    matter coloured against THRESHOLDS, and the rest behind a toggle."""
     esc = html.escape
     head = f"<b>Trial #{trial.index}</b>"
     v = trial.verdict
     if v is None:
         return (
-            f"{head}: <span style='color:#b00020;font-weight:700'>not simulated</span><br>"
-            f"<span style='color:#b00020'>{esc(trial.error or 'unknown error')}</span>"
+            f"{head}: <span style='color:{RED};font-weight:700'>not simulated</span><br>"
+            f"<span style='color:{RED}'>{esc(trial.error or 'unknown error')}</span>"
         )
     if v.unbuildable:
-        badge = "<span style='color:#b00020;font-weight:700'>NOT BUILDABLE</span>"
+        badge = f"<span style='color:{RED};font-weight:700'>NOT BUILDABLE</span>"
         return f"{head}: {badge}<br>{esc(v.unbuildable)}"
     if v.walked:
-        badge = "<span style='color:#1a7f37;font-weight:700'>WALKED</span>"
+        badge = f"<span style='color:{GREEN};font-weight:700'>WALKED</span>"
     elif v.fell:
         badge = (
-            f"<span style='color:#b00020;font-weight:700'>FELL {esc(v.fall_direction or '')}"
+            f"<span style='color:{RED};font-weight:700'>FELL {esc(v.fall_direction or '')}"
             f" at {v.fall_time:.2f} s</span>"
         )
     else:
-        badge = "<span style='color:#9a6700;font-weight:700'>DID NOT WALK</span>"
-    rows = [
-        ("distance", f"{v.distance:.3f} m of {v.planned_distance:.3f} m"),
-        ("speed", f"{v.speed:.3f} m/s"),
-        ("steps", f"{v.steps_completed}"),
-        (
+        badge = f"<span style='color:{AMBER};font-weight:700'>DID NOT WALK</span>"
+    distance_ok = v.distance >= MIN_DISTANCE_FRACTION * v.planned_distance
+    main = [
+        _row(
+            "distance",
+            f"{v.distance:.3f} m of {v.planned_distance:.3f} m · {v.speed:.3f} m/s"
+            f" · {v.steps_completed} steps",
+            GREEN if distance_ok and not v.fell else RED,
+        ),
+        _row(
+            "ZMP margin",
+            f"multibody p5 {_mm(v.zmp_margin_multibody_p5)} (green ≥ 5, red < 0)",
+            grade("multibody ZMP p5 margin", v.zmp_margin_multibody_p5),
+        ),
+        _row(
+            "CoP on sole edge",
+            f"{_pct(v.cop_edge_fraction)} of ticks (green ≤ 10 %, red > 30 %)",
+            grade("CoP on a sole edge", v.cop_edge_fraction),
+        ),
+        _row(
+            "peak torque",
+            f"{_pct(v.peak_torque_frac)} of the MX-28's (planned {_pct(v.peak_torque_frac_planned)})",
+            grade("peak torque", max(v.peak_torque_frac or 0.0, v.peak_torque_frac_planned or 0.0)),
+            _over(v.peak_torque_frac_planned),
+        ),
+        _row(
+            "peak speed",
+            f"{_pct(v.peak_speed_frac)} of no-load speed (planned {_pct(v.peak_speed_frac_planned)})",
+            grade("peak speed", max(v.peak_speed_frac or 0.0, v.peak_speed_frac_planned or 0.0)),
+            _over(v.peak_speed_frac_planned),
+        ),
+        _row(
+            "swing foot",
+            f"loaded {_pct(v.swing_drag_fraction)} of a single support "
+            f"(red > {MAX_DRAG_FRACTION:.0%}); max {_pct(v.swing_load_max)} of weight",
+            grade("swing foot loaded", v.swing_drag_fraction),
+        ),
+    ]
+    details = [
+        _row(
             "ZMP margin",
             f"CoP {_min_p5(v.zmp_margin_min, v.zmp_margin_p5)} · multibody ZMP"
-            f" {_min_p5(v.zmp_margin_multibody_min, v.zmp_margin_multibody_p5)}"
-            f" · on sole edge {_pct(v.cop_edge_fraction)}",
+            f" {_min_p5(v.zmp_margin_multibody_min, v.zmp_margin_multibody_p5)}",
         ),
-        ("CoP − ZMP rms", _mm(v.cop_error_rms)),
-        ("drift", f"lateral {_mm(v.lateral_drift)}, yaw {math.degrees(v.yaw_drift):.1f}°"),
-        ("peak torque", f"{_pct(v.peak_torque_frac)} (planned {_pct(v.peak_torque_frac_planned)})"),
-        ("peak speed", f"{_pct(v.peak_speed_frac)} (planned {_pct(v.peak_speed_frac_planned)})"),
-        ("foot slip", _mm(v.foot_slip)),
-        (
-            "swing load",
-            f"max {_pct(v.swing_load_max)} of weight;"
-            f" loaded {_pct(v.swing_drag_fraction)} of a single support",
+        _row("CoP − ZMP rms", _mm(v.cop_error_rms)),
+        _row(
+            "drift",
+            f"lateral {_mm(v.lateral_drift)}, yaw {math.degrees(v.yaw_drift):.1f}°",
+            grade("lateral drift", abs(v.lateral_drift) if v.lateral_drift is not None else None),
         ),
-        ("foot–foot", f"{v.foot_foot_contact}"),
-        ("IK reach margin", _mm(v.reach_margin)),
+        _row("foot slip", _mm(v.foot_slip), grade("foot slip", v.foot_slip)),
+        _row("foot–foot", f"{v.foot_foot_contact}"),
+        _row("IK reach margin", _mm(v.reach_margin), grade("IK reach margin", v.reach_margin)),
     ]
-    body = "".join(
-        f"<tr><td style='color:#5a6470;padding-right:8px'>{k}</td><td>{esc(val)}</td></tr>" for k, val in rows
-    )
-    parts = [f"{head}: {badge}"]
-    parts += [f"<div style='color:#9a6700'>because: {esc(r)}</div>" for r in getattr(v, "reasons", ())]
+    parts = [f"{head}: {badge}", f"<div style='margin:2px 0'>{esc(advice(v))}</div>"]
+    parts += [f"<div style='color:{AMBER}'>because: {esc(r)}</div>" for r in getattr(v, "reasons", ())]
     violations = getattr(trial.gait, "violations", ()) if trial.gait is not None else ()
     if violations:
         first = violations[0]
         parts.append(
-            f"<div style='color:#9a6700'>reach: {len(violations)} warning(s), first at "
+            f"<div style='color:{AMBER}'>reach: {len(violations)} warning(s), first at "
             f"{first.t:.2f} s — {esc(str(first.detail))}</div>"
         )
-    parts.append(f"<table style='font-size:0.85em;margin-top:4px'>{body}</table>")
+    parts.append(f"<table style='font-size:0.85em;margin-top:4px'>{''.join(main)}</table>")
+    parts.append(
+        "<details style='font-size:0.85em'><summary style='cursor:pointer;color:#5a6470'>details</summary>"
+        f"<table>{''.join(details)}</table></details>"
+    )
     if trial.robustness is not None:
         parts.append(f"<div><b>Robustness:</b> {esc(robustness_line(trial.robustness))}</div>")
     if trial.source.startswith("loaded"):
