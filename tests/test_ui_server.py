@@ -893,9 +893,9 @@ class FakeRecording:
         self.logged: list[tuple[float, dict | None]] = []
         self.accepted: list[tuple[int, str]] = []
 
-    def log_trial(self, result, robustness=None) -> int:
+    def log_trial(self, result, robustness=None, *, index=None) -> int:
         self.logged.append((result.gait.params.stride_length, robustness))
-        return len(self.logged)
+        return len(self.logged) if index is None else index
 
     def mark_accepted(self, trial: int, name: str) -> None:
         self.accepted.append((trial, name))
@@ -915,9 +915,13 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
         simulated = [t.params.stride_length for t in app.history.snapshot() if t.verdict is not None]
         assert [length for length, _ in rec.logged] == simulated, "each simulated trial once, in order"
         assert simulated[-1] == pytest.approx(0.062) and rec.logged[-1][1] == {"walked": 9, "total": 9}
-        assert [t.recording_index for t in app.history.snapshot()] == list(range(1, len(simulated) + 1))
+        shown = [t.index for t in app.history.snapshot()]
+        assert shown == list(range(1, len(shown) + 1)), "trial numbers without gaps"
+        assert [t.recording_index for t in app.history.snapshot()] == shown, (
+            "the page's numbers are the recording's"
+        )
         path = app.accept("recorded")
-        assert path is not None and rec.accepted == [(len(rec.logged), "recorded")]
+        assert path is not None and rec.accepted == [(app.current.index, "recorded")]
     finally:
         app.close()
 

@@ -380,15 +380,21 @@ class Recording:
     ) -> None:
         self.close()
 
-    def log_trial(self, result: SimResult, robustness: dict[str, Any] | None = None) -> int:
+    def log_trial(
+        self, result: SimResult, robustness: dict[str, Any] | None = None, *, index: int | None = None
+    ) -> int:
         """Append one simulated trial (its gait, parameters, verdict, series and replay); its index 1, 2, ….
 
         ``robustness`` is ``RobustnessReport.to_dict()`` when the gait was also judged over the
-        perturbation set. Returns at once; the writer flushes the trial to disk a few tens of ms later.
+        perturbation set. ``index`` numbers it as its caller does (the tuner's trial number, so page
+        and recording agree; it must be above every index logged so far). Returns at once; the writer
+        flushes the trial to disk a few tens of ms later.
         """
         with self._lock:
             self._check_usable()
-            self._trials += 1
+            if index is not None and index <= self._trials:
+                raise RecordingError(f"trial {index} is not after the last logged trial {self._trials}")
+            self._trials = self._trials + 1 if index is None else index
             trial = self._trials
             self._submit(lambda: self._write_trial(trial, result, robustness))
         return trial

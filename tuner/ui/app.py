@@ -347,7 +347,7 @@ class TunerApp:
             for k in sorted(k for k in self._unlogged if k <= index):
                 trial = self._unlogged.pop(k)
                 self._recorded[k] = self.recording.log_trial(
-                    trial.result, robustness=robustness if k == index else None
+                    trial.result, robustness=robustness if k == index else None, index=k
                 )
                 self.history.update(k, recording_index=self._recorded[k])
             return self._recorded.get(index)
