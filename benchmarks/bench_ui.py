@@ -6,7 +6,9 @@
    Also printed: from just before playwright's press, which adds the time a renderer busy with
    software WebGL takes to even receive the key.
    Measured with the app idle (the previous trial's perturbation set finished) and while the
-   perturbation set of the previous trial is still running. Target: median <= 0.5 s.
+   perturbation set of the previous trial is still running. Target: median <= 0.6 s idle
+   (issue 12). Also: keydown -> the first visible change (the status strip says "planning and
+   simulating"); target <= 0.2 s.
 2. Playback cadence: pose frames the presenter sent per second while replaying at 1x real time, the
    jitter of their intervals (viser then coalesces updates to <= 60 messages/s per client).
    Target: >= 30 pose updates/s without stutter.
@@ -45,12 +47,17 @@ OBSERVER = """() => {
     const m = (text || "").match(/Trial #(\\d+)/);
     if (m && !seen.has(m[1])) { seen.add(m[1]); window.__verdicts.push([+m[1], performance.now()]); }
   };
+  window.__busy = [];
+  const busy = (text) => {
+    if ((text || "").includes("planning and simulating")) window.__busy.push(performance.now());
+  };
   note(document.body.innerText);
   document.addEventListener("keydown", () => { window.__keydown = performance.now(); }, true);
   new MutationObserver((records) => {
     for (const r of records) {
       note(r.target.textContent);
-      for (const n of r.addedNodes) note(n.textContent);
+      busy(r.target.textContent);
+      for (const n of r.addedNodes) { note(n.textContent); busy(n.textContent); }
     }
   }).observe(document.body, {subtree: true, childList: true, characterData: true});
 }"""
@@ -68,10 +75,13 @@ def stride_thumb(page):
     return page.locator(f'[id="{target}"] [role=slider]')
 
 
-def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool) -> tuple[list, list, list]:
-    """Latencies from the press (playwright) and from the page's keydown event to the verdict, and the
-    part of the latter that is not planning + simulation (event to server, transfer, render); s."""
-    from_press, from_event, overhead = [], [], []
+def release_to_verdict(
+    page, app: TunerApp, presses: int, wait_robustness: bool
+) -> tuple[list, list, list, list]:
+    """Latencies from the press (playwright) and from the page's keydown event to the verdict, the
+    part of the latter that is not planning + simulation (event to server, transfer, render), and
+    from the keydown to the first visible change (the status strip's "planning and simulating"); s."""
+    from_press, from_event, overhead, first_change = [], [], [], []
     thumb = stride_thumb(page)
     for k in range(presses):
         if wait_robustness:
@@ -86,11 +96,14 @@ def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool)
         page.wait_for_function(f"window.__verdicts.some(v => v[0] >= {expected})", timeout=30000, polling=20)
         t1 = page.evaluate(f"window.__verdicts.find(v => v[0] >= {expected})[1]")
         keydown = page.evaluate("window.__keydown")
+        changed = page.evaluate(f"window.__busy.find(t => t >= {keydown})")
+        if changed is not None:
+            first_change.append((changed - keydown) / 1000.0)
         from_press.append((t1 - t0) / 1000.0)
         from_event.append((t1 - keydown) / 1000.0)
         trial = app.history.get(expected)
         overhead.append(from_event[-1] - trial.plan_seconds - trial.sim_seconds)
-    return from_press, from_event, overhead
+    return from_press, from_event, overhead, first_change
 
 
 def main() -> None:
@@ -120,15 +133,21 @@ def main() -> None:
             time.sleep(2.0)
 
             for label, wait in (("app idle", True), ("perturbation set running", False)):
-                lat_press, lat, overhead = release_to_verdict(page, app, args.presses, wait)
+                lat_press, lat, overhead, first = release_to_verdict(page, app, args.presses, wait)
                 trials = app.history.snapshot()[-args.presses :]
                 sim = statistics.median(t.plan_seconds + t.sim_seconds for t in trials)
                 print(
                     f"keydown -> verdict shown ({label}): median {statistics.median(lat):.3f} s, "
                     f"min {min(lat):.3f}, max {max(lat):.3f} (n={len(lat)}); "
                     f"plan+simulate median {sim:.3f} s; "
-                    f"target 0.5 s -> ratio {statistics.median(lat) / 0.5:.2f}"
+                    f"target 0.6 s -> ratio {statistics.median(lat) / 0.6:.2f}"
                 )
+                if first:
+                    print(
+                        f"keydown -> first visible change (strip: planning and simulating) ({label}): "
+                        f"median {statistics.median(first):.3f} s, max {max(first):.3f} s (n={len(first)}); "
+                        f"target 0.2 s -> ratio {statistics.median(first) / 0.2:.2f}"
+                    )
                 print(
                     f"  of which not plan+simulate (key to server, transfer, render): median "
                     f"{statistics.median(overhead):.3f} s, max {max(overhead):.3f} s"
