@@ -13,8 +13,12 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
 * The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
   deployment from another; the stream itself runs in the Deployment's thread.
 
-All state is server-global (``server.gui`` / ``server.scene``): every tab shows the same trial; only the
-camera is per client.
+* The status strip (:mod:`tuner.ui.strip`) is written by whoever changes what it says (the workers,
+  the deploy monitor); the camera follower (:mod:`tuner.ui.camera`) eases every tab's view in its own
+  thread towards the point the presenter last drew.
+
+All state is server-global (``server.gui`` / ``server.scene``): every tab shows the same trial and the
+same playback; only the camera is per client.
 """
 
 from __future__ import annotations
