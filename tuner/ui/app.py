@@ -400,10 +400,22 @@ class TunerApp:
         self.trials_message.visible = bool(text)
 
     # -- history, accept, load ---------------------------------------------------------------------
+    def _history_label(self, trial: Trial) -> str:
+        """The trial's label and what changed since the trial before it ("stride 90→119 mm")."""
+        previous = self.history.get(trial.index - 1)
+        changed = (
+            ""
+            if previous is None
+            else panels.change_label(self.controls.specs, previous.params, trial.params)
+        )
+        return f"{trial.label()} · {changed}" if changed else trial.label()
+
     def _add_history_button(self, trial: Trial) -> None:
         with self.history_folder:
             button = self.server.gui.add_button(
-                trial.label(), order=-trial.index, hint="Restore this trial's parameters and replay it."
+                self._history_label(trial),
+                order=-trial.index,
+                hint="Restore this trial's parameters and replay it.",
             )
         button.on_click(lambda _e, index=trial.index: self.restore(index))
         self._history_buttons.append(button)
@@ -419,7 +431,7 @@ class TunerApp:
     def _relabel_history(self, trial: Trial) -> None:
         for button in self._history_buttons:
             if button.label.startswith(f"#{trial.index} "):
-                button.label = trial.label()
+                button.label = self._history_label(trial)
 
     def restore(self, index: int) -> None:
         """Show trial ``index`` again: its parameters, and its replay (re-simulated if dropped)."""

@@ -390,6 +390,26 @@ class Controls:
             self._quiet.on = False
 
 
+def change_label(specs: dict[str, ControlSpec], before, after, limit: int = 2) -> str:
+    """What changed between two parameter sets, in display units: "stride 90→119 mm" (the first
+    ``limit`` changes, then "+k more"); "" when nothing did."""
+    changes = []
+    for name, spec in specs.items():
+        old, new = getattr(before, name), getattr(after, name)
+        if old == new:
+            continue
+        short = spec.label.split(" [")[0]
+        if spec.kind in ("dropdown", "checkbox"):
+            changes.append(f"{short} {old}→{new}")
+            continue
+        a, b = spec.to_display(old), spec.to_display(new)
+        unit = "" if spec.kind == "log10" else f" {spec.unit.label}".rstrip()
+        changes.append(f"{short} {a:.4g}→{b:.4g}{unit}")
+    if len(changes) > limit:
+        changes = [*changes[:limit], f"+{len(changes) - limit} more"]
+    return ", ".join(changes)
+
+
 def _display_range(spec: ControlSpec) -> tuple[float, float]:
     """A slider's allowed range in its display unit (the parameter's range, not the slider's)."""
     if spec.si_range is None:
