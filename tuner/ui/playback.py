@@ -255,8 +255,12 @@ class Presenter:
         self._thread.start()
 
     def publish(self, item: object, delay: float = 0.0) -> None:
-        """Hand over an item for ``apply`` after ``delay`` seconds (the newest pending item wins)."""
+        """Hand over an item for ``apply`` after ``delay`` seconds (the newest pending item wins, except
+        that None — "re-read the settings" — never replaces a pending trial, whose apply reads them too:
+        a source switch right after a change must not drop the new trial)."""
         with self.lock:
+            if item is None and any(pending is not None for pending, _when in self._pending):
+                return
             self._pending = [(item, time.perf_counter() + delay)]
         self._wake.set()
 
