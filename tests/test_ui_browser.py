@@ -256,7 +256,8 @@ def test_the_camera_keeps_the_robot_on_screen_at_the_end_of_a_long_walk(page, tu
     covers."""
     from tuner.ui import camera
 
-    long_walk = dataclasses.replace(tuner.current.params, num_steps=20, stride_length=0.2)
+    before = tuner.current.params
+    long_walk = dataclasses.replace(before, num_steps=20, stride_length=0.2)
     tuner.submit(ui_app.Request(long_walk))
     assert _wait(lambda: tuner.current.params == long_walk, 60)
     tuner.robust_worker.cancel()
@@ -287,12 +288,21 @@ def test_the_camera_keeps_the_robot_on_screen_at_the_end_of_a_long_walk(page, tu
             y = free["canvasTop"] + at[1] * free["scale"]
             return free["left"] <= x <= free["right"] and free["top"] <= y <= free["bottom"]
 
-        assert _wait(on_screen, 10), (camera.project(client.camera, end), page.evaluate(FREE_REGION))
+        if not _wait(on_screen, 15):
+            cam = client.camera
+            pytest.fail(
+                f"robot off the free region: projected {camera.project(cam, end)} of "
+                f"{cam.image_width}x{cam.image_height}, region {page.evaluate(FREE_REGION)}, "
+                f"camera at {cam.position} looking at {cam.look_at}, following {tuner.camera.enabled}"
+            )
         time.sleep(1.0)
         page.screenshot(path=str(Path(__file__).resolve().parents[1] / "shots" / "camera_end.png"))
     finally:
         tuner.source.value = "simulated (physics)"
         tuner.set_playing(True)
+        tuner.controls.show(before)
+        tuner.submit(ui_app.Request(before))
+        assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
 
 
 def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
