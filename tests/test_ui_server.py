@@ -476,6 +476,8 @@ def test_labels_write_every_subscript_the_same_way():
 
 
 def test_verdict_panel_explains_swing_load_and_the_zmp_margins():
+    from html import unescape
+
     verdict = dataclasses.replace(
         make_verdict(0.1),
         zmp_margin_min=-0.00001,
@@ -486,16 +488,18 @@ def test_verdict_panel_explains_swing_load_and_the_zmp_margins():
         swing_load_max=0.56,
         swing_drag_fraction=0.21,
     )
-    text = panels.verdict_html(trials.Trial(1, DEFAULT, verdict=verdict))
+    text = unescape(panels.verdict_html(trials.Trial(1, DEFAULT, verdict=verdict)))
     assert "WALKED" in text
-    assert "max 56 % of weight; loaded 21 % of a single support" in text
-    assert "CoP min 0.0 / p5 0.0 mm · multibody ZMP min -12.3 / p5 1.0 mm · on sole edge 31 %" in text
+    assert "scuff: loaded 21 % of a single support (graded, amber > 10 %); max 56 % of weight" in text
+    assert "footprints</td><td>worst — off, 0 missed (red > 30 mm)" in text
+    assert "CoP min 0.0 / p5 0.0 mm · multibody ZMP min -12.3 / p5 1.0 mm" in text
+    assert "31 % of ticks (green ≤ 10 %, red > 30 %)" in text
     assert "-0.0" not in text
     missing = dataclasses.replace(
         verdict, zmp_margin_multibody_min=None, zmp_margin_multibody_p5=None, cop_edge_fraction=None
     )
-    text = panels.verdict_html(trials.Trial(1, DEFAULT, verdict=missing))
-    assert "multibody ZMP min — / p5 — mm · on sole edge —" in text
+    text = unescape(panels.verdict_html(trials.Trial(1, DEFAULT, verdict=missing)))
+    assert "multibody ZMP min — / p5 — mm" in text and "— of ticks" in text
 
 
 # -- app state --------------------------------------------------------------------------------------
@@ -521,13 +525,42 @@ def test_out_of_range_values_show_a_message_and_the_ui_keeps_working(server, tmp
     try:
         before = counting.plans
         app._on_controls({**app.controls.values(), "step_period": 5.0})
-        assert app.message.visible and "step_period" in app.message.content
-        assert "Traceback" not in app.message.content
+        note = app.controls.notes["step_period"]
+        assert note.visible and "step_period" in note.content  # next to its control
+        assert "Traceback" not in note.content
         assert counting.plans == before
         app.controls.handles["stride_length"].value = 80.0
         assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.08))
         assert app.wait_idle(10)
         assert not app.message.visible
+    finally:
+        app.close()
+
+
+def test_a_typed_value_out_of_range_is_refused_in_the_units_shown_and_the_box_gets_it_back(server, tmp_path):
+    """What the browser sends for "-1000" or "500" typed into the stride box (mm): refused next to the
+    box with the range in mm, nothing evaluated, box and slider back on the evaluated value."""
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        assert app.wait_idle(10)
+        before, index = counting.plans, app.current.index
+        stride = app.controls.handles["stride_length"]
+        shown = stride.value
+        for typed in (-1000.0, 500.0, float("nan")):
+            stride.value = typed
+            note = app.controls.notes["stride_length"]
+            assert note.visible and "allowed -120 to 200 mm" in note.content, note.content
+            assert "Not evaluated" in note.content and " m." not in note.content
+            assert stride.value == shown
+        time.sleep(0.3)
+        assert counting.plans == before and app.current.index == index
+        stride.value = shown  # the same value again: nothing new to evaluate
+        time.sleep(0.3)
+        assert counting.plans == before
+        stride.value = 100.0
+        assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.1))
+        assert not app.controls.notes["stride_length"].visible
     finally:
         app.close()
 
@@ -626,6 +659,55 @@ def test_clock_plays_loops_and_stops():
     assert clock.t == 2.0 and not clock.playing
     clock.seek(-1)
     assert clock.t == 0.0
+
+
+def test_a_looping_replay_holds_the_fallen_pose_before_it_starts_again():
+    clock = playback.PlaybackClock(duration=1.0, end_hold=0.5)
+    clock.advance(1.2)
+    assert clock.t == 1.0, "the last (fallen) frame is shown, not wrapped past"
+    clock.advance(0.3)
+    assert clock.t == 1.0
+    clock.advance(0.3)
+    assert clock.t == 0.0 and clock.playing
+    clock.advance(0.25)
+    assert clock.t == pytest.approx(0.25)
+
+
+def falling_simulate(gait: Gait, _variant: object = None) -> FakeResult:
+    """A simulation that ends with a fall at 0.5 s (of a 0.8 s plan)."""
+    result = fake_simulate(gait)
+    k = int(np.searchsorted(result.t, 0.55))
+    arrays = {
+        f.name: getattr(result, f.name)[:k]
+        for f in dataclasses.fields(result)
+        if f.name not in ("gait", "verdict")
+    }
+    return dataclasses.replace(result, **arrays, verdict=make_verdict(0.01, walked=False))
+
+
+def test_a_fall_is_marked_on_the_timeline_and_the_charts_which_end_with_the_simulation(server, tmp_path):
+    counting = Counting()
+    pipeline = counting.pipeline()
+    pipeline.evaluator.simulate = falling_simulate
+    app = ui_app.TunerApp(server, tmp_path / "gaits", None, pipeline=pipeline)
+    try:
+        assert app.wait_idle(20)
+        assert wait_for(lambda: app.plots.fall_time == pytest.approx(0.5) and app.scrubber._marks)
+        marks = {m.label: m.value for m in app.scrubber._marks}
+        assert marks["fell 0.5 s"] == pytest.approx(0.5), marks
+        t = app.plots.zmp["x"].data[0]
+        assert t[-1] <= 0.55 < app.current.gait.t[-1], "the charts stop where the simulation stopped"
+        for chart in (app.plots.zmp["x"], app.plots.zmp["y"], app.plots.com, app.plots.joint):
+            fell = chart.data[-2]  # the 'fell' series: a spike at the fall
+            assert t[int(np.argmax(fell))] == pytest.approx(0.5, abs=0.01) and fell.max() > 1
+        assert app.clock.end_hold == playback.FALL_HOLD
+        app.seek(0.52)
+        assert wait_for(lambda: app.scene.robot._tinted), "the robot is tinted after the fall"
+        app.seek(0.1)
+        assert wait_for(lambda: not app.scene.robot._tinted)
+        assert "FELL left at 0.50 s" in app.strip.content
+    finally:
+        app.close()
 
 
 def test_play_pause_and_the_presenter_cadence(server, tmp_path):
@@ -731,7 +813,7 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
         assert not app.load_button.disabled and app.saved.value == "first-gait"
         assert app.deploy.gait.value == "first-gait", "the Deploy panel offers the gait just accepted"
         assert app.deploy.deploy_button.disabled, "not connected: nothing to deploy to"
-        assert app.accept("bad/name") is None and "Not saved" in app.message.content
+        assert app.accept("bad/name") is None and "Not saved" in app.trials_message.content
 
         loaded = fake_plan(dataclasses.replace(GaitParams(), stride_length=0.07))
         monkeypatch.setattr(ui_app.Gait, "load", lambda p: loaded)
@@ -790,10 +872,10 @@ class FakeRecording:
         self.flushed: list[tuple[int, int | None]] = []
         """(trials logged, trial on screen) at each flush."""
 
-    def log_trial(self, result, robustness=None) -> int:
+    def log_trial(self, result, robustness=None, *, index=None) -> int:
         assert robustness is None, "the browser logs a trial when it shows it, its report later"
         self.logged.append((result.gait.params.stride_length, None))
-        return len(self.logged)
+        return len(self.logged) if index is None else index
 
     def flush(self) -> None:
         self.flushed.append((len(self.logged), self.shown()))
@@ -827,10 +909,29 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
         index_of = {t.recording_index: t.index for t in history}
         assert [n for n, _ in rec.flushed] == list(range(1, len(simulated) + 1))
         assert all(on_screen is None or on_screen < index_of[n] for n, on_screen in rec.flushed[1:])
+        shown = [t.index for t in app.history.snapshot()]
+        assert shown == list(range(1, len(shown) + 1)), "trial numbers without gaps"
+        assert [t.recording_index for t in app.history.snapshot()] == shown, (
+            "the page's numbers are the recording's"
+        )
         path = app.accept("recorded")
-        assert path is not None and rec.accepted == [(len(rec.logged), "recorded")]
+        assert path is not None and rec.accepted == [(app.current.index, "recorded")]
     finally:
         app.close()
+
+
+def test_serve_refuses_a_busy_port_naming_it(tmp_path):
+    """viser would silently move to the next port; the tuner says which port is busy instead."""
+    import socket
+
+    from tuner.errors import TunerError
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        with pytest.raises(TunerError, match=f"port {port} on 127.0.0.1 is busy"):
+            ui_app.serve("127.0.0.1", port, tmp_path / "gaits", None)
 
 
 @pytest.mark.parametrize("stop_signal", ["SIGINT", "SIGTERM"])
@@ -875,7 +976,7 @@ def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):
     counting = Counting()
     app = make_app(server, tmp_path, counting)
     try:
-        assert wait_for(lambda: app.replay is not None and app.replay.source == "simulated")
+        assert wait_for(lambda: app.plots._trial is not None and app.replay.source == "simulated")
         app.source.value = "planned (kinematic)"
         assert wait_for(lambda: app.replay.source == "planned")
         app.speed.value = "2×"
@@ -885,7 +986,8 @@ def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):
         app.plots.joint_dropdown.value = "l_knee"
         j = darwin.JOINT_INDEX["l_knee"]
         commanded = app.plots.joint.data[1]
-        np.testing.assert_allclose(commanded, np.degrees(app.current.gait.q[:: app.plots._trial[2], j]))
+        _gait, _result, n, stride = app.plots._trial
+        np.testing.assert_allclose(commanded, np.degrees(app.current.gait.q[:n:stride, j]))
         assert app.plots.joint.title == "l_knee [deg]"
         app.controls.handles["step_period"].value = 0.6
         assert wait_for(lambda: app.current.params.step_period == pytest.approx(0.6)) and app.wait_idle(10)
@@ -932,3 +1034,39 @@ def test_an_unbuildable_gait_is_a_clear_verdict_and_replays_without_errors(serve
         assert "Trial #1 failed" not in app.message.content
     finally:
         app.close()
+
+
+def test_the_verdict_colours_rows_against_its_thresholds_flags_planned_overloads_and_says_what_to_move():
+    v = dataclasses.replace(
+        make_verdict(0.05),
+        walked=False,
+        swing_drag_fraction=0.4,
+        footprints_missed=3,
+        footprint_error_max=0.041,
+        peak_torque_frac_planned=1.34,
+        reasons=("3 swing-foot landings more than 30 mm off their footprints",),
+    )
+    trial = trials.Trial(index=3, params=DEFAULT, verdict=v)
+    text = panels.verdict_html(trial)
+    assert "The swing foot misses 3 footprint(s) (worst 41.0 mm off; scuff 40% of single support): " in text
+    assert "raise the ground clearance" in text
+    assert panels.grade("swing foot loaded", 0.4) == panels.RED, "scuff past a third of single support"
+    assert panels.grade("footprint error", 0.041) == panels.RED
+    assert "⚠ planned over 100 %" in text
+    assert panels.grade("peak torque", 1.34) == panels.RED
+    assert panels.grade("peak torque", 0.9) == panels.AMBER
+    assert panels.grade("peak torque", 0.5) == panels.GREEN
+    assert panels.grade("multibody ZMP p5 margin", -0.001) == panels.RED
+    assert panels.grade("IK reach margin", 0.01) == panels.GREEN
+    assert "<details" in text, "the rest of the numbers are behind a toggle"
+    fell = dataclasses.replace(make_verdict(0.05, walked=False), fall_direction="forward")
+    assert "lower the body pitch" in panels.advice(fell)
+
+
+def test_history_labels_say_what_changed_in_display_units():
+    specs = {s.name: s for s in panels.control_specs(GaitParams, panels.load_help())}
+    after = dataclasses.replace(DEFAULT, stride_length=0.119)
+    assert panels.change_label(specs, DEFAULT, after).startswith("Stride length S_x 90→119 mm")
+    assert panels.change_label(specs, DEFAULT, DEFAULT) == ""
+    many = dataclasses.replace(after, step_period=1.0, zmp_offset=0.02)
+    assert panels.change_label(specs, DEFAULT, many).endswith("+1 more")

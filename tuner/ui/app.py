@@ -15,15 +15,21 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
 * The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
   deployment from another; the stream itself runs in the Deployment's thread.
 
-All state is server-global (``server.gui`` / ``server.scene``): every tab shows the same trial; only the
-camera is per client.
+* The status strip (:mod:`tuner.ui.strip`) is written by whoever changes what it says (the workers,
+  the deploy monitor); the camera follower (:mod:`tuner.ui.camera`) eases every tab's view in its own
+  thread towards the point the presenter last drew.
+
+All state is server-global (``server.gui`` / ``server.scene``): every tab shows the same trial and the
+same playback; only the camera is per client.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
 import dataclasses
 import functools
+import io
 import signal
 import threading
 import time
@@ -31,7 +37,9 @@ import tomllib
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import viser
+from viser._messages import GuiSliderMark
 
 from tuner.errors import TunerError
 from tuner.evaluation import EvaluationCancelled, Evaluator
@@ -41,9 +49,11 @@ from tuner.recording import Recording
 from tuner.sim import BodyPoses, RobustnessReport
 from tuner.sim.model import BodyGeometry
 from tuner.ui import panels, scene, trials
+from tuner.ui.camera import CameraFollow
 from tuner.ui.deploy_panel import DeployPanel
-from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
+from tuner.ui.playback import FALL_HOLD, SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
+from tuner.ui.strip import RobotLine, StatusStrip
 from tuner.ui.trials import Request, Trial, TrialHistory
 from tuner.ui.worker import CancelToken, LatestWorker
 
@@ -53,6 +63,10 @@ HISTORY_BUTTONS = 10
 """Newest trials listed with a restore button; count."""
 VERDICT_FIRST = 0.06
 """Delay between showing a trial's verdict and sending its replay and chart data; s."""
+STEP_SECONDS = 0.04
+"""One step of the Step buttons and the arrow keys (5 control ticks); s."""
+STEP_BACK, STEP_FORWARD = "◀ step", "step ▶"
+"""The Step buttons' labels (web_assets/page.js clicks them for the arrow keys)."""
 SCRUBBER_PERIOD = 0.2
 """Minimum wall time between two updates of the time scrubber while playing; s."""
 
@@ -129,9 +143,12 @@ class TunerApp:
         self.controls.show(self.defaults)
         self._build_playback()
         self._build_trials()
-        self.deploy = DeployPanel(server, self.gaits_dir, recording)
+        self.deploy = DeployPanel(server, self.gaits_dir, recording, on_robot=self._robot_changed)
         self._build_help()
         self.scene = scene.WalkScene(server, self.pipeline.geometry())
+        self.camera = CameraFollow(
+            server, np.subtract(_theme()["camera_position"], _theme()["camera_look_at"])
+        )
         self._build_plots()
         self.quality.on_update(lambda _e: self.scene.set_quality(QUALITIES[self.quality.value]))
         self.clock = PlaybackClock()
@@ -178,6 +195,7 @@ class TunerApp:
 
     def _build_status(self) -> None:
         gui = self.server.gui
+        self.strip = StatusStrip(self.server)
         with gui.add_folder("Verdict", order=0):
             self.progress = gui.add_progress_bar(100.0, animated=True, visible=True)
             self.status = gui.add_markdown("Planning and simulating the default gait…")
@@ -208,7 +226,20 @@ class TunerApp:
                 initial_value=0.0,
                 hint="Drag to scrub through the walk.",
             )
+            self.step_buttons = gui.add_button_group(
+                "Step", (STEP_BACK, STEP_FORWARD), hint=f"Pause and step {STEP_SECONDS:g} s (keys ← →)."
+            )
             self.loop = gui.add_checkbox("Loop", initial_value=True)
+            self.follow = gui.add_checkbox(
+                "Camera follows the robot",
+                initial_value=True,
+                hint="Keep the robot in the middle of the free part of the view; off: the view stays put.",
+            )
+            self.frame_button = gui.add_button(
+                "Frame the whole walk",
+                icon=viser.Icon.ZOOM_OUT_AREA,
+                hint="Show the whole walk at once (turns following off).",
+            )
             self.quality = gui.add_dropdown(
                 "Rendering",
                 tuple(QUALITIES),
@@ -220,6 +251,9 @@ class TunerApp:
         self.speed.on_update(lambda _e: self._speed_changed())
         self.loop.on_update(lambda _e: self._loop_changed())
         self.scrubber.on_update(self._scrubbed)
+        self.follow.on_update(lambda _e: self._follow_changed())
+        self.frame_button.on_click(lambda _e: self.frame_walk())
+        self.step_buttons.on_click(lambda e: self.step(-1 if e.target.value == STEP_BACK else 1))
 
     def _build_trials(self) -> None:
         gui = self.server.gui
@@ -240,6 +274,7 @@ class TunerApp:
                 disabled=not saved,
                 hint="Simulate the saved gait exactly as it was saved.",
             )
+            self.trials_message = gui.add_markdown("", visible=False)
             self.gaits_info = gui.add_markdown(f"Gaits folder: `{self.gaits_dir}`")
             rec_path = getattr(self.recording, "path", None)
             gui.add_markdown(f"Recording: `{rec_path}`" if rec_path else "Recording: off")
@@ -271,8 +306,13 @@ class TunerApp:
         except TunerError as exc:
             self.worker.cancel()
             self.robust_worker.cancel()
-            self._message(f"**Not evaluated:** {exc}")
+            field = getattr(exc, "field", None)
+            if field in self.controls.notes:
+                self.controls.note(field, f"Not evaluated: {exc}")
+            else:
+                self._message(f"**Not evaluated:** {exc}")
             return
+        self._message(None)
         self.submit(Request(params))
 
     def submit(self, request: Request) -> int:
@@ -292,14 +332,22 @@ class TunerApp:
                 planned = self.pipeline.kinematic_playback(evaluation.gait)
             except TunerError as exc:
                 evaluation = dataclasses.replace(evaluation, result=None, verdict=None, error=str(exc))
-        return Trial.of(self.history.next_index(), evaluation, planned, request.source)
+        return Trial.of(0, evaluation, planned, request.source)  # numbered when shown
+
+    def _show_verdict(self, trial: Trial) -> None:
+        """The verdict folder and the status strip's line for the trial on screen."""
+        self.verdict.content = panels.verdict_html(trial)
+        self.strip.set_trial(panels.verdict_line(trial))
 
     def _show_trial(self, _generation: int, _request: Request, trial: Trial) -> None:
+        # numbered only when shown: superseded evaluations never use up a number (no gaps), and the
+        # recording uses the same number
+        trial = dataclasses.replace(trial, index=self.history.next_index())
         trial, unrecorded = self._record(trial)
         self.history.add(trial)
         with self._lock:
             self.current = trial
-        self.verdict.content = panels.verdict_html(trial)
+        self._show_verdict(trial)
         if trial.error:
             self._message(f"**Trial #{trial.index} failed:** {trial.error}")
         else:
@@ -320,7 +368,7 @@ class TunerApp:
         if self.recording is None or not self._recording_on or trial.result is None:
             return trial, None
         try:
-            index = self.recording.log_trial(trial.result)
+            index = self.recording.log_trial(trial.result, index=trial.index)
             self.recording.flush()
         except TunerError as exc:
             return trial, f"**Not recorded:** {exc}"
@@ -340,6 +388,7 @@ class TunerApp:
 
         def progress(k: int, n: int) -> None:
             self.status.content = f"Running the perturbation set… {k}/{n}"
+            self.strip.set_work(f"perturbation set {k}/{n}", k / n if n else None)
 
         try:
             report = self.pipeline.evaluator.robustness(
@@ -365,7 +414,7 @@ class TunerApp:
                 return
             self.current = dataclasses.replace(self.current, robustness=report)
             current = self.current
-        self.verdict.content = panels.verdict_html(current)
+        self._show_verdict(current)
         if updated is not None:
             self._relabel_history(updated)
 
@@ -379,20 +428,43 @@ class TunerApp:
         self.progress.color = "blue" if nominal else "gray"
         if nominal:
             self.status.content = "Planning and simulating…"
+            self.strip.set_work("planning and simulating…")
         elif robust:
             self.status.content = "Running the perturbation set…"
+            self.strip.set_work("perturbation set…")
         else:
             self.status.content = "Up to date."
+            self.strip.set_work(None)
+
+    def _robot_changed(self, robot: RobotLine | None) -> None:
+        self.strip.set_robot(robot)
 
     def _message(self, text: str | None) -> None:
         self.message.content = text or ""
         self.message.visible = bool(text)
 
+    def _trials_message(self, text: str | None) -> None:
+        """A message under the Trials folder's buttons (accept, load, restore): next to what was clicked."""
+        self.trials_message.content = text or ""
+        self.trials_message.visible = bool(text)
+
     # -- history, accept, load ---------------------------------------------------------------------
+    def _history_label(self, trial: Trial) -> str:
+        """The trial's label and what changed since the trial before it ("stride 90→119 mm")."""
+        previous = self.history.get(trial.index - 1)
+        changed = (
+            ""
+            if previous is None
+            else panels.change_label(self.controls.specs, previous.params, trial.params)
+        )
+        return f"{trial.label()} · {changed}" if changed else trial.label()
+
     def _add_history_button(self, trial: Trial) -> None:
         with self.history_folder:
             button = self.server.gui.add_button(
-                trial.label(), order=-trial.index, hint="Restore this trial's parameters and replay it."
+                self._history_label(trial),
+                order=-trial.index,
+                hint="Restore this trial's parameters and replay it.",
             )
         button.on_click(functools.partial(self._restore_clicked, trial.index))
         self._history_buttons.append(button)
@@ -408,13 +480,13 @@ class TunerApp:
     def _relabel_history(self, trial: Trial) -> None:
         for button in self._history_buttons:
             if button.label.startswith(f"#{trial.index} "):
-                button.label = trial.label()
+                button.label = self._history_label(trial)
 
     def restore(self, index: int) -> None:
         """Show trial ``index`` again: its parameters, and its replay (re-simulated if dropped)."""
         trial = self.history.get(index)
         if trial is None:
-            self._message(f"Trial #{index} is not in this session's history.")
+            self._trials_message(f"Trial #{index} is not in this session's history.")
             return
         self.controls.show(trial.params)
         if trial.complete:
@@ -422,7 +494,7 @@ class TunerApp:
             self.robust_worker.cancel()
             with self._lock:
                 self.current = trial
-            self.verdict.content = panels.verdict_html(trial)
+            self._show_verdict(trial)
             self._message(None)
             self.presenter.publish(trial)
             self._mark_current(trial.index)
@@ -436,13 +508,13 @@ class TunerApp:
         with self._lock:
             trial = self.current
         if trial is None:
-            self._message("Nothing to accept yet: wait for the first trial.")
+            self._trials_message("Nothing to accept yet: wait for the first trial.")
             return None
         try:
             path = trials.save_gait(self.gaits_dir, name, trial)
         except Exception as exc:  # the panel shows every failure to save; the session goes on
             kind = "" if isinstance(exc, TunerError) else f"{type(exc).__name__}: "
-            self._message(f"**Not saved:** {kind}{exc}")
+            self._trials_message(f"**Not saved:** {kind}{exc}")
             return None
         note = ""
         if self.recording is not None and trial.recording_index is not None:
@@ -452,7 +524,7 @@ class TunerApp:
                 note = f" (not marked in the recording: {exc})"
         self.history.update(trial.index, accepted_as=path.stem)
         self._refresh_saved(path.stem)
-        self._message(f"Saved trial #{trial.index} to `{path}`{note}.")
+        self._trials_message(f"Saved trial #{trial.index} to `{path}`{note}.")
         return path
 
     def _restore_clicked(self, index: int, _event: viser.GuiEvent) -> None:
@@ -477,10 +549,10 @@ class TunerApp:
             path = self.gaits_dir / f"{trials.check_name(name)}.npz"
             gait = Gait.load(path)
         except (TunerError, OSError) as exc:
-            self._message(f"**Not loaded:** {exc}")
+            self._trials_message(f"**Not loaded:** {exc}")
             return
         self.controls.show(gait.params)
-        self._message(f"Loaded `{path.name}`; simulating it as saved…")
+        self._trials_message(f"Loaded `{path.name}`; simulating it as saved…")
         self.submit(Request(gait.params, gait=gait, source=f"loaded {path.name}"))
 
     # -- playback ----------------------------------------------------------------------------------
@@ -492,6 +564,12 @@ class TunerApp:
         self.play_button.label = "Pause" if playing else "Play"
         self.play_button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
         self.presenter.redraw()
+
+    def step(self, direction: int) -> None:
+        """Pause and move the replay by one STEP_SECONDS back (-1) or forward (+1)."""
+        if self.clock.playing:
+            self.set_playing(False)
+        self.seek(self.clock.t + direction * STEP_SECONDS)
 
     def seek(self, t: float) -> None:
         with self.presenter.lock:
@@ -534,13 +612,38 @@ class TunerApp:
             return
         with self.presenter.lock:
             self.clock.duration = replay.duration
+            self.clock.end_hold = FALL_HOLD if replay.fall_time is not None else 0.0
             self.clock.seek(self.clock.t)
         self.scrubber.max = max(replay.duration, 0.008)
+        marks = [(0.0, "0"), (round(replay.duration, 3), f"{replay.duration:.1f} s")]
+        if replay.fall_time is not None:  # the fall on the timeline
+            marks.insert(1, (round(replay.fall_time, 3), f"fell {replay.fall_time:.1f} s"))
+        self.scrubber._marks = tuple(GuiSliderMark(value, label) for value, label in marks)
 
     def _draw(self, t: float) -> None:
         replay = self.replay
         if replay is not None:
-            self.scene.show(replay.frame(t))
+            frame = replay.frame(t)
+            self.scene.show(frame)
+            self.camera.follow(frame.com)
+
+    def _follow_changed(self) -> None:
+        self.camera.enabled = bool(self.follow.value)
+        self.presenter.redraw()
+
+    def frame_walk(self) -> None:
+        """Show the whole walk of the trial on screen in every tab (following off)."""
+        with self._lock:
+            trial = self.current
+        if trial is None or trial.gait is None:
+            return
+        xy = np.asarray(trial.gait.footprints, float)[:, :2]
+        if not len(xy):
+            xy = np.asarray(trial.gait.com, float)[:, :2]
+        lo = np.array([*xy.min(axis=0), 0.0])
+        hi = np.array([*xy.max(axis=0), 0.3])
+        self.follow.value = False  # type: ignore[misc]  # its callback turns following off (viser's setter)
+        self.camera.frame_walk(lo, hi)
 
     def _on_tick(self, t: float, playing: bool) -> None:
         self.plots.set_cursor(t, force=not playing)
@@ -567,6 +670,7 @@ class TunerApp:
         self.worker.close()
         self.robust_worker.close()
         self.presenter.close()
+        self.camera.close()
         self.pipeline.evaluator.close()
 
 
@@ -592,14 +696,23 @@ def serve(
     a RobotProfile the simulations use (default: the shipped one)."""
     from tuner.recording import Recording
 
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's own banner: one URL is printed, below
+        server = viser.ViserServer(host=host, port=port, verbose=False)
+    if port and server.get_port() != port:  # viser silently moves on to the next free port
+        moved = server.get_port()
+        with contextlib.redirect_stdout(io.StringIO()):
+            server.stop()
+        raise TunerError(
+            f"port {port} on {host} is busy (another tuner running?): stop it, or choose a free port "
+            f"with --port (e.g. --port {moved}, which is free)"
+        )
     if threading.current_thread() is threading.main_thread():
         # `kill PID` (SIGTERM) ends the session like Ctrl-C: workers stopped, the recording closed whole
         signal.signal(signal.SIGTERM, signal.default_int_handler)
     try:
         with Recording(_recording_path(recording)) as rec:
             app = TunerApp(server, gaits_dir, rec, pipeline=Pipeline.default(profile))
-            app.worker.wait_idle(60.0)  # the page opens on the default gait planned and simulated
+            app.worker.wait_idle(60.0)  # the URL only once the page opens on the simulated default gait
             shown = "localhost" if host in ("127.0.0.1", "::1") else host
             print(f"DARwIn-OP gait tuner: http://{shown}:{server.get_port()}/", flush=True)
             if rec.path is not None:
