@@ -1,4 +1,4 @@
-"""``gait-tuner serve | plan | simulate | deploy | emulate | review``.
+"""``gait-tuner serve | plan | simulate | optimize | map | deploy | emulate | review``.
 
 Heavy modules are imported inside each command so that ``deploy`` and ``emulate`` run with only
 numpy and pyserial (the robot's onboard PC) and ``--help`` is instant. A :class:`TunerError` is
@@ -116,6 +116,138 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0 if verdict.walked else 1
 
 
+# --- optimize / map (issue 11: tuner.optimize, tuner.stability_map) -------------------------------
+
+
+def _cmd_optimize(args: argparse.Namespace) -> int:
+    from tuner.optimize import (
+        SearchSpace,
+        StudySpec,
+        describe_trial,
+        feasible_trials,
+        optimize,
+        save_best,
+    )
+    from tuner.recording import session_path
+
+    if args.space is not None and args.free is not None:
+        raise TunerError("give either --space FILE or --free NAMES, not both")
+    space = (
+        SearchSpace.load(args.space)
+        if args.space is not None
+        else SearchSpace.from_names([n.strip() for n in args.free.split(",") if n.strip()])
+        if args.free is not None
+        else SearchSpace.default()
+    )
+    name = args.study_name or f"gait-{args.objective}"
+    spec = StudySpec(
+        storage=args.storage,
+        study_name=name,
+        objective=args.objective,
+        space=space,
+        start=params_from_args(args),
+        sampler=args.sampler,
+        seed=args.seed,
+    )
+    record = None if args.no_record else args.record or session_path(args.sessions)
+    study = optimize(
+        spec,
+        n_trials=args.trials,
+        timeout=args.timeout,
+        workers=args.workers,
+        record=record,
+        progress=sys.stderr.isatty(),
+    )
+    finished = [t for t in study.trials if t.state.is_finished()]
+    best = feasible_trials(study)
+    print(f"study {name!r} in {args.storage}: {len(finished)} trials, {len(best)} feasible")
+    if record is not None:
+        print(f"trials recorded to {record}" + (" (one file per worker)" if args.workers > 1 else ""))
+    if not best:
+        print("no trial met every constraint yet; run more trials (the study resumes)")
+        return 1
+    output = args.output or Path("gaits") / f"{name}.npz"
+    gait, deployable = save_best(spec, best[0], output)
+    print("best " + describe_trial(best[0]))
+    print(gait.summary())
+    print(
+        "  "
+        + ", ".join(
+            f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}" for k, v in best[0].params.items()
+        )
+    )
+    print(f"saved {output} with its verdict: {deployable}")
+    return 0
+
+
+def _cmd_map(args: argparse.Namespace) -> int:
+    from tuner.stability_map import save_png, sweep
+
+    def limits(text: str | None) -> tuple[float, float] | None:
+        if text is None:
+            return None
+        try:
+            lo, hi = (float(v) for v in text.split(","))
+        except ValueError:
+            raise TunerError(f"axis limits {text!r}: give LOW,HIGH in SI units, e.g. 0.06,0.12") from None
+        return lo, hi
+
+    result = sweep(
+        params_from_args(args),
+        args.x,
+        args.y,
+        args.nx,
+        args.ny,
+        x_limits=limits(args.x_range),
+        y_limits=limits(args.y_range),
+        workers=args.workers,
+    )
+    save_png(result, args.output)
+    if args.json:
+        json.dump(result.to_dict(), sys.stdout, indent=1)
+        print()
+    else:
+        print(f"saved {args.output}: {result.x} × {result.y}, {len(result.xs)} × {len(result.ys)} cells")
+    return 0
+
+
+def _add_search_commands(sub, param_flags: bool) -> None:
+    p = sub.add_parser("optimize", help="search for the fastest robust gait with Optuna (resumable)")
+    if param_flags:
+        _add_param_flags(p)
+    p.add_argument("--objective", choices=("speed", "margin", "energy"), default="speed")
+    p.add_argument("--space", type=Path, help="TOML search space: field = [low, high] or [choices]")
+    p.add_argument("--free", help="comma-separated fields to search over their whole ranges")
+    p.add_argument(
+        "--storage", default="studies.db", help="SQLite file or Optuna RDB URL (default studies.db)"
+    )
+    p.add_argument("--study-name", help="default gait-<objective>; an existing study is resumed")
+    p.add_argument("--workers", type=int, default=1, help="worker processes on this machine (default 1)")
+    p.add_argument("--trials", type=int, help="trials to run (shared by the workers)")
+    p.add_argument("--timeout", type=float, help="stop starting trials after this many seconds")
+    p.add_argument("--seed", type=int, help="seed of the sampler (worker i uses seed + i)")
+    p.add_argument("--sampler", choices=("tpe", "cmaes"), default="tpe")
+    p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
+    p.add_argument("--record", type=Path, help="record every evaluated trial to this .rrd file")
+    p.add_argument("--no-record", action="store_true", help="do not record the trials")
+    p.add_argument("-o", "--output", type=Path, help="save the best gait here (default gaits/<study>.npz)")
+    p.set_defaults(func=_cmd_optimize)
+
+    p = sub.add_parser("map", help="stability map: walked k of N over a grid of two parameters (PNG)")
+    if param_flags:
+        _add_param_flags(p)
+    p.add_argument("--x", default="stride_length", help="field on the x axis (default stride_length)")
+    p.add_argument("--y", default="step_period", help="field on the y axis (default step_period)")
+    p.add_argument("--nx", type=int, default=7)
+    p.add_argument("--ny", type=int, default=7)
+    p.add_argument("--x-range", help="LOW,HIGH of x (default: the current value ± 30 %%)")
+    p.add_argument("--y-range", help="LOW,HIGH of y")
+    p.add_argument("--workers", type=int, help="worker processes (default: every core)")
+    p.add_argument("--json", action="store_true", help="also print the cells as JSON")
+    p.add_argument("-o", "--output", type=Path, default=Path("map.png"), help="PNG to write")
+    p.set_defaults(func=_cmd_map)
+
+
 def _check_host(host: str) -> None:
     """Refuse a host this machine cannot bind (viser would retry the next port forever)."""
     try:
@@ -181,7 +313,7 @@ def _emulator_fault_help() -> str:
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The CLI. Only ``plan`` and ``simulate`` get the GaitParams flags (and the scipy import they
     need), and only ``emulate`` the emulator's help, so each command imports just what it uses."""
-    param_flags = command in ("plan", "simulate")
+    param_flags = command in ("plan", "simulate", "optimize", "map")
     parser = argparse.ArgumentParser(prog="gait-tuner", description=__doc__.split("\n")[0])
     sub = parser.add_subparsers(dest="command")
 
@@ -211,6 +343,8 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "-o", "--output", type=Path, help="save the gait with its simulated verdict (what deploy needs)"
     )
     p.set_defaults(func=_cmd_simulate)
+
+    _add_search_commands(sub, param_flags)
 
     p = sub.add_parser("deploy", help="stream a saved gait to a DARwIn-OP over serial")
     p.add_argument("gait", type=Path, help="a saved gait (.npz) with its simulated verdict")

@@ -496,6 +496,7 @@ def run_worker(
 
         def objective(trial: optuna.Trial) -> float:
             outcome = judge(spec.space.suggest(trial, spec.start))
+            trial.set_user_attr("worker", f"{worker} (pid {os.getpid()})")
             for key, value in outcome.attrs().items():
                 trial.set_user_attr(key, value)
             for key, value in zip(CONSTRAINTS, outcome.constraints, strict=True):

@@ -1,0 +1,167 @@
+"""``gait-tuner optimize``: constraints exclude what falls, workers share one storage, a kill -9 loses at
+most the running trial, bad search spaces are one line. Tiny budgets on short walks (num_steps 3–4)."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import optuna
+import pytest
+
+from tuner.gait import Gait, GaitParams
+from tuner.optimize import (
+    CandidateJudge,
+    SearchSpace,
+    StudySpec,
+    create_study,
+    feasible_trials,
+    optimize,
+    split_trials,
+    storage_url,
+)
+
+SHORT = GaitParams(num_steps=4)
+FAST_BUT_FRAGILE = {"stride_length": 0.1, "step_period": 0.75}
+"""On the 4-step walk this is faster than the default, within the speed limit, walks the nominal run and
+drags on the soft, slippery, CoM-back run."""
+
+
+def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "tuner.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", ".")},
+    )
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("stride_length = [0.1, 0.05]\n", "give [low, high] with -0.12 <= low < high <= 0.2 m"),
+        ("stride_length = [0.0, 0.5]\n", "give [low, high]"),
+        ("no_such_field = [0, 1]\n", "unknown parameter 'no_such_field'"),
+        ("hip_yaw = ['sideways']\n", "give a list of some of zero, level"),
+        ("stride_length = [0.1\n", "cannot read the search space"),
+        ("", "no parameters"),
+    ],
+)
+def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, text, message):
+    space = tmp_path / "space.toml"
+    space.write_text(text)
+    run = _cli("optimize", "--space", str(space), "--trials", "1", "--storage", str(tmp_path / "s.db"))
+    assert run.returncode == 2
+    assert run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
+    assert not (tmp_path / "s.db").exists()
+
+
+def test_space_narrows_the_metadata_and_round_trips():
+    space = SearchSpace.from_mapping(
+        {"stride_length": [0.05, 0.1], "hip_yaw": ["level"], "num_steps": [3, 5]}
+    )
+    assert space.names == ("stride_length", "num_steps", "hip_yaw")
+    assert SearchSpace.from_mapping(space.to_dict()) == space
+    assert SearchSpace.default().ranges[0] == ("stride_length", -0.12, 0.2)  # GaitParams metadata
+    assert split_trials(5, 2) == [3, 2] and split_trials(None, 2) == [None, None]
+    assert storage_url("a.db").startswith("sqlite:////") and storage_url("mysql://h/db") == "mysql://h/db"
+
+
+@pytest.mark.slow
+def test_constraints_exclude_a_faster_candidate_that_does_not_walk_every_run(tmp_path):
+    judge = CandidateJudge("speed")
+    fragile = judge(GaitParams(num_steps=4, **FAST_BUT_FRAGILE))
+    default = judge(SHORT)
+    assert default.feasible and default.walked == default.total == 9
+    assert not fragile.feasible and fragile.stage == "set" and fragile.constraints[0] >= 1
+    assert fragile.value > default.value  # faster: only the constraint keeps it from being best
+    # The variant that failed first now leads the set: the next fragile candidate stops after 2 runs.
+    again = judge(GaitParams(num_steps=4, **FAST_BUT_FRAGILE))
+    assert again.evaluation is not None and again.evaluation.robustness is not None
+    assert again.evaluation.robustness.total == 2 and again.evaluation.robustness.skipped == 7
+
+    spec = StudySpec(
+        storage=str(tmp_path / "s.db"),
+        study_name="c",
+        space=SearchSpace.from_mapping({"stride_length": [0.08, 0.12], "step_period": [0.6, 0.95]}),
+        start=SHORT,
+    )
+    study = create_study(spec)  # enqueues the start (the default)
+    study.enqueue_trial(FAST_BUT_FRAGILE)
+    optimize(spec, n_trials=2, timeout=None, record=tmp_path / "trials.rrd")
+    trials = study.get_trials()
+    assert [t.params for t in trials] == [{"stride_length": 0.09, "step_period": 0.9}, FAST_BUT_FRAGILE]
+    assert trials[1].value > trials[0].value
+    assert trials[1].constraints["runs_not_walked"] >= 1  # told to Optuna as a constraint
+    assert all(c <= 0 for c in trials[0].constraints.values())
+    assert feasible_trials(study) == [trials[0]]
+    assert (tmp_path / "trials.rrd").stat().st_size > 10_000  # both evaluated trials recorded
+
+
+def test_a_plan_check_failure_costs_no_simulation():
+    outcome = CandidateJudge("speed")(GaitParams.thesis_best_trial())
+    assert outcome.stage == "plan" and outcome.evaluation is None
+    assert outcome.constraints[1] > 0 and not outcome.feasible  # 9.1 rad/s at lift-off
+
+
+@pytest.mark.slow
+def test_two_workers_share_one_study_and_the_best_gait_is_saved_deployable(tmp_path):
+    db, out = tmp_path / "s.db", tmp_path / "best.npz"
+    space = tmp_path / "space.toml"
+    space.write_text("stride_length = [0.06, 0.1]\nstep_period = [0.8, 0.95]\n")
+    args = ("optimize", "--space", str(space), "--num-steps", "3", "--storage", str(db), "--seed", "3")
+    run = _cli(*args, "--workers", "2", "--trials", "4", "--no-record", "-o", str(out))
+    assert run.returncode == 0, run.stdout + run.stderr
+    study = optuna.load_study(study_name="gait-speed", storage=storage_url(str(db)))
+    trials = study.get_trials()
+    assert len(trials) == 4 and all(t.state == optuna.trial.TrialState.COMPLETE for t in trials)
+    assert len({tuple(sorted(t.params.items())) for t in trials}) == 4  # no duplicated trial
+    assert len({t.user_attrs["worker"] for t in trials}) == 2  # both workers counted in one study
+    assert "deployable (deploy's checks pass without --force)" in run.stdout
+    saved = Gait.load(out)
+    assert (
+        saved.params.num_steps == 3
+        and saved.params.stride_length == feasible_trials(study)[0].params["stride_length"]
+    )
+    # The same study resumed with another objective is refused in one line.
+    again = _cli(*args, "--objective", "energy", "--study-name", "gait-speed", "--trials", "1", "--no-record")
+    assert again.returncode == 2 and "needs a new --study-name" in again.stderr
+
+
+@pytest.mark.slow
+def test_kill_9_loses_at_most_the_running_trial_and_the_study_resumes(tmp_path):
+    db = tmp_path / "s.db"
+    args = ("optimize", "--num-steps", "3", "--storage", str(db), "--seed", "1", "--no-record")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tuner.cli", *args, "--trials", "100"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", ".")},
+    )
+    url = storage_url(str(db))
+    try:
+        deadline = time.monotonic() + 240
+        complete = 0
+        while complete < 3 and time.monotonic() < deadline:
+            time.sleep(0.5)
+            try:
+                study = optuna.load_study(study_name="gait-speed", storage=url)
+            except KeyError:  # not created yet
+                continue
+            complete = len(study.get_trials(states=(optuna.trial.TrialState.COMPLETE,)))
+        assert complete >= 3
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    study = optuna.load_study(study_name="gait-speed", storage=url)
+    before = study.get_trials()
+    lost = [t for t in before if t.state != optuna.trial.TrialState.COMPLETE]
+    assert len(lost) <= 1
+    run = _cli(*args, "--trials", "2")
+    assert run.returncode in (0, 1), run.stderr
+    after = optuna.load_study(study_name="gait-speed", storage=url).get_trials()
+    done = [t for t in after if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == len(before) - len(lost) + 2
+    assert len(after) - len(done) <= 1  # only the killed worker's trial (RUNNING, or FAIL after GRACE)
