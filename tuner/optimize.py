@@ -1,9 +1,10 @@
 """Search for the best gait with Optuna: ``gait-tuner optimize`` and the browser's Auto-tune (issue 11).
 
-A study maximises the measured forward speed (or another :data:`OBJECTIVES` entry) of gaits planned
-from a :class:`SearchSpace` of :class:`~tuner.gait.GaitParams` fields, *subject to* three constraints
-handed to Optuna (``Trial.set_constraint``, which replaces the ``constraints_func`` Optuna 5 deprecated) rather than folded into the score as penalties, so the
-sampler knows a fast gait that falls is infeasible, not merely worse (each is feasible at ≤ 0):
+A study maximises the measured forward speed (or another :data:`OBJECTIVES` entry) of gaits
+planned from a :class:`SearchSpace` of :class:`~tuner.gait.GaitParams` fields, *subject to* three
+constraints told to Optuna (``Trial.set_constraint``, which replaces the ``constraints_func`` that
+Optuna 5 deprecated) rather than folded into the score as penalties, so the sampler knows a fast
+gait that falls is infeasible, not merely worse (each is feasible at ≤ 0):
 
 1. the runs of the perturbation set that did not walk (DESIGN.md §4: a gait is only trusted when it
    walks on every plausible robot); count;
@@ -43,7 +44,7 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -64,7 +65,11 @@ MAX_SPEED_FRACTION = 0.9
 (``DeployConfig.speed_fraction``) refuses a gait whose per-tick change is larger."""
 MAX_TORQUE_FRACTION = 1.0
 """Planned peak joint torque allowed, as a fraction of the stall torque (a servo cannot give more)."""
-OBJECTIVES = {"speed": "maximize", "margin": "maximize", "energy": "minimize"}
+OBJECTIVES: dict[str, Literal["maximize", "minimize"]] = {
+    "speed": "maximize",
+    "margin": "maximize",
+    "energy": "minimize",
+}
 """What a study optimises, and which way: ``speed`` the nominal run's measured forward speed (m/s);
 ``margin`` 1 − the worst run's share of ticks with the CoP on a sole edge (the sole rolling,
 ``Verdict.cop_edge_fraction``: the CoP margin itself is ~0 for every gait); ``energy`` the nominal
@@ -125,6 +130,20 @@ class SearchSpace:
         if not names:
             raise ParameterError("space", "", "at least one parameter to search")
         return cls(tuple(ranges), tuple(choices))
+
+    @classmethod
+    def around(cls, start: GaitParams, names: Sequence[str], span: float) -> SearchSpace:
+        """The named fields within ``start`` ± ``span`` × |value| (clipped to their GaitParams range;
+        the whole range for a zero value or ``span`` 0): the browser's "search near what I have"."""
+        whole = cls.from_names(names)
+        if span <= 0:
+            return whole
+        ranges = []
+        for name, lo, hi in whole.ranges:
+            v = float(getattr(start, name))
+            half = abs(v) * span
+            ranges.append((name, max(lo, v - half), min(hi, v + half)) if half > 0 else (name, lo, hi))
+        return cls(tuple(ranges), whole.choices)
 
     @classmethod
     def default(cls) -> SearchSpace:
@@ -517,9 +536,10 @@ def run_worker(
         study.optimize(objective, n_trials=n_trials, timeout=timeout, callbacks=callbacks)
 
 
-def _worker_main(
+def worker_main(
     spec: StudySpec, n_trials: int | None, timeout: float | None, worker: int, record, nice
 ) -> None:
+    """:func:`run_worker` as a process's target (optimize's workers, the browser's background study)."""
     try:
         run_worker(spec, n_trials, timeout, worker, record, nice)
     except KeyboardInterrupt:
@@ -580,7 +600,9 @@ def describe_trial(trial: optuna.trial.FrozenTrial) -> str:
     """One line: number, objective, k of N, reason."""
     a = trial.user_attrs
     value = "n/a" if trial.value is None else f"{trial.value:.4f}"
-    return f"trial {trial.number}: objective {value}, walked {a.get('walked', 0)} of {a.get('total', '?')} — {a.get('reason', trial.state.name.lower())}"
+    reason = a.get("reason", trial.state.name.lower())
+    walked = f"walked {a.get('walked', 0)} of {a.get('total', '?')}"
+    return f"trial {trial.number}: objective {value}, {walked} — {reason}"
 
 
 def optimize(
@@ -624,7 +646,7 @@ def optimize(
             ctx = multiprocessing.get_context("spawn")
             procs = [
                 ctx.Process(
-                    target=_worker_main,
+                    target=worker_main,
                     args=(spec, n, timeout, i, worker_record_path(record, i, workers), 0),
                     name=f"optimize worker {i + 1}",
                 )

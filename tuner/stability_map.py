@@ -77,7 +77,7 @@ class StabilityMap:
 
     def params(self, i: int, j: int) -> GaitParams:
         """The parameters of cell (i, j): what "load this cell" loads."""
-        return replace(self.base, **{self.x: self.xs[i], self.y: self.ys[j]})
+        return _at(self.base, self.x, self.xs[i], self.y, self.ys[j])
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -149,6 +149,11 @@ def _cell_job(job: tuple[GaitParams, float, float, ModelVariant]) -> Cell:
     return replace(judge_cell(params, Evaluator(variant=variant, runner=PoolRunner(1))), x=x, y=y)
 
 
+def _at(base: GaitParams, x: str, xv: float, y: str, yv: float) -> GaitParams:
+    values: dict[str, Any] = {x: xv, y: yv}
+    return replace(base, **values)
+
+
 def sweep(
     base: GaitParams,
     x: str = DEFAULT_X,
@@ -171,7 +176,7 @@ def sweep(
     xs = axis_values(x, base, nx, x_limits)
     ys = axis_values(y, base, ny, y_limits)
     variant = ModelVariant() if variant is None else variant
-    jobs = [(replace(base, **{x: xv, y: yv}), xv, yv, variant) for yv in ys for xv in xs]
+    jobs = [(_at(base, x, xv, y, yv), xv, yv, variant) for yv in ys for xv in xs]
     n_workers = min(workers or os.cpu_count() or 1, len(jobs))
     cells: list[Cell] = []
     if n_workers <= 1:

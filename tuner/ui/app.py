@@ -37,9 +37,11 @@ from tuner.gait import Gait
 from tuner.sim import BodyPoses, RobustnessReport
 from tuner.sim.model import BodyGeometry
 from tuner.ui import panels, scene, trials
+from tuner.ui.autotune import AutoTunePanel
 from tuner.ui.deploy_panel import DeployPanel
 from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
+from tuner.ui.stability import StabilityPanel
 from tuner.ui.trials import Request, Trial, TrialHistory
 from tuner.ui.worker import CancelToken, LatestWorker
 
@@ -126,6 +128,9 @@ class TunerApp:
         self._build_playback()
         self._build_trials()
         self.deploy = DeployPanel(server, self.gaits_dir, recording)
+        sliders = lambda: self.params_cls.from_dict(self.controls.values())  # noqa: E731
+        self.autotune = AutoTunePanel(server, sliders, self.load_params)  # issue 11
+        self.stability = StabilityPanel(server, sliders, self.load_params)
         self._build_help()
         self.scene = scene.WalkScene(server, self.pipeline.geometry())
         self._build_plots()
@@ -273,6 +278,11 @@ class TunerApp:
         """Evaluate a request in the background (the newest one wins)."""
         self.robust_worker.cancel()
         return self.worker.submit(request)
+
+    def load_params(self, params) -> None:
+        """Show ``params`` on the sliders and evaluate them like any trial (Auto-tune, Stability map)."""
+        self.controls.show(params)
+        self.submit(Request(params))
 
     def _reset(self) -> None:
         self.controls.show(self.defaults)
@@ -549,6 +559,8 @@ class TunerApp:
         return False
 
     def close(self) -> None:
+        self.autotune.close()
+        self.stability.close()
         self.deploy.close()
         self.worker.close()
         self.robust_worker.close()

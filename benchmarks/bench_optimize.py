@@ -1,0 +1,161 @@
+"""Evaluations per minute of the optimiser against the old default-gait search (issue 11 item 4).
+
+One evaluation = a candidate that walks judged to the end: plan, the plan checks, the nominal run and
+the whole perturbation set (the expensive case; a candidate that fails stops earlier in both). Both
+ways are measured in one run on the same walking candidates:
+
+* **old** — ``tools/search_default_gait.py``'s ``score()`` as it was before ``optimize`` replaced it
+  (git history): plan, the joint-speed check, a 3-variant screen (nominal + two corners) through an
+  ``Evaluator`` with the default forked :class:`~tuner.sim.robustness.PoolRunner` (every core), then
+  the 8 perturbed runs again through a second ``Evaluator`` — 11 runs per walking candidate, one
+  candidate at a time;
+* **new** — :class:`tuner.optimize.CandidateJudge` (the optimiser's evaluation: the planned inverse
+  dynamics once, 9 runs serially in the process, hardest first, stopping at the first failure) in as
+  many study worker processes as there are cores, which is how ``optimize --workers N`` runs.
+
+It prints the rate of each, their ratio (target ≥ 3×), where one evaluation's time goes, and
+whether the verdicts of both ways are identical. ``--dt4`` also replays the candidates with a 4 ms
+physics step (two steps per 8 ms tick instead of four) and reports whether every verdict's
+walked/fell stays the same. The machine is shared: wall times, with the load average printed.
+
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--dt4]``
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import sys
+import time
+
+import numpy as np
+
+from tuner.darwin import NO_LOAD_SPEED
+from tuner.evaluation import Evaluator
+from tuner.gait import GaitParams, plan
+from tuner.optimize import CandidateJudge
+from tuner.sim import run
+from tuner.sim.robustness import perturbation_set
+
+CANDIDATES = (
+    {},
+    {"stride_length": 0.11, "step_period": 0.85},
+    {"stride_length": 0.105, "step_period": 0.8},
+    {"stride_length": 0.12, "step_period": 0.9},
+)
+"""Walking candidates (9 of 9 on the default 20-step walk): every evaluation runs the whole set."""
+
+
+def old_score(params: GaitParams) -> list[dict]:
+    """The old search's ``score()`` on a candidate that passes its screen: the verdicts it judged on."""
+    variants = perturbation_set()
+    screening = Evaluator(perturbation_set=lambda _base: (variants[0], variants[1], variants[-1]))
+    full = Evaluator()
+    gait = plan(params)
+    speeds = np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
+    assert gait.buildable and speeds.max() <= 0.9 * NO_LOAD_SPEED
+    screened = screening.evaluate(gait, robust=True)
+    assert screened.robustness is not None and screened.verdict is not None
+    if screened.robustness.walked < 3:
+        return [v.to_dict() for v in screened.robustness.verdicts]
+    report = full.robustness(gait, screened.verdict)
+    return [v.to_dict() for v in report.verdicts]
+
+
+def new_score(params: GaitParams) -> list[dict]:
+    outcome = CandidateJudge("speed")(params)
+    assert outcome.evaluation is not None and outcome.evaluation.robustness is not None
+    report = outcome.evaluation.robustness
+    order = {v.name: i for i, v in enumerate(perturbation_set())}
+    ranked = sorted(zip(report.variants, report.verdicts, strict=True), key=lambda vv: order[vv[0].name])
+    return [v.to_dict() for _, v in ranked]
+
+
+def _rate(fn, jobs: list[GaitParams], processes: int) -> tuple[float, list]:
+    start = time.perf_counter()
+    if processes == 1:
+        out = [fn(p) for p in jobs]
+    else:
+        with multiprocessing.get_context("fork").Pool(processes) as pool:
+            out = pool.map(fn, jobs, chunksize=1)
+    return 60.0 * len(jobs) / (time.perf_counter() - start), out
+
+
+def breakdown(params: GaitParams) -> str:
+    """Where one new evaluation's time goes: planning, inverse dynamics, nominal run, the set."""
+    t0 = time.perf_counter()
+    gait = plan(params)
+    t1 = time.perf_counter()
+    run.planned_torque(gait)
+    t2 = time.perf_counter()
+    outcome = CandidateJudge("speed")(params)
+    t3 = time.perf_counter()
+    e = outcome.evaluation
+    assert e is not None
+    return (
+        f"one evaluation {t3 - t2:.2f} s wall (+ plan {t1 - t0:.2f} s, inverse dynamics {t2 - t1:.2f} s"
+        f" measured apart): plan {e.plan_seconds:.2f} s, nominal run {e.sim_seconds:.2f} s, "
+        f"8 perturbed runs {e.robust_seconds:.2f} s"
+    )
+
+
+def dt4_check(jobs: list[GaitParams]) -> None:
+    """Every candidate's verdicts over the set at the 2 ms and at a 4 ms physics step."""
+    loaded = run.robot_for
+
+    def coarse(variant):
+        robot = loaded(variant)
+        model = robot.model.__copy__()
+        model.opt.timestep = 0.004
+        return dataclasses.replace(robot, model=model)
+
+    same, total, t_fine, t_coarse = 0, 0, 0.0, 0.0
+    for params in jobs:
+        start = time.perf_counter()
+        fine = new_score(params)
+        t_fine += time.perf_counter() - start
+        run.robot_for = coarse  # simulate() looks robot_for up at call time
+        try:
+            start = time.perf_counter()
+            rough = CandidateJudge("speed")(params)
+            t_coarse += time.perf_counter() - start
+        finally:
+            run.robot_for = loaded
+        assert rough.evaluation is not None
+        report = rough.evaluation.robustness
+        walked_fine = [v["walked"] for v in fine]
+        walked_rough = (
+            [] if report is None else [v.walked for v in report.verdicts] + [False] * report.skipped
+        )
+        total += 1
+        same += sorted(walked_fine) == sorted(walked_rough)
+        print(
+            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: 2 ms walked "
+            f"{sum(walked_fine)}/9, 4 ms walked {sum(walked_rough)}/9 ({rough.reason})"
+        )
+    print(f"4 ms step: same walked count on {same} of {total} gaits; time ratio {t_fine / t_coarse:.2f}×")
+
+
+def main() -> None:
+    jobs = [dataclasses.replace(GaitParams(), **c) for c in CANDIDATES]
+    cores = os.cpu_count() or 1
+    print(f"{len(jobs)} walking candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
+    print(breakdown(jobs[0]))
+    old_rate, old_verdicts = _rate(old_score, jobs, 1)
+    print(f"old search (screen 3 + set 8, forked pool): {old_rate:.1f} evaluations/min")
+    one_rate, _ = _rate(new_score, jobs, 1)
+    print(f"optimiser, 1 worker process:               {one_rate:.1f} evaluations/min")
+    new_rate, new_verdicts = _rate(new_score, jobs, cores)
+    print(f"optimiser, {cores} worker processes:              {new_rate:.1f} evaluations/min")
+    print(f"ratio {new_rate / old_rate:.2f}× (target ≥ 3×); load {os.getloadavg()[0]:.1f}")
+    # The old way's verdicts are nominal + the 8 perturbed runs (the screen's corners run twice).
+    identical = json.dumps(old_verdicts, sort_keys=True) == json.dumps(new_verdicts, sort_keys=True)
+    print(f"verdicts of both ways bit-identical: {identical}")
+    if "--dt4" in sys.argv[1:]:
+        dt4_check(jobs)
+
+
+if __name__ == "__main__":
+    main()
