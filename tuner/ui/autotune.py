@@ -89,7 +89,7 @@ class AutoTunePanel:
                     uplot.Series(
                         label="objective",
                         stroke="rgba(52,120,246,0.9)",
-                        points=uplot.Points(show=True),
+                        points=uplot.Series_Points(show=True, size=6),
                         width=0,
                     ),
                     uplot.Series(label="best so far", stroke="rgba(0,150,60,0.9)", width=2),
