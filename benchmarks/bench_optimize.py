@@ -27,6 +27,7 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import resource
 import sys
 import time
 
@@ -42,10 +43,11 @@ from tuner.sim.robustness import perturbation_set
 CANDIDATES = (
     {},
     {"stride_length": 0.11, "step_period": 0.85},
-    {"stride_length": 0.105, "step_period": 0.8},
     {"stride_length": 0.12, "step_period": 0.9},
+    {"stride_length": 0.105, "step_period": 0.8},
 )
-"""Walking candidates (9 of 9 on the default 20-step walk): every evaluation runs the whole set."""
+"""Candidates on the default 20-step walk; the first three walk 9 of 9 (every evaluation runs the whole
+set), the last walks the nominal run and fails the first perturbed one (each way stops as it did)."""
 
 
 def old_score(params: GaitParams) -> list[dict]:
@@ -73,14 +75,25 @@ def new_score(params: GaitParams) -> list[dict]:
     return [v.to_dict() for _, v in ranked]
 
 
-def _rate(fn, jobs: list[GaitParams], processes: int) -> tuple[float, list]:
-    start = time.perf_counter()
+def _cpu() -> float:
+    """CPU seconds of this process and of every child it has waited for (pool workers included)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _rate(fn, jobs: list[GaitParams], processes: int) -> tuple[float, float, list]:
+    """(evaluations per wall minute, CPU seconds per evaluation, the verdicts of each job)."""
+    start, cpu = time.perf_counter(), _cpu()
     if processes == 1:
         out = [fn(p) for p in jobs]
     else:
         with multiprocessing.get_context("fork").Pool(processes) as pool:
             out = pool.map(fn, jobs, chunksize=1)
-    return 60.0 * len(jobs) / (time.perf_counter() - start), out
+    return 60.0 * len(jobs) / (time.perf_counter() - start), (_cpu() - cpu) / len(jobs), out
+
+
+def _line(what: str, rate: float, cpu: float) -> None:
+    print(f"{what:<44} {rate:5.1f} evaluations/min, {cpu:.1f} CPU s each")
 
 
 def breakdown(params: GaitParams) -> str:
@@ -143,16 +156,25 @@ def main() -> None:
     cores = os.cpu_count() or 1
     print(f"{len(jobs)} walking candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
     print(breakdown(jobs[0]))
-    old_rate, old_verdicts = _rate(old_score, jobs, 1)
-    print(f"old search (screen 3 + set 8, forked pool): {old_rate:.1f} evaluations/min")
-    one_rate, _ = _rate(new_score, jobs, 1)
-    print(f"optimiser, 1 worker process:               {one_rate:.1f} evaluations/min")
-    new_rate, new_verdicts = _rate(new_score, jobs, cores)
-    print(f"optimiser, {cores} worker processes:              {new_rate:.1f} evaluations/min")
-    print(f"ratio {new_rate / old_rate:.2f}× (target ≥ 3×); load {os.getloadavg()[0]:.1f}")
-    # The old way's verdicts are nominal + the 8 perturbed runs (the screen's corners run twice).
-    identical = json.dumps(old_verdicts, sort_keys=True) == json.dumps(new_verdicts, sort_keys=True)
-    print(f"verdicts of both ways bit-identical: {identical}")
+    old_rate, old_cpu, old_verdicts = _rate(old_score, jobs, 1)
+    _line("old search (screen 3 + set 8, forked pool)", old_rate, old_cpu)
+    one_rate, one_cpu, _ = _rate(new_score, jobs, 1)
+    _line("optimiser, 1 worker process", one_rate, one_cpu)
+    new_rate, new_cpu, new_verdicts = _rate(new_score, jobs, cores)
+    _line(f"optimiser, {cores} worker processes", new_rate, new_cpu)
+    print(
+        f"ratio {new_rate / old_rate:.2f}× wall (target ≥ 3×), {old_cpu / new_cpu:.2f}× CPU per evaluation; "
+        f"load {os.getloadavg()[0]:.1f}"
+    )
+    # The old way judged nominal + the 8 perturbed runs (its screen's two corners ran twice); the new
+    # one stops at the first failure: compare every run both made.
+    for params, old, new in zip(jobs, old_verdicts, new_verdicts, strict=True):
+        both = min(len(old), len(new))
+        same = json.dumps(old[:both], sort_keys=True) == json.dumps(new[:both], sort_keys=True)
+        print(
+            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: old judged {len(old)} runs, new "
+            f"{len(new)}; the {both} both ran are {'bit-identical' if same else 'DIFFERENT'}"
+        )
     if "--dt4" in sys.argv[1:]:
         dt4_check(jobs)
 
