@@ -22,7 +22,8 @@ pytestmark = [pytest.mark.browser, pytest.mark.slow]
 @pytest.fixture
 def tuner(tmp_path):
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    app = ui_app.TunerApp(server, tmp_path, None, initial_params=dataclasses.replace(GaitParams(), num_steps=3))
+    short = dataclasses.replace(GaitParams(), num_steps=3)
+    app = ui_app.TunerApp(server, tmp_path, None, initial_params=short)
     assert app.wait_idle(120)
     yield app
     app.close()
@@ -37,7 +38,9 @@ def test_a_background_study_shows_best_so_far_and_loads_it_into_the_sliders(chro
     tuner.autotune.trials.value = 3
     tuner.autotune.span.value = 10
     with sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=chromium_executable, args=["--no-sandbox", "--disable-gpu"])
+        browser = p.chromium.launch(
+            executable_path=chromium_executable, args=["--no-sandbox", "--disable-gpu"]
+        )
         page = browser.new_page(viewport={"width": 1600, "height": 1400})
         page.goto(f"http://127.0.0.1:{tuner.server.get_port()}/")
         page.wait_for_selector("[role=slider]", timeout=30000)
