@@ -26,8 +26,8 @@ browser:
 	fi
 
 lint: $(STAMP)
-	$(BIN)/ruff check tuner tests benchmarks tools
-	$(BIN)/ruff format --check tuner tests benchmarks tools
+	$(BIN)/ruff check tuner tests benchmarks
+	$(BIN)/ruff format --check tuner tests benchmarks
 	$(BIN)/mypy
 
 test: $(STAMP) browser lint

@@ -10,6 +10,7 @@ import time
 import optuna
 import pytest
 
+from tuner.cli import main
 from tuner.gait import Gait, GaitParams
 from tuner.optimize import (
     CandidateJudge,
@@ -49,12 +50,14 @@ def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
         ("", "no parameters"),
     ],
 )
-def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, text, message):
+def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, capsys, text, message):
     space = tmp_path / "space.toml"
     space.write_text(text)
-    run = _cli("optimize", "--space", str(space), "--trials", "1", "--storage", str(tmp_path / "s.db"))
-    assert run.returncode == 2
-    assert run.stderr.count("\n") == 1 and message in run.stderr, run.stderr
+    assert (
+        main(["optimize", "--space", str(space), "--trials", "1", "--storage", str(tmp_path / "s.db")]) == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "s.db").exists()
 
 

@@ -1,7 +1,7 @@
 """The one way a candidate is judged: ``GaitParams`` (or a saved ``Gait``) → Gait → Verdict (+ robustness).
 
-The CLI (``simulate``), the browser tuner, the default-gait search (``tools/search_default_gait.py``)
-and the optimiser all evaluate candidates here, so a gait judged in one place is judged the same in
+The CLI (``simulate``), the browser tuner, the optimiser (``tuner.optimize``) and the stability map
+all evaluate candidates here, so a gait judged in one place is judged the same in
 every other (DESIGN.md §5). An evaluation has two stages, because the browser shows the first while
 the second runs:
 

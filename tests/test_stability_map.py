@@ -1,0 +1,96 @@
+"""``gait-tuner map``: a real sweep over the perturbation set drawn as a PNG; bad axes are one line."""
+
+import io
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import viser
+from PIL import Image
+
+from tuner.cli import main
+from tuner.gait import GaitParams
+from tuner.stability_map import Cell, StabilityMap, axis_values, judge_cell, render_png
+from tuner.ui.stability import StabilityPanel
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "tuner.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", ".")},
+    )
+
+
+def test_axes_default_to_the_current_value_plus_minus_30_percent_within_the_field_range():
+    assert axis_values("stride_length", GaitParams(), 3) == pytest.approx((0.063, 0.09, 0.117))
+    assert axis_values("body_pitch", GaitParams(), 2, (0.0, 0.1)) == (0.0, 0.1)
+    assert axis_values("num_steps", GaitParams(), 3, (2, 3)) == (2.0, 3.0)  # an int axis has no repeats
+    for bad in (("timing", 3, None), ("stride_length", 1, None), ("stride_length", 3, (0.1, 0.05))):
+        with pytest.raises(ValueError, match="not allowed"):
+            axis_values(bad[0], GaitParams(), bad[1], bad[2])
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (("--x", "timing"), "a numeric GaitParams field"),
+        (("--x", "step_period"), "a field other than x"),
+        (("--nx", "1"), "2..25 cells per axis"),
+        (("--x-range", "0.1"), "give LOW,HIGH"),
+    ],
+)
+def test_bad_axes_are_one_line_and_exit_code_2(tmp_path, capsys, args, message):
+    assert main(["map", *args, "-o", str(tmp_path / "m.png")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "m.png").exists()
+
+
+@pytest.mark.slow
+def test_the_cli_sweeps_the_set_per_cell_and_writes_a_png_and_json(tmp_path):
+    out = tmp_path / "map.png"
+    run = _cli(
+        "map", "--num-steps", "3", "--nx", "2", "--ny", "2", "--x-range", "0.06,0.09",
+        "--y-range", "0.9,1.4", "--json", "-o", str(out),
+    )  # fmt: skip
+    assert run.returncode == 0, run.stderr
+    data = json.loads(run.stdout)
+    cells = [c for row in data["cells"] for c in row]
+    assert data["xs"] == [0.06, 0.09] and data["ys"] == [0.9, 1.4] and len(cells) == 4
+    assert all(c["total"] == 9 for c in cells)  # every run of the set, no early stop
+    # The same cell judged here agrees with the sweep's worker process.
+    here = judge_cell(GaitParams(num_steps=3, stride_length=0.09, step_period=0.9))
+    assert (here.walked, here.mode) == (data["cells"][0][1]["walked"], data["cells"][0][1]["mode"])
+    assert {c["mode"] for c in cells} <= {"walked", "too fast", "drags", "short", "fails"} | {
+        f"fell {d}" for d in ("forward", "backward", "left", "right")
+    }
+    image = Image.open(out)
+    assert image.format == "PNG" and image.width > 300 and image.height > 200
+    colours = np.asarray(image.convert("RGB")).reshape(-1, 3)
+    assert len(np.unique(colours // 16, axis=0)) > 10  # a drawn heat map, not a blank canvas
+
+
+@pytest.mark.slow
+def test_the_browser_panel_shows_a_map_and_loads_the_picked_cell():
+    base = GaitParams(num_steps=3)
+    cells = ((Cell(0.06, 0.9, 9, 9, 0.02, "walked"), Cell(0.09, 0.9, 3, 9, 0.03, "fell left")),)
+    m = StabilityMap("stride_length", "step_period", (0.06, 0.09), (0.9,), cells, base)
+    assert Image.open(io.BytesIO(render_png(m))).format == "PNG"
+    loaded = []
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        panel = StabilityPanel(server, lambda: base, loaded.append)
+        panel.show(m)
+        assert panel.image.visible and panel.image.image.shape[2] == 3
+        assert len(panel.cell.options) == 2 and "3/9 fell left" in panel.cell.options[1]
+        panel.cell.value = panel.cell.options[1]
+        panel.load_cell()
+        assert loaded == [GaitParams(num_steps=3, stride_length=0.09, step_period=0.9)]
+    finally:
+        server.stop()
