@@ -614,7 +614,8 @@ def optimize(
     record: Path | None = None,
     progress: bool = False,
 ) -> optuna.Study:
-    """Run the study with ``workers`` processes on its storage (this one when 1) and return it.
+    """Run the study with ``workers`` processes on its storage (this one when 1) and return it
+    (also after Ctrl-C, which ends it).
 
     ``progress`` shows a tqdm bar of the trials finished (by every worker) and the best so far.
     """
@@ -665,6 +666,8 @@ def optimize(
                         p.terminate()
                     p.join()
         show()
+    except KeyboardInterrupt:  # Ctrl-C ends the study (its running trials fail); the best is still saved
+        print("\ninterrupted: the finished trials are kept", file=sys.stderr)
     finally:
         if bar is not None:
             bar.close()
