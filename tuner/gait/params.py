@@ -250,6 +250,6 @@ THESIS_BEST_TRIAL: dict[str, Any] = {
 """Where the defaults differ from the thesis' best trial. On our MuJoCo model that trial walks 0 of
 9 perturbed runs (the swing foot drags; soft servos fall backward), so the defaults are the set that
 walks 9 of 9 with every planned joint speed within 0.9 × the MX-28 no-load speed, the limit of the
-deploy path (found by a seeded search, now ``gait-tuner optimize``): slower steps (T = 0.9 s), a more bent knee (θkf = 50°)
+deploy path (a seeded search, now optimize): slower steps (T = 0.9 s), a more bent knee (θkf = 50°)
 and a lower swing (c_g = 0.022 m) keep the swing knee at ≤ 4.8 rad/s (the thesis trial plans 9.1 rad/s
 at lift-off)."""
