@@ -18,7 +18,10 @@ whether the verdicts of both ways are identical. ``--dt4`` also replays the cand
 physics step (two steps per 8 ms tick instead of four) and reports whether every verdict's
 walked/fell stays the same. The machine is shared: wall times, with the load average printed.
 
-Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--dt4]``
+``--mix N`` also compares both ways on N seeded candidates of ``docs/space.toml`` (what a search
+meets: most fail at the plan checks or in the first runs).
+
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--dt4] [--mix 8]``
 """
 
 from __future__ import annotations
@@ -30,15 +33,16 @@ import os
 import resource
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
 from tuner.darwin import NO_LOAD_SPEED
 from tuner.evaluation import Evaluator
 from tuner.gait import GaitParams, plan
-from tuner.optimize import CandidateJudge
+from tuner.optimize import CandidateJudge, SearchSpace
 from tuner.sim import run
-from tuner.sim.robustness import perturbation_set
+from tuner.sim.robustness import PoolRunner, perturbation_set
 
 CANDIDATES = (
     {},
@@ -50,29 +54,54 @@ CANDIDATES = (
 set), the last walks the nominal run and fails the first perturbed one (each way stops as it did)."""
 
 
-def old_score(params: GaitParams) -> list[dict]:
-    """The old search's ``score()`` on a candidate that passes its screen: the verdicts it judged on."""
+Verdicts = dict[str, str]
+"""The runs a way judged: variant name -> the verdict as JSON (compared between the ways)."""
+
+
+def old_score(params: GaitParams) -> Verdicts:
+    """The old search's ``score()`` (tools/search_default_gait.py before optimize replaced it)."""
     variants = perturbation_set()
-    screening = Evaluator(perturbation_set=lambda _base: (variants[0], variants[1], variants[-1]))
-    full = Evaluator()
+    screen = (variants[0], variants[1], variants[-1])
     gait = plan(params)
+    if not gait.buildable:
+        return {}
     speeds = np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
-    assert gait.buildable and speeds.max() <= 0.9 * NO_LOAD_SPEED
-    screened = screening.evaluate(gait, robust=True)
+    if speeds.max() > 0.9 * NO_LOAD_SPEED:
+        return {}
+    screened = Evaluator(perturbation_set=lambda _base: screen).evaluate(gait, robust=True)
     assert screened.robustness is not None and screened.verdict is not None
-    if screened.robustness.walked < 3:
-        return [v.to_dict() for v in screened.robustness.verdicts]
-    report = full.robustness(gait, screened.verdict)
-    return [v.to_dict() for v in report.verdicts]
+    report = screened.robustness
+    if report.walked == len(screen):
+        report = Evaluator().robustness(gait, screened.verdict)
+    return {
+        var.name: json.dumps(ver.to_dict(), sort_keys=True)
+        for var, ver in zip(report.variants, report.verdicts, strict=True)
+    }
 
 
-def new_score(params: GaitParams) -> list[dict]:
-    outcome = CandidateJudge("speed")(params)
-    assert outcome.evaluation is not None and outcome.evaluation.robustness is not None
-    report = outcome.evaluation.robustness
-    order = {v.name: i for i, v in enumerate(perturbation_set())}
-    ranked = sorted(zip(report.variants, report.verdicts, strict=True), key=lambda vv: order[vv[0].name])
-    return [v.to_dict() for _, v in ranked]
+def new_score(params: GaitParams) -> Verdicts:
+    """The optimiser's evaluation of a candidate."""
+    e = CandidateJudge("speed")(params).evaluation
+    if e is None or e.verdict is None:
+        return {}
+    if e.robustness is None:
+        return {"nominal": json.dumps(e.verdict.to_dict(), sort_keys=True)}
+    return {
+        var.name: json.dumps(ver.to_dict(), sort_keys=True)
+        for var, ver in zip(e.robustness.variants, e.robustness.verdicts, strict=True)
+    }
+
+
+def mix(n: int) -> list[GaitParams]:
+    """``n`` seeded candidates drawn uniformly from docs/space.toml: what a search evaluates."""
+    space = SearchSpace.load(Path(__file__).resolve().parents[1] / "docs" / "space.toml")
+    rng = np.random.default_rng(0)
+    return [
+        dataclasses.replace(
+            GaitParams(), **{name: float(rng.uniform(lo, hi)) for name, lo, hi in space.ranges}
+        )
+        for _ in range(n)
+    ]
 
 
 def _cpu() -> float:
@@ -115,7 +144,7 @@ def breakdown(params: GaitParams) -> str:
 
 
 def dt4_check(jobs: list[GaitParams]) -> None:
-    """Every candidate's verdicts over the set at the 2 ms and at a 4 ms physics step."""
+    """Every candidate's walked/fell on each run of the whole set at the 2 ms and at a 4 ms step."""
     loaded = run.robot_for
 
     def coarse(variant):
@@ -124,37 +153,46 @@ def dt4_check(jobs: list[GaitParams]) -> None:
         model.opt.timestep = 0.004
         return dataclasses.replace(robot, model=model)
 
-    same, total, t_fine, t_coarse = 0, 0, 0.0, 0.0
+    evaluator = Evaluator(runner=PoolRunner(1))
+    same, seconds = 0, [0.0, 0.0]
     for params in jobs:
-        start = time.perf_counter()
-        fine = new_score(params)
-        t_fine += time.perf_counter() - start
-        run.robot_for = coarse  # simulate() looks robot_for up at call time
-        try:
-            start = time.perf_counter()
-            rough = CandidateJudge("speed")(params)
-            t_coarse += time.perf_counter() - start
-        finally:
-            run.robot_for = loaded
-        assert rough.evaluation is not None
-        report = rough.evaluation.robustness
-        walked_fine = [v["walked"] for v in fine]
-        walked_rough = (
-            [] if report is None else [v.walked for v in report.verdicts] + [False] * report.skipped
-        )
-        total += 1
-        same += sorted(walked_fine) == sorted(walked_rough)
+        walked = []
+        for k, robot_for in enumerate((loaded, coarse)):
+            run.robot_for = robot_for  # simulate() looks robot_for up at call time
+            try:
+                start = time.perf_counter()
+                report = evaluator.evaluate(params, robust=True).robustness
+                seconds[k] += time.perf_counter() - start
+            finally:
+                run.robot_for = loaded
+            assert report is not None
+            walked.append([v.walked for v in report.verdicts])
+        same += walked[0] == walked[1]
         print(
-            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: 2 ms walked "
-            f"{sum(walked_fine)}/9, 4 ms walked {sum(walked_rough)}/9 ({rough.reason})"
+            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: 2 ms walked {sum(walked[0])}/9, "
+            f"4 ms walked {sum(walked[1])}/9, {'same' if walked[0] == walked[1] else 'DIFFERENT'} runs"
         )
-    print(f"4 ms step: same walked count on {same} of {total} gaits; time ratio {t_fine / t_coarse:.2f}×")
+    print(
+        f"4 ms step: every run's verdict the same on {same} of {len(jobs)} gaits; "
+        f"{seconds[0] / seconds[1]:.2f}× faster"
+    )
+
+
+def _compare(jobs: list[GaitParams], old: list[Verdicts], new: list[Verdicts]) -> None:
+    """Per candidate: how many runs each way judged, and whether the runs both made agree bit for bit."""
+    for params, a, b in zip(jobs, old, new, strict=True):
+        both = sorted(a.keys() & b.keys())
+        same = all(a[k] == b[k] for k in both)
+        print(
+            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: old judged {len(a)} runs, new "
+            f"{len(b)}; the {len(both)} both ran are {'bit-identical' if same else 'DIFFERENT'}"
+        )
 
 
 def main() -> None:
     jobs = [dataclasses.replace(GaitParams(), **c) for c in CANDIDATES]
     cores = os.cpu_count() or 1
-    print(f"{len(jobs)} walking candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
+    print(f"{len(jobs)} candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
     print(breakdown(jobs[0]))
     old_rate, old_cpu, old_verdicts = _rate(old_score, jobs, 1)
     _line("old search (screen 3 + set 8, forked pool)", old_rate, old_cpu)
@@ -166,15 +204,17 @@ def main() -> None:
         f"ratio {new_rate / old_rate:.2f}× wall (target ≥ 3×), {old_cpu / new_cpu:.2f}× CPU per evaluation; "
         f"load {os.getloadavg()[0]:.1f}"
     )
-    # The old way judged nominal + the 8 perturbed runs (its screen's two corners ran twice); the new
-    # one stops at the first failure: compare every run both made.
-    for params, old, new in zip(jobs, old_verdicts, new_verdicts, strict=True):
-        both = min(len(old), len(new))
-        same = json.dumps(old[:both], sort_keys=True) == json.dumps(new[:both], sort_keys=True)
-        print(
-            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: old judged {len(old)} runs, new "
-            f"{len(new)}; the {both} both ran are {'bit-identical' if same else 'DIFFERENT'}"
-        )
+    _compare(jobs, old_verdicts, new_verdicts)
+    n_mix = int(sys.argv[sys.argv.index("--mix") + 1]) if "--mix" in sys.argv else 0
+    if n_mix:
+        print(f"search mix: {n_mix} seeded candidates from docs/space.toml (most fail early)")
+        searched = mix(n_mix)
+        old_rate, old_cpu, old_verdicts = _rate(old_score, searched, 1)
+        _line("old search", old_rate, old_cpu)
+        new_rate, new_cpu, new_verdicts = _rate(new_score, searched, cores)
+        _line(f"optimiser, {cores} worker processes", new_rate, new_cpu)
+        print(f"ratio {new_rate / old_rate:.2f}× wall, {old_cpu / new_cpu:.2f}× CPU per evaluation")
+        _compare(searched, old_verdicts, new_verdicts)
     if "--dt4" in sys.argv[1:]:
         dt4_check(jobs)
 
