@@ -63,6 +63,8 @@ class AutoTunePanel:
         self._proc: multiprocessing.process.BaseProcess | None = None
         self._poller: threading.Thread | None = None
         self.spec: StudySpec | None = None
+        self._storage: Any = None
+        self._storage_of: StudySpec | None = None
         self.best: GaitParams | None = None
         self._started = 0.0
         gui = server.gui
@@ -172,7 +174,9 @@ class AutoTunePanel:
         spec = self.spec
         if spec is None:
             return {}
-        study = optuna.load_study(study_name=spec.study_name, storage=open_storage(spec.storage))
+        if self._storage is None or self._storage_of is not spec:  # one engine per study, not per poll
+            self._storage, self._storage_of = open_storage(spec.storage), spec
+        study = optuna.load_study(study_name=spec.study_name, storage=self._storage)
         trials = study.get_trials(deepcopy=False)
         finished = [t for t in trials if t.state.is_finished()]
         minutes = max((time.monotonic() - self._started) / 60.0, 1e-9)
