@@ -82,6 +82,7 @@ def test_the_browser_panel_shows_a_map_and_loads_the_picked_cell():
     cells = ((Cell(0.06, 0.9, 9, 9, 0.02, "walked"), Cell(0.09, 0.9, 3, 9, 0.03, "fell left")),)
     m = StabilityMap("stride_length", "step_period", (0.06, 0.09), (0.9,), cells, base)
     assert Image.open(io.BytesIO(render_png(m))).format == "PNG"
+    assert StabilityMap.from_dict(m.to_dict()) == m  # a saved --json map redraws
     loaded = []
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     try:

@@ -79,6 +79,19 @@ class StabilityMap:
         """The parameters of cell (i, j): what "load this cell" loads."""
         return _at(self.base, self.x, self.xs[i], self.y, self.ys[j])
 
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> StabilityMap:
+        """The inverse of :meth:`to_dict` (redraw a map saved with ``gait-tuner map --json``)."""
+        cells = tuple(tuple(Cell(**c) for c in row) for row in data["cells"])
+        return cls(
+            data["x"],
+            data["y"],
+            tuple(data["xs"]),
+            tuple(data["ys"]),
+            cells,
+            GaitParams.from_dict(data["base"]),
+        )
+
     def to_dict(self) -> dict[str, Any]:
         return {
             "x": self.x,
@@ -210,6 +223,7 @@ def render_png(m: StabilityMap) -> bytes:
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
+    from matplotlib.patches import Rectangle
 
     share = np.array([[c.walked / c.total if c.total else 0.0 for c in row] for row in m.cells])
     xlabel, fx = _axis_label(m.x)
@@ -223,10 +237,18 @@ def render_png(m: StabilityMap) -> bytes:
     ax.set_yticks(range(len(m.ys)), [f"{v * fy:.3g}" for v in m.ys])
     ax.set_xlabel(xlabel)
     ax.set_ylabel(ylabel)
+    for j, row in enumerate(m.cells):  # walks the whole set but the deploy path would refuse it
+        for i, cell in enumerate(row):
+            if cell.mode == "too fast":
+                ax.add_patch(Rectangle((i - 0.5, j - 0.5), 1, 1, fill=False, hatch="//", linewidth=0))
     cx = np.interp(getattr(m.base, m.x), m.xs, range(len(m.xs)))
     cy = np.interp(getattr(m.base, m.y), m.ys, range(len(m.ys)))
-    ax.plot([cx], [cy], marker="*", markersize=14, color="black", markerfacecolor="none", linestyle="")
-    ax.set_title(f"walked k of N over the perturbation set ({m.x} × {m.y}; ☆ = current)", fontsize=9)
+    ax.add_patch(Rectangle((cx - 0.5, cy - 0.5), 1, 1, fill=False, edgecolor="black", linewidth=2.5))
+    ax.set_title(
+        f"walked k of N over the perturbation set ({m.x} × {m.y}; outlined: current, hatched: too fast"
+        " to deploy)",
+        fontsize=9,
+    )
     fig.colorbar(image, ax=ax, label="share of the set walked")
     fig.tight_layout()
     out = io.BytesIO()
