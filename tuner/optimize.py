@@ -622,7 +622,7 @@ def optimize(
     if workers < 1:
         raise ParameterError("workers", workers, "an int >= 1")
     if n_trials is None and timeout is None:
-        raise ParameterError("trials", None, "a number of trials or a timeout (or both)")
+        raise ParameterError("trials", None, "give --trials N, --timeout SECONDS, or both")
     study = create_study(spec)
     before = len(study.trials)
     bar = None
