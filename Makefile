@@ -33,8 +33,8 @@ browser:
 	fi
 
 lint: $(VENV)/.installed-test
-	$(BIN)/ruff check tuner tests benchmarks tools
-	$(BIN)/ruff format --check tuner tests benchmarks tools
+	$(BIN)/ruff check tuner tests benchmarks
+	$(BIN)/ruff format --check tuner tests benchmarks
 	$(BIN)/mypy
 
 test: $(VENV)/.installed-test browser lint

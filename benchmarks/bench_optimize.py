@@ -1,0 +1,223 @@
+"""Evaluations per minute of the optimiser against the old default-gait search (issue 11 item 4).
+
+One evaluation = a candidate that walks judged to the end: plan, the plan checks, the nominal run and
+the whole perturbation set (the expensive case; a candidate that fails stops earlier in both). Both
+ways are measured in one run on the same walking candidates:
+
+* **old** — ``tools/search_default_gait.py``'s ``score()`` as it was before ``optimize`` replaced it
+  (git history): plan, the joint-speed check, a 3-variant screen (nominal + two corners) through an
+  ``Evaluator`` with the default forked :class:`~tuner.sim.robustness.PoolRunner` (every core), then
+  the 8 perturbed runs again through a second ``Evaluator`` — 11 runs per walking candidate, one
+  candidate at a time;
+* **new** — :class:`tuner.optimize.CandidateJudge` (the optimiser's evaluation: the planned inverse
+  dynamics once, 9 runs serially in the process, hardest first, stopping at the first failure) in as
+  many study worker processes as there are cores, which is how ``optimize --workers N`` runs.
+
+It prints the rate of each, their ratio (target ≥ 3×), where one evaluation's time goes, and
+whether the verdicts of both ways are identical. ``--dt4`` also replays the candidates with a 4 ms
+physics step (two steps per 8 ms tick instead of four) and reports whether every verdict's
+walked/fell stays the same. The machine is shared: wall times, with the load average printed.
+
+``--mix N`` also compares both ways on N seeded candidates of ``docs/space.toml`` (what a search
+meets: most fail at the plan checks or in the first runs).
+
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--dt4] [--mix 8]``
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tuner.darwin import NO_LOAD_SPEED
+from tuner.evaluation import Evaluator
+from tuner.gait import GaitParams, plan
+from tuner.optimize import CandidateJudge, SearchSpace
+from tuner.sim import run
+from tuner.sim.robustness import PoolRunner, perturbation_set
+
+CANDIDATES = (
+    {},
+    {"stride_length": 0.11, "step_period": 0.85},
+    {"stride_length": 0.12, "step_period": 0.9},
+    {"stride_length": 0.105, "step_period": 0.8},
+)
+"""Candidates on the default 20-step walk; the first three walk 9 of 9 (every evaluation runs the whole
+set), the last walks the nominal run and fails the first perturbed one (each way stops as it did)."""
+
+
+Verdicts = dict[str, str]
+"""The runs a way judged: variant name -> the verdict as JSON (compared between the ways)."""
+
+
+def old_score(params: GaitParams) -> Verdicts:
+    """The old search's ``score()`` (tools/search_default_gait.py before optimize replaced it)."""
+    variants = perturbation_set()
+    screen = (variants[0], variants[1], variants[-1])
+    gait = plan(params)
+    if not gait.buildable:
+        return {}
+    speeds = np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
+    if speeds.max() > 0.9 * NO_LOAD_SPEED:
+        return {}
+    screened = Evaluator(perturbation_set=lambda _base: screen).evaluate(gait, robust=True)
+    assert screened.robustness is not None and screened.verdict is not None
+    report = screened.robustness
+    if report.walked == len(screen):
+        report = Evaluator().robustness(gait, screened.verdict)
+    return {
+        var.name: json.dumps(ver.to_dict(), sort_keys=True)
+        for var, ver in zip(report.variants, report.verdicts, strict=True)
+    }
+
+
+def new_score(params: GaitParams) -> Verdicts:
+    """The optimiser's evaluation of a candidate."""
+    e = CandidateJudge("speed")(params).evaluation
+    if e is None or e.verdict is None:
+        return {}
+    if e.robustness is None:
+        return {"nominal": json.dumps(e.verdict.to_dict(), sort_keys=True)}
+    return {
+        var.name: json.dumps(ver.to_dict(), sort_keys=True)
+        for var, ver in zip(e.robustness.variants, e.robustness.verdicts, strict=True)
+    }
+
+
+def mix(n: int) -> list[GaitParams]:
+    """``n`` seeded candidates drawn uniformly from docs/space.toml: what a search evaluates."""
+    space = SearchSpace.load(Path(__file__).resolve().parents[1] / "docs" / "space.toml")
+    rng = np.random.default_rng(0)
+    return [
+        dataclasses.replace(
+            GaitParams(), **{name: float(rng.uniform(lo, hi)) for name, lo, hi in space.ranges}
+        )
+        for _ in range(n)
+    ]
+
+
+def _cpu() -> float:
+    """CPU seconds of this process and of every child it has waited for (pool workers included)."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _rate(fn, jobs: list[GaitParams], processes: int) -> tuple[float, float, list]:
+    """(evaluations per wall minute, CPU seconds per evaluation, the verdicts of each job)."""
+    start, cpu = time.perf_counter(), _cpu()
+    if processes == 1:
+        out = [fn(p) for p in jobs]
+    else:
+        with multiprocessing.get_context("fork").Pool(processes) as pool:
+            out = pool.map(fn, jobs, chunksize=1)
+    return 60.0 * len(jobs) / (time.perf_counter() - start), (_cpu() - cpu) / len(jobs), out
+
+
+def _line(what: str, rate: float, cpu: float) -> None:
+    print(f"{what:<44} {rate:5.1f} evaluations/min, {cpu:.1f} CPU s each")
+
+
+def breakdown(params: GaitParams) -> str:
+    """Where one new evaluation's time goes: planning, inverse dynamics, nominal run, the set."""
+    t0 = time.perf_counter()
+    gait = plan(params)
+    t1 = time.perf_counter()
+    run.planned_torque(gait)
+    t2 = time.perf_counter()
+    outcome = CandidateJudge("speed")(params)
+    t3 = time.perf_counter()
+    e = outcome.evaluation
+    assert e is not None
+    return (
+        f"one evaluation {t3 - t2:.2f} s wall (+ plan {t1 - t0:.2f} s, inverse dynamics {t2 - t1:.2f} s"
+        f" measured apart): plan {e.plan_seconds:.2f} s, nominal run {e.sim_seconds:.2f} s, "
+        f"8 perturbed runs {e.robust_seconds:.2f} s"
+    )
+
+
+def dt4_check(jobs: list[GaitParams]) -> None:
+    """Every candidate's walked/fell on each run of the whole set at the 2 ms and at a 4 ms step."""
+    loaded = run.robot_for
+
+    def coarse(variant):
+        robot = loaded(variant)
+        model = robot.model.__copy__()
+        model.opt.timestep = 0.004
+        return dataclasses.replace(robot, model=model)
+
+    evaluator = Evaluator(runner=PoolRunner(1))
+    same, seconds = 0, [0.0, 0.0]
+    for params in jobs:
+        walked = []
+        for k, robot_for in enumerate((loaded, coarse)):
+            run.robot_for = robot_for  # simulate() looks robot_for up at call time
+            try:
+                start = time.perf_counter()
+                report = evaluator.evaluate(params, robust=True).robustness
+                seconds[k] += time.perf_counter() - start
+            finally:
+                run.robot_for = loaded
+            assert report is not None
+            walked.append([v.walked for v in report.verdicts])
+        same += walked[0] == walked[1]
+        print(
+            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: 2 ms walked {sum(walked[0])}/9, "
+            f"4 ms walked {sum(walked[1])}/9, {'same' if walked[0] == walked[1] else 'DIFFERENT'} runs"
+        )
+    print(
+        f"4 ms step: every run's verdict the same on {same} of {len(jobs)} gaits; "
+        f"{seconds[0] / seconds[1]:.2f}× faster"
+    )
+
+
+def _compare(jobs: list[GaitParams], old: list[Verdicts], new: list[Verdicts]) -> None:
+    """Per candidate: how many runs each way judged, and whether the runs both made agree bit for bit."""
+    for params, a, b in zip(jobs, old, new, strict=True):
+        both = sorted(a.keys() & b.keys())
+        same = all(a[k] == b[k] for k in both)
+        print(
+            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: old judged {len(a)} runs, new "
+            f"{len(b)}; the {len(both)} both ran are {'bit-identical' if same else 'DIFFERENT'}"
+        )
+
+
+def main() -> None:
+    jobs = [dataclasses.replace(GaitParams(), **c) for c in CANDIDATES]
+    cores = os.cpu_count() or 1
+    print(f"{len(jobs)} candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
+    print(breakdown(jobs[0]))
+    old_rate, old_cpu, old_verdicts = _rate(old_score, jobs, 1)
+    _line("old search (screen 3 + set 8, forked pool)", old_rate, old_cpu)
+    one_rate, one_cpu, _ = _rate(new_score, jobs, 1)
+    _line("optimiser, 1 worker process", one_rate, one_cpu)
+    new_rate, new_cpu, new_verdicts = _rate(new_score, jobs, cores)
+    _line(f"optimiser, {cores} worker processes", new_rate, new_cpu)
+    print(
+        f"ratio {new_rate / old_rate:.2f}× wall (target ≥ 3×), {old_cpu / new_cpu:.2f}× CPU per evaluation; "
+        f"load {os.getloadavg()[0]:.1f}"
+    )
+    _compare(jobs, old_verdicts, new_verdicts)
+    n_mix = int(sys.argv[sys.argv.index("--mix") + 1]) if "--mix" in sys.argv else 0
+    if n_mix:
+        print(f"search mix: {n_mix} seeded candidates from docs/space.toml (most fail early)")
+        searched = mix(n_mix)
+        old_rate, old_cpu, old_verdicts = _rate(old_score, searched, 1)
+        _line("old search", old_rate, old_cpu)
+        new_rate, new_cpu, new_verdicts = _rate(new_score, searched, cores)
+        _line(f"optimiser, {cores} worker processes", new_rate, new_cpu)
+        print(f"ratio {new_rate / old_rate:.2f}× wall, {old_cpu / new_cpu:.2f}× CPU per evaluation")
+        _compare(searched, old_verdicts, new_verdicts)
+    if "--dt4" in sys.argv[1:]:
+        dt4_check(jobs)
+
+
+if __name__ == "__main__":
+    main()
