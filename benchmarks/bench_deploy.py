@@ -119,7 +119,7 @@ def main() -> int:
         robot = connect(port, config)
         try:
             goal = angle_to_ticks(walking_like_gait(0.1).q[0])
-            gains = [(0, 0, config.p_gain(i)) for i in SERVO_IDS]
+            gains = [config.gains(i) for i in SERVO_IDS]
             n = 2000
             cpu0, wall0 = time.thread_time(), time.perf_counter()
             for _ in range(n):

@@ -21,6 +21,7 @@ from tuner import gaitfile
 from tuner.cli import DEPLOY_COMPLETED, DEPLOY_LOG_LOST, DEPLOY_MOVED, DEPLOY_NOT_MOVED, main
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.errors import FileFormatError
+from tuner.profile import RobotProfile
 from tuner.robot.checks import DeployConfig, DeployRefused, GaitFrames, check_gait, ramp
 from tuner.robot.connect import connect, list_ports
 from tuner.robot.devices import MX28, word, word_bytes
@@ -118,6 +119,28 @@ def test_streamed_goals_are_the_gait_in_ticks_plus_offsets(emulator: Emulator) -
         r"streaming thread: (SCHED_RR priority 31|real-time .*); memory (locked|not locked .*)",
         log.events[0][1],
     )
+
+
+def test_deploy_writes_exactly_the_profiles_gains(emulator: Emulator) -> None:
+    """Issue 9: the gains come from the robot profile, the only copy (no 32 / 8 in deploy)."""
+    profile = RobotProfile.default()
+    for servo_id in range(1, 21):  # every servo its own D, I, P, none of them the shipped ones
+        profile = profile.with_gains(servo_id, p=40 + servo_id, i=servo_id % 3, d=2 * servo_id)
+    config = replace(FAST, profile=profile)
+    robot = connect(emulator.port, config)
+    try:
+        deployment = Deployment(robot, synthetic_gait(0.2), config=config)
+        deployment.start()
+        assert deployment.wait(20.0)
+    finally:
+        robot.close()
+    assert deployment.log.outcome == "completed", deployment.log.reason
+    for i, servo in emulator.servos.items():
+        d, ig, p = profile.gains(i)
+        assert (servo.table[MX28.D_GAIN], servo.table[MX28.I_GAIN], servo.table[MX28.P_GAIN]) == (d, ig, p)
+    assert any("P 41 I 1 D 2 on ID 1" in text for _, text in deployment.log.events)
+    packet = sync_write_packet(np.full(20, 2048), config)
+    assert packet[7:14] == bytes((1, 2, 1, 41, 0, 0x00, 0x08))  # ID 1: D, I, P, 0, goal 2048
 
 
 def test_real_planned_gait_is_checked_and_deployed(emulator: Emulator) -> None:
@@ -502,6 +525,7 @@ def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) 
         gyro=log.gyro[:0],
         voltage=log.voltage[:0],
         present_ticks=log.present_ticks[:0],
+        present_load=log.present_load[:0],
         events=(),
     )
     empty.save(path)

@@ -23,7 +23,7 @@ numpy and tuner.darwin only; the gait file is read by :mod:`tuner.gaitfile`.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -41,9 +41,7 @@ from tuner.darwin import (
     angle_to_ticks,
 )
 from tuner.errors import TunerError
-
-ARM_IDS = frozenset(range(1, 7))
-HEAD_IDS = frozenset((19, 20))
+from tuner.profile import Gains, RobotProfile
 
 
 class DeployRefused(TunerError):
@@ -62,12 +60,8 @@ class DeployConfig:
     """Shortest ramp from the present pose to the first frame; s."""
     ramp_speed_fraction: float = 0.25
     """Peak joint speed of the ramp, as a fraction of the no-load speed; 1."""
-    leg_p_gain: int = 32
-    """P gain of IDs 7..18 (framework Walking P_GAIN); MX-28 units (Kp = P/8)."""
-    arm_p_gain: int = 8
-    """P gain of IDs 1..6 (the framework's soft arms); MX-28 units."""
-    head_p_gain: int = 32
-    """P gain of IDs 19, 20; MX-28 units."""
+    profile: RobotProfile = field(default_factory=RobotProfile.default)
+    """The robot: deploy writes its gains (:meth:`gains`), the only copy of them (``--robot``)."""
     min_voltage: float = 10.0
     """Stop below this supply while streaming (3S LiPo near empty, under the load of walking); V."""
     min_start_voltage: float = 10.5
@@ -98,11 +92,29 @@ class DeployConfig:
     """Two reads of the present pose (torque off) may differ by this much before the sensor is
     distrusted (a limb settling under gravity moves a few ticks); ticks."""
 
-    def p_gain(self, servo_id: int) -> int:
-        """The P gain streamed to ``servo_id``."""
-        if servo_id in ARM_IDS:
-            return self.arm_p_gain
-        return self.head_p_gain if servo_id in HEAD_IDS else self.leg_p_gain
+    def gains(self, servo_id: int) -> Gains:
+        """The (D, I, P) registers streamed to ``servo_id`` at address 26: the profile's, exactly."""
+        return self.profile.gains(servo_id)
+
+    def describe_gains(self) -> str:
+        """The gains for a person, runs of IDs with equal gains: ``"P 8 on IDs 1-6, P 32 on IDs 7-20,
+        I = D = 0"`` (the shipped profile: the framework's Walking gains, soft arms)."""
+        runs: list[tuple[int, int, Gains]] = []
+        for i in range(1, NUM_JOINTS + 1):
+            g = self.gains(i)
+            if runs and runs[-1][2] == g and runs[-1][1] == i - 1:
+                runs[-1] = (runs[-1][0], i, g)
+            else:
+                runs.append((i, i, g))
+        zero_id = all(g.i == 0 and g.d == 0 for *_, g in runs)
+        parts = [
+            f"P {g.p}"
+            + ("" if zero_id else f" I {g.i} D {g.d}")
+            + f" on ID{'s' if a != b else ''} "
+            + (f"{a}-{b}" if a != b else f"{a}")
+            for a, b, g in runs
+        ]
+        return ", ".join(parts) + (", I = D = 0" if zero_id else "")
 
     @property
     def max_step_ticks(self) -> int:

@@ -7,9 +7,11 @@ streams — one JSON document a line — and converted to the final ``.npz`` at 
 removed. :meth:`DeployLog.load` reads either; a journal torn mid-line (crash, full disk) is read up
 to its last complete line. numpy + the standard library only (the robot's PC).
 
-Journal lines (version 1): a header ``{"format": JOURNAL_FORMAT, "version": 1, "port", "gait_name"}``;
-a row ``[t, 20 goals, ax, ay, az, gx, gy, gz, volts, column, present]`` (NaN / -1 for a failed read);
-``{"event": [t, text]}``; ``{"gait_start": n}``; the last, ``{"outcome": …, "reason": …}``.
+Journal lines (version 2): a header ``{"format": JOURNAL_FORMAT, "version": 2, "port", "gait_name"}``;
+a row ``[t, 20 goals, ax, ay, az, gx, gy, gz, volts, (column, position, load) per servo read]`` (NaN
+for a failed CM-730 read, no triple for a failed servo read); ``{"event": [t, text]}``;
+``{"gait_start": n}``; the last, ``{"outcome": …, "reason": …}``. Version 1 journals (one
+``column, present`` pair a row, no load) are still read.
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ LOG_VERSION = 1
 """The ``version`` key of a saved :class:`DeployLog`; bumped when the layout changes."""
 JOURNAL_FORMAT = "darwin-op-deploy-journal"
 """The ``format`` of a journal's header line."""
+JOURNAL_VERSION = 2
+"""The journal layout written (2: every servo read of a row with its load; 1 is still read)."""
 JOURNAL_CHUNK = 25
 """Rows per journal write (0.2 s of stream): one small write per chunk keeps the stream's cycle."""
 _LOG_WIDTH: dict[str, int | None] = {
@@ -48,7 +52,9 @@ _LOG_WIDTH: dict[str, int | None] = {
 }
 """Column count of each array of a DeployLog (None = one value per row)."""
 _LOG_TEXTS = ("outcome", "reason", "port", "gait_name")
-_ROW_LENGTH = 1 + NUM_JOINTS + 7 + 2
+_ROW_START = 1 + NUM_JOINTS + 7
+"""Journal row length before its servo reads."""
+_ROW_LENGTH_V1 = _ROW_START + 2
 
 LOG_FOLDER = "deploy-logs"
 """Subfolder of the gait's folder where ``gait-tuner deploy`` keeps its logs: a log saved beside the
@@ -70,7 +76,8 @@ class DeployLog:
     voltage: np.ndarray
     """(k,) supply voltage after each row, NaN if that read failed; V."""
     present_ticks: np.ndarray
-    """(k, 20) present position of the one servo read after each row, -1 elsewhere; ticks."""
+    """(k, 20) present position of the servos read after each row (one in turn, plus any the
+    deployment watches), -1 elsewhere; ticks."""
     gait_start: int
     """Row of the gait's first frame; rows before it are the ramp; count."""
     events: tuple[tuple[float, str], ...]
@@ -81,6 +88,14 @@ class DeployLog:
     """Why it ended, for a person ("" while running)."""
     port: str
     gait_name: str
+    present_load: np.ndarray | None = None
+    """(k, 20) present load of the servos read after each row, NaN elsewhere: the MX-28's register
+    (address 40) as a signed fraction of its maximum torque, + toward increasing ticks; 1. None is
+    read as all NaN (a log written before loads were kept)."""
+
+    def __post_init__(self) -> None:
+        if self.present_load is None:
+            object.__setattr__(self, "present_load", np.full(np.shape(self.present_ticks), np.nan))
 
     def save(self, path: Path | str) -> None:
         """Write the log as ``.npz`` (numpy only, no pickle), atomically: every array under its
@@ -94,6 +109,7 @@ class DeployLog:
             "format": np.array(LOG_FORMAT),
             "version": np.array(LOG_VERSION),
             **{name: np.asarray(getattr(self, name)) for name in _LOG_WIDTH},
+            "present_load": np.asarray(self.present_load, dtype=float),
             "gait_start": np.array(self.gait_start),
             "event_t": np.array([t for t, _ in self.events], dtype=float),
             "event_text": np.array([text for _, text in self.events], dtype=str),
@@ -119,6 +135,8 @@ class DeployLog:
                         f"{path} has deployment log version {int(npz['version'])}; this reads {LOG_VERSION}"
                     )
                 arrays: dict[str, Any] = {name: np.array(npz[name]) for name in _LOG_WIDTH}
+                if "present_load" in npz:  # absent in logs written before loads were kept
+                    arrays["present_load"] = np.array(npz["present_load"], dtype=float)
                 event_t, event_text = np.array(npz["event_t"], dtype=float), npz["event_text"]
                 texts: dict[str, Any] = {name: str(npz[name]) for name in _LOG_TEXTS}
                 gait_start = int(npz["gait_start"])
@@ -127,7 +145,9 @@ class DeployLog:
         except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as exc:
             raise FileFormatError(f"cannot read deployment log {path}: {exc}") from exc
         k = len(arrays["t"])
-        for name, width in _LOG_WIDTH.items():
+        for name, width in {**_LOG_WIDTH, "present_load": NUM_JOINTS}.items():
+            if name not in arrays:
+                continue
             expected = (k,) if width is None else (k, width)
             if arrays[name].shape != expected:
                 raise FileFormatError(f"{path}: {name} has shape {arrays[name].shape}, expected {expected}")
@@ -155,7 +175,7 @@ class Journal:
         self.path = Path(path)
         self.failure: str | None = None
         """Why writing stopped (an OSError's text), None while every write succeeded."""
-        header = {"format": JOURNAL_FORMAT, "version": LOG_VERSION, "port": port, "gait_name": gait_name}
+        header = {"format": JOURNAL_FORMAT, "version": JOURNAL_VERSION, "port": port, "gait_name": gait_name}
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o644)
         try:
             os.write(self._fd, (json.dumps(header) + "\n").encode())
@@ -222,9 +242,11 @@ def _write_bytes(path: Path | str, data: bytes) -> None:
     write_atomically(path, write)
 
 
-def journal_row(t: float, goals: np.ndarray, sensors: tuple[float, ...], present: tuple[int, int]) -> list:
-    """One row as its journal line."""
-    return [t, *map(int, goals), *sensors, *present]
+def journal_row(
+    t: float, goals: np.ndarray, sensors: tuple[float, ...], reads: tuple[tuple[int, int, float], ...]
+) -> list:
+    """One row as its journal line; ``reads``: (column, position ticks, load fraction) per servo read."""
+    return [t, *map(int, goals), *sensors, *(v for c, p, load in reads for v in (int(c), int(p), load))]
 
 
 def _read_journal(path: Path) -> DeployLog:
@@ -237,9 +259,10 @@ def _read_journal(path: Path) -> DeployLog:
             header = None
         if not isinstance(header, dict) or header.get("format") != JOURNAL_FORMAT:
             raise FileFormatError(f"{path} is not a deployment log (.npz) nor its journal")
-        if header.get("version") != LOG_VERSION:
+        version = header.get("version")
+        if version not in (1, JOURNAL_VERSION):
             raise FileFormatError(
-                f"{path} has journal version {header.get('version')!r}; this reads {LOG_VERSION}"
+                f"{path} has journal version {version!r}; this reads 1 and {JOURNAL_VERSION}"
             )
         rows: list[list] = []
         events: list[tuple[float, str]] = []
@@ -251,7 +274,7 @@ def _read_journal(path: Path) -> DeployLog:
                 line = json.loads(raw)
             except (json.JSONDecodeError, UnicodeDecodeError):
                 break
-            if isinstance(line, list) and len(line) == _ROW_LENGTH:
+            if isinstance(line, list) and _row_length_ok(line, version):
                 rows.append(line)
             elif isinstance(line, dict) and "event" in line:
                 events.append((float(line["event"][0]), str(line["event"][1])))
@@ -261,11 +284,17 @@ def _read_journal(path: Path) -> DeployLog:
                 outcome, reason = str(line["outcome"]), str(line["reason"])
             else:
                 break
-    table = np.array(rows, dtype=float).reshape(len(rows), _ROW_LENGTH)
+    table = np.array([row[:_ROW_START] for row in rows], dtype=float).reshape(len(rows), _ROW_START)
     present = np.full((len(rows), NUM_JOINTS), -1, dtype=np.int64)
-    cols = table[:, -2].astype(np.int64)
-    seen = cols >= 0
-    present[np.flatnonzero(seen), cols[seen]] = table[seen, -1].astype(np.int64)
+    load = np.full((len(rows), NUM_JOINTS), np.nan)
+    for k, row in enumerate(rows):
+        reads = row[_ROW_START:]
+        if version == 1:  # (column, present), column -1 for a failed read; no load
+            if reads[0] >= 0:
+                present[k, int(reads[0])] = int(reads[1])
+            continue
+        for c, p, fraction in zip(reads[0::3], reads[1::3], reads[2::3], strict=True):
+            present[k, int(c)], load[k, int(c)] = int(p), float(fraction)
     return DeployLog(
         t=table[:, 0],
         goal_ticks=table[:, 1 : 1 + NUM_JOINTS].astype(np.int64),
@@ -273,12 +302,26 @@ def _read_journal(path: Path) -> DeployLog:
         gyro=table[:, 4 + NUM_JOINTS : 7 + NUM_JOINTS],
         voltage=table[:, 7 + NUM_JOINTS],
         present_ticks=present,
+        present_load=load,
         gait_start=gait_start,
         events=tuple(events),
         outcome=outcome,
         reason=reason,
         port=str(header.get("port", "")),
         gait_name=str(header.get("gait_name", "")),
+    )
+
+
+def _row_length_ok(line: list, version: int) -> bool:
+    """A journal row of ``version``: v1 exactly one (column, present) pair, v2 whole triples of
+    in-range columns."""
+    if version == 1:
+        return len(line) == _ROW_LENGTH_V1
+    extra = len(line) - _ROW_START
+    return (
+        extra >= 0
+        and extra % 3 == 0
+        and all(isinstance(c, int) and 0 <= c < NUM_JOINTS for c in line[_ROW_START::3])
     )
 
 

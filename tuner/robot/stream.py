@@ -11,15 +11,16 @@ The sequence (DESIGN.md §8), once :mod:`~tuner.robot.checks` and :mod:`~tuner.r
    are checked against the limits and the per-period step (:func:`~tuner.robot.checks.check_rows`)
    before the first byte goes out.
 3. **Move**: send the present pose as the first goal (with the gains) so torque-on cannot jump;
-   moving speed 0 (no servo-side limit, as the framework); torque on. Gains follow the
-   framework's Walking module: P 32 on the legs, P 8 on the arms (soft arms), P 32 on the head,
-   I = D = 0.
+   moving speed 0 (no servo-side limit, as the framework); torque on. The gains are the robot
+   profile's (:meth:`~tuner.robot.checks.DeployConfig.gains`; the shipped one follows the
+   framework's Walking module: P 32 on the legs, P 8 on the arms, P 32 on the head, I = D = 0).
 4. **Stream**: one SYNC_WRITE per 8 ms at address 26 (D, I, P, 0, goal — what MotionManager
    sends), on absolute deadlines ``start + k × 8 ms`` (sleep, then spin the last 0.2 ms) from a
    thread under SCHED_RR with the process's memory locked when permitted (as the framework's
    motion timer; one event line says which), and a BULK_READ of the CM-730's gyro / accelerometer
    / voltage plus one servo's state (the 20 in turn, so each servo's error bits are seen every
-   160 ms) after each write.
+   160 ms) after each write, and the servos ``watch`` names for that row (identification reads
+   the joints it excites every row).
 5. **Stop** at the end, on :meth:`Deployment.stop`, or on a fault: the port vanishing, a device
    reporting error bits, no valid CM-730 reading for ``sensor_timeout`` or a servo failing
    ``max_servo_read_failures`` of its reads in a row (timeouts, bad checksums: isolated losses
@@ -90,7 +91,8 @@ class _Recorder:
     t: list[float] = field(default_factory=list)
     goals: list[np.ndarray] = field(default_factory=list)
     sensors: list[tuple[float, ...]] = field(default_factory=list)
-    present: list[tuple[int, int]] = field(default_factory=list)
+    present: list[tuple[tuple[int, int, float], ...]] = field(default_factory=list)
+    """Per row, (column, position ticks, load fraction) of each servo read after it."""
     events: list[tuple[float, str]] = field(default_factory=list)
 
 
@@ -124,11 +126,14 @@ class Deployment:
         force: bool = False,
         config: DeployConfig = DEFAULT_CONFIG,
         journal: Journal | None = None,
+        watch: np.ndarray | None = None,
     ) -> None:
         """``gait``: frames, checked here (:func:`check_gait` with ``offsets`` and ``force``), or a
         :class:`CheckedGait` the caller already checked with the same ``config`` (the CLI checks
         before connecting; the checks run once per deploy). :func:`check_robot` runs here.
-        ``journal`` receives every row as it streams (:class:`Journal`; closed, not removed, at the end)."""
+        ``journal`` receives every row as it streams (:class:`Journal`; closed, not removed, at the end).
+        ``watch``: (len(goals), m) columns (0..19, -1 none) read after each gait row besides the one
+        read in turn (m <= 2 keeps a BULK_READ well inside the 8 ms cycle)."""
         if isinstance(gait, CheckedGait):
             if offsets is not None or force:
                 raise ValueError("a CheckedGait carries its offsets and verdict check already")
@@ -141,6 +146,7 @@ class Deployment:
         self.goals = checked.goals
         self.warning = checked.warning
         check_robot(robot, self.goals, config)
+        self.watch = None if watch is None else np.asarray(watch, dtype=np.int64).reshape(len(self.goals), -1)
         self.limits = goal_limits(checked.offsets, robot.servo_limits())
         """Per servo, the lowest and highest goal any row may carry (:func:`goal_limits`); ticks."""
         self.journal = journal
@@ -216,9 +222,10 @@ class Deployment:
             k = len(rec.t)
             sensors = np.array(rec.sensors, dtype=float).reshape(k, 7)
             present = np.full((k, NUM_JOINTS), -1, dtype=np.int64)
-            for row, (col, ticks) in enumerate(rec.present):
-                if col >= 0:
-                    present[row, col] = ticks
+            load = np.full((k, NUM_JOINTS), np.nan)
+            for row, reads in enumerate(rec.present):
+                for col, ticks, fraction in reads:
+                    present[row, col], load[row, col] = ticks, fraction
             return DeployLog(
                 t=np.array(rec.t, dtype=float),
                 goal_ticks=np.array(rec.goals, dtype=np.int64).reshape(k, NUM_JOINTS),
@@ -226,6 +233,7 @@ class Deployment:
                 gyro=sensors[:, 3:6],
                 voltage=sensors[:, 6],
                 present_ticks=present,
+                present_load=load,
                 gait_start=self._gait_start,
                 events=tuple(rec.events),
                 outcome=self._outcome,
@@ -321,7 +329,7 @@ class Deployment:
             f"present pose read; ramp {self._gait_start * cfg.period:.2f} s to the first frame, "
             f"then {len(self.goals) * cfg.period:.2f} s of gait"
         )
-        gains = [(0, 0, cfg.p_gain(i)) for i in SERVO_IDS]
+        gains = [cfg.gains(i) for i in SERVO_IDS]
         watch = _ReadWatch(time.perf_counter(), dict.fromkeys(SERVO_IDS, 0))
         window = max(1, round(cfg.sensor_window / cfg.period))
         if self._stop.is_set():
@@ -332,9 +340,7 @@ class Deployment:
         self._moved = True  # from the first torque-on write: a servo may hold against a load now
         for i in SERVO_IDS:
             bus.write(i, MX28.TORQUE_ENABLE, b"\x01")
-        self._event(
-            f"gains set (P legs/arms/head {cfg.leg_p_gain}/{cfg.arm_p_gain}/{cfg.head_p_gain}); torque on"
-        )
+        self._event(f"gains set ({cfg.describe_gains()}; profile {cfg.profile.name!r}); torque on")
         start = time.perf_counter()
         for k in range(1, len(rows)):
             if self._stop.is_set():
@@ -369,7 +375,7 @@ class Deployment:
             self._rec.t.append(sent)
             self._rec.goals.append(goal)
             self._rec.sensors.append(_NAN_SENSORS)
-            self._rec.present.append((-1, -1))
+            self._rec.present.append(())
 
     def _read_sensors(self, row: int, watch: _ReadWatch, budget: float) -> str | None:
         """BULK_READ the CM-730 and servo ``row % 20`` within ``budget`` s; a fault text when one
@@ -377,28 +383,38 @@ class Deployment:
         ``max_servo_read_failures`` of its reads)."""
         col = row % NUM_JOINTS
         servo = SERVO_IDS[col]
-        entries = [
-            (CM730_ID, CM730.SENSOR_START, CM730.SENSOR_LENGTH),
-            (servo, MX28.STATE_START, MX28.STATE_LENGTH),
-        ]
-        cm = state = None
+        gait_row = row - self._gait_start
+        extra = () if self.watch is None or gait_row < 0 else self.watch[gait_row]
+        cols = [col, *(int(c) for c in extra if c >= 0 and c != col)]
+        entries = [(CM730_ID, CM730.SENSOR_START, CM730.SENSOR_LENGTH)]
+        entries += [(SERVO_IDS[c], MX28.STATE_START, MX28.STATE_LENGTH) for c in cols]
+        received: Sequence[bytes] = ()
         try:
-            cm, state = self.robot.bus.bulk_read(entries, budget=budget)
+            received = self.robot.bus.bulk_read(entries, budget=budget)
         except BusTimeout as exc:
-            cm = exc.received[0] if exc.received else None
+            received = exc.received
             error: BusTimeout | ChecksumError = exc
         except ChecksumError as exc:
             error = exc
         now = time.perf_counter()
+        cm = received[0] if received else None
+        state = received[1] if len(received) > 1 else None
         if cm is not None:
             watch.cm730_seen = now
             reading = SensorReading.from_bytes(cm)
             with self._lock:
                 self._rec.sensors[-1] = (*reading.accel, *reading.gyro, reading.voltage)
-        if state is not None:
-            watch.servo_failures[servo] = 0
+        if received[1:]:
+            states = [ServoState.from_bytes(data) for data in received[1:]]
             with self._lock:
-                self._rec.present[-1] = (col, ServoState.from_bytes(state).position)
+                self._rec.present[-1] = tuple(
+                    (c, s.position, s.load / 1000) for c, s in zip(cols, states, strict=False)
+                )
+        if state is not None and len(received) == len(entries):
+            watch.servo_failures[servo] = 0
+            return None
+        if state is not None:  # the servo in turn answered; a watched one after it did not
+            self._event(f"read failed, tolerated: {error}")
             return None
         if cm is not None or error.device_id == servo:
             watch.servo_failures[servo] += 1
@@ -438,7 +454,5 @@ class Deployment:
 
 def sync_write_packet(goal: np.ndarray, config: DeployConfig = DEFAULT_CONFIG) -> bytes:
     """The bytes of one streamed row (for benchmarks and tests): SYNC_WRITE at 26, 6 bytes per servo."""
-    entries = [
-        (i, stream_entry(0, 0, config.p_gain(i), int(g))) for i, g in zip(SERVO_IDS, goal, strict=True)
-    ]
+    entries = [(i, stream_entry(*config.gains(i), int(g))) for i, g in zip(SERVO_IDS, goal, strict=True)]
     return encode_sync_write(MX28.STREAM_START, MX28.STREAM_LENGTH, entries)

@@ -30,6 +30,8 @@ from pathlib import Path
 import viser
 
 from tuner.errors import TunerError
+from tuner.profile import RobotProfile
+from tuner.robot.checks import DeployConfig
 from tuner.ui import panels, scene, trials
 from tuner.ui.deploy_panel import DeployPanel
 from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
@@ -92,7 +94,10 @@ class TunerApp:
         self.controls.show(self.defaults)
         self._build_playback()
         self._build_trials()
-        self.deploy = DeployPanel(server, self.gaits_dir, recording)
+        profile = self.pipeline.profile or RobotProfile.default()  # deploy writes its gains
+        self.deploy = DeployPanel(
+            server, self.gaits_dir, recording, config=DeployConfig(lock_memory=False, profile=profile)
+        )
         self._build_help()
         self.scene = scene.WalkScene(server, self.pipeline.geometry())
         self._build_plots()

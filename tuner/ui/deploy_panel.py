@@ -75,8 +75,8 @@ def confirmation_markdown(deployment: Deployment, offsets_path: str) -> str:
     offsets = f"offsets from `{offsets_path}`" if offsets_path else "no calibration offsets (all 0)"
     lines = [
         "**This moves the robot.**",
-        f"All 20 servos on `{deployment.robot.port}` are torqued on (P gain legs / arms / head "
-        f"{cfg.leg_p_gain} / {cfg.arm_p_gain} / {cfg.head_p_gain}). The robot moves from its present "
+        f"All 20 servos on `{deployment.robot.port}` are torqued on ({cfg.describe_gains()}, robot "
+        f"profile {cfg.profile.name!r}). The robot moves from its present "
         f"pose to the gait's first frame in a smooth ramp of at least {cfg.ramp_min_duration:.1f} s, then "
         f"walks **{frames.name}** for {gait_seconds:.2f} s ({len(deployment.goals)} frames every "
         f"{cfg.period * 1e3:.0f} ms).",

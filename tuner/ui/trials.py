@@ -120,6 +120,8 @@ class Pipeline:
     """() -> the robot's BodyGeometry tuple (what the 3D view draws)."""
     profile_name: str = ""
     """The robot profile the simulations use (shown in the verdict panel)."""
+    profile: RobotProfile | None = None
+    """That profile (the deploy panel writes its gains); None: the shipped one."""
 
     @classmethod
     def default(cls, profile: RobotProfile | None = None) -> Pipeline:
@@ -148,6 +150,7 @@ class Pipeline:
             robustness_report=lambda variants, verdicts: RobustnessReport(tuple(variants), tuple(verdicts)),
             geometry=lambda: body_geometry(load_model()),
             profile_name=profile.name,
+            profile=profile,
         )
 
     def start(self) -> None:
