@@ -181,6 +181,8 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     from tuner.robot.log import default_log_path, open_journal
 
     config = checks.DEFAULT_CONFIG
+    if args.robot is not None:  # the profile whose gains deploy writes (default: the shipped one)
+        config = dataclasses.replace(config, profile=_robot(args))
     log = None if args.no_log else args.log or default_log_path(args.gait)
     frames = GaitFrames.read(args.gait)
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
@@ -255,6 +257,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         physics=args.physics,
         hang=args.hang,
         lockstep=args.lockstep,
+        robot=args.robot,
     )
 
 
@@ -312,6 +315,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
     p.add_argument("--force", action="store_true", help="deploy even if the simulated verdict is a fall")
+    p.add_argument(
+        "--robot", type=Path, help="robot profile (.toml) whose gains are written; default: the shipped one"
+    )
     logging = p.add_mutually_exclusive_group()
     logging.add_argument(
         "--log",
@@ -340,6 +346,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "--lockstep",
         action="store_true",
         help="with --physics: the physics clock follows the bus (8 ms per goal SYNC_WRITE), deterministic",
+    )
+    p.add_argument(
+        "--robot", type=Path, help="with --physics: the robot profile (.toml) the MuJoCo robot is built from"
     )
     p.set_defaults(func=_cmd_emulate)
 

@@ -30,6 +30,7 @@ import time
 import tty
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -594,20 +595,31 @@ class Emulator:
 
 
 def emulate_cli(
-    wire_time: bool, faults: list[str], physics: bool = False, hang: bool = False, lockstep: bool = False
+    wire_time: bool,
+    faults: list[str],
+    physics: bool = False,
+    hang: bool = False,
+    lockstep: bool = False,
+    robot: Path | None = None,
 ) -> int:
     """``gait-tuner emulate``: serve the fake bus until Ctrl-C (or a ``close`` fault); prints the port.
 
     ``physics``: the servos and the IMU are the MuJoCo robot (tuner.sim.physical_robot, imported only
-    then), on the floor or ``hang``-ing by the torso, on the wall clock or in ``lockstep`` with the bus.
+    then), on the floor or ``hang``-ing by the torso, on the wall clock or in ``lockstep`` with the bus,
+    built from the robot profile ``robot`` (default: the shipped one), e.g. a hidden one to identify.
     """
-    if not physics and (hang or lockstep):
-        raise ParameterError("--hang/--lockstep", "without --physics", "only with --physics")
+    if not physics and (hang or lockstep or robot is not None):
+        raise ParameterError("--hang/--lockstep/--robot", "without --physics", "only with --physics")
     physical = None
     if physics:
+        from tuner.profile import RobotProfile
+        from tuner.sim.model import ModelVariant
         from tuner.sim.physical_robot import PhysicalRobot
 
-        physical = PhysicalRobot.for_variant(hang=hang, lockstep=lockstep, realtime_priority=CLI_PRIORITY)
+        profile = RobotProfile.default() if robot is None else RobotProfile.load(robot)
+        physical = PhysicalRobot.for_variant(
+            ModelVariant(profile=profile), hang=hang, lockstep=lockstep, realtime_priority=CLI_PRIORITY
+        )
     emulator = Emulator(
         wire_time=wire_time, faults=faults, realtime_priority=CLI_PRIORITY, backend=physical
     ).start()
@@ -618,7 +630,7 @@ def emulate_cli(
             clock = (
                 "in lockstep with the bus (one 8 ms tick per goal SYNC_WRITE)" if lockstep else "in real time"
             )
-            print(f"  servos and IMU: the MuJoCo robot, {support}, {clock}", flush=True)
+            print(f"  servos and IMU: the MuJoCo robot ({profile.name}), {support}, {clock}", flush=True)
         for f in emulator.faults:
             at = f" from {f.at:g} s after motion start" if math.isfinite(f.at) else ""
             print(f"  fault: {f.kind} {f.value:g}{at}", flush=True)

@@ -89,7 +89,8 @@ HANG_XML = MODEL_DIR / "hang.xml"
 HANG_LIFT = 0.10
 """How far above its standing pose the hung torso is held: the soles clear the floor; m."""
 REFERENCE_P_GAIN = 32
-"""The P gain the model's servo figures are for (tuner.sim.model.ServoParams: an MX-28 at P = 32)."""
+"""The P gain a bare model's servo figures are taken to be for (:meth:`PhysicalRobot.for_variant`
+passes each joint's profile P instead: the model's stiffness is the profile's at that gain)."""
 MAX_BATCH = 0.05
 """Most physics one real-time batch advances before the state is published again; s."""
 MAX_TORQUE_REGISTER = 1023
@@ -272,7 +273,16 @@ class PhysicalRobot:
         if latency is None:
             latency = variant.delay_ticks * darwin.CONTROL_PERIOD
         model = load_model(variant, HANG_XML if hang else SCENE_XML)
-        return cls(model, hang=hang, lockstep=lockstep, latency=latency, realtime_priority=realtime_priority)
+        # The model's stiffness of each joint is the profile's at that joint's P gain (arms at 8).
+        reference = np.array([variant.profile.gains(i).p for i in darwin.JOINT_IDS])
+        return cls(
+            model,
+            hang=hang,
+            lockstep=lockstep,
+            reference_p_gain=reference,
+            latency=latency,
+            realtime_priority=realtime_priority,
+        )
 
     def _sensor_adr(self, name: str) -> int:
         sensor = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SENSOR, name)
