@@ -1,4 +1,4 @@
-"""``gait-tuner serve | plan | simulate | deploy | emulate | review``.
+"""``gait-tuner serve | plan | simulate | deploy | emulate | identify | review``.
 
 Heavy modules are imported inside each command so that ``deploy`` and ``emulate`` run with only
 numpy and pyserial (the robot's onboard PC) and ``--help`` is instant. A :class:`TunerError` is
@@ -248,6 +248,68 @@ def _stream(deployment: Deployment, log: Path | None) -> int:
     return code
 
 
+def _cmd_identify_excite(args: argparse.Namespace) -> int:
+    """Connect, ask, stream the identification excitation to the hung robot, keep its log."""
+    from tuner.identify import describe_run, excitation_deployment
+    from tuner.robot import checks
+    from tuner.robot.calibration import load_offsets
+    from tuner.robot.checks import DeployRefused
+    from tuner.robot.connect import connect
+    from tuner.robot.log import DeployLog, default_log_path, open_journal
+
+    config = dataclasses.replace(checks.DEFAULT_CONFIG, profile=_robot(args))
+    log = args.output or default_log_path(Path("identify"))
+    offsets = load_offsets(args.offsets) if args.offsets is not None else None
+    journal = open_journal(log, args.port, "identify")
+    started = False
+    try:
+        robot = connect(args.port, config)
+        try:
+            print(robot.describe())
+            deployment = excitation_deployment(robot, config, offsets, journal)
+            rows = len(deployment.goals)
+            print(f"identification excitation: {rows} rows, {rows * config.period:.1f} s after the ramp")
+            print(f"WARNING: {deployment.warning}")
+            if not args.yes:
+                if not sys.stdin or not sys.stdin.isatty():
+                    raise DeployRefused(
+                        "cannot ask before moving: stdin is not a terminal (pass --yes to skip asking)"
+                    )
+                if input(
+                    "Is the robot hanging by its handle, feet free? Move it? [y/N] "
+                ).strip().lower() not in (
+                    "y",
+                    "yes",
+                ):
+                    print("not moved")
+                    return DEPLOY_NOT_MOVED
+            started = True
+            code = _stream(deployment, log)
+        finally:
+            robot.close()
+    finally:
+        if not started:
+            journal.remove()
+    if code in (DEPLOY_COMPLETED, DEPLOY_MOVED):
+        print(describe_run(DeployLog.load(log)))
+        print(f"fit it with: gait-tuner identify fit {log} -o my_robot.toml")
+    return code
+
+
+def _cmd_identify_fit(args: argparse.Namespace) -> int:
+    """Fit the base profile's servo figures to a recorded run; write the identified profile."""
+    from tuner.robot.log import DeployLog
+    from tuner.sim.identify import fit
+
+    base = _robot(args)
+    result = fit(DeployLog.load(args.run), base, source=f"identified from {args.run.name}")
+    print(result.table())
+    profile = dataclasses.replace(result.profile, name=f"{base.name}, identified from {args.run.name}")
+    profile.save(args.output)
+    print(f"saved {args.output}: use it with --robot {args.output} (simulate, serve, deploy, emulate)")
+    return 0
+
+
 def _cmd_emulate(args: argparse.Namespace) -> int:
     from tuner.robot.emulator import emulate_cli
 
@@ -351,6 +413,27 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "--robot", type=Path, help="with --physics: the robot profile (.toml) the MuJoCo robot is built from"
     )
     p.set_defaults(func=_cmd_emulate)
+
+    p = sub.add_parser("identify", help="measure a robot's servo figures: excite the hung robot, then fit")
+    steps = p.add_subparsers(dest="step", required=True)
+    q = steps.add_parser("excite", help="stream the excitation to the robot hung by its handle; log the run")
+    q.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
+    q.add_argument(
+        "-o", "--output", type=Path, help="the run's log (.npz; default deploy-logs/identify-<time>.npz)"
+    )
+    q.add_argument(
+        "--robot", type=Path, help="robot profile (.toml) whose gains are streamed; default: shipped"
+    )
+    q.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
+    q.add_argument("--yes", action="store_true", help="do not ask before moving")
+    q.set_defaults(func=_cmd_identify_excite)
+    q = steps.add_parser("fit", help="fit the profile's servo figures to a run; write the identified profile")
+    q.add_argument("run", type=Path, help="the run's log from `identify excite`")
+    q.add_argument("-o", "--output", type=Path, required=True, help="the identified profile (.toml)")
+    q.add_argument(
+        "--robot", type=Path, help="the profile the run was streamed with; default: the shipped one"
+    )
+    q.set_defaults(func=_cmd_identify_fit)
 
     p = sub.add_parser("review", help="open a session recording in the rerun viewer")
     p.add_argument("file", type=Path, nargs="?", help="a .rrd file (default: the newest session)")

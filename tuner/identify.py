@@ -31,14 +31,16 @@ rows belong to which group, so the excitation has no knobs.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from tuner import darwin
 from tuner.errors import TunerError
-from tuner.robot.checks import DEFAULT_CONFIG, GaitFrames
-from tuner.robot.log import DeployLog
+from tuner.robot.checks import DEFAULT_CONFIG, DeployConfig, GaitFrames, check_gait
+from tuner.robot.connect import Robot
+from tuner.robot.log import DeployLog, Journal
+from tuner.robot.stream import Deployment
 
 
 class IdentifyError(TunerError):
@@ -207,3 +209,17 @@ def describe_run(log: DeployLog) -> str:
         a = accel.mean(axis=0)
         lines.append(f"  accelerometer mean ({a[0]:+.3f}, {a[1]:+.3f}, {a[2]:+.3f}) g: the hung torso's tilt")
     return "\n".join(lines)
+
+
+def excitation_deployment(
+    robot: Robot, config: DeployConfig, offsets: np.ndarray | None = None, journal: Journal | None = None
+) -> Deployment:
+    """The checked deployment of :func:`plan_excitation` to a connected robot (nothing moves before
+    ``start()``): every deploy check, with the excited joints read every row. The excitation has no
+    simulated verdict — it is not a walk, and the robot hangs — so instead of the verdict check a
+    warning line says what it is."""
+    exc = plan_excitation(config.period)
+    checked = check_gait(exc.frames(), offsets, force=True, config=config)
+    warning = "identification excitation (no walk to judge): the robot must hang by its handle, feet free"
+    checked = replace(checked, warning=warning)
+    return Deployment(robot, checked, config=config, journal=journal, watch=exc.watch)
