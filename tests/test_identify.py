@@ -140,7 +140,7 @@ def test_identification_recovers_a_hidden_robot_over_the_pty(
     emulator = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
     try:
         port = emulator.stdout.readline().rsplit(" on ", 1)[1].strip()
-        assert "hidden robot (test_identify), hung by the torso, in lockstep" in emulator.stdout.readline()
+        assert "(hidden robot (test_identify)), hung by the torso, in lockstep" in emulator.stdout.readline()
         monkeypatch.setattr(checks, "DEFAULT_CONFIG", PATIENT_CONFIG)
         run = tmp_path / "run.npz"
         assert main(["identify", "excite", "--port", port, "--yes", "-o", str(run)]) == DEPLOY_COMPLETED
