@@ -29,7 +29,7 @@ from tuner.identify import GROUPS, HANG_POSE, IdentifyError, plan_excitation
 from tuner.profile import RobotProfile
 from tuner.robot.checks import DeployConfig, check_gait
 from tuner.robot.log import DeployLog
-from tuner.sim.identify import FIGURES, fit
+from tuner.sim.identify import FIGURES, figure_of, fit
 from tuner.sim.model import joint_qpos_adr, load_model
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -44,17 +44,12 @@ process on a loaded machine, and deploy's fault handling is test_deploy's subjec
 
 def hidden_profile() -> RobotProfile:
     base = RobotProfile.default()
-    servos = []
-    for i, servo in enumerate(base.servos, start=1):
-        figures = {
-            "stiffness": base.stiffness(i),
-            "damping": base.damping(i),
-            "coulomb_friction": base.coulomb_friction(i),
-            "armature": base.armature(i),
-        }
-        servos.append(
-            replace(servo, **{k: f.scaled(HIDDEN[k], "hidden by the test") for k, f in figures.items()})
+    servos = [
+        replace(
+            servo, **{k: figure_of(base, k, i).scaled(f, "hidden by the test") for k, f in HIDDEN.items()}
         )
+        for i, servo in enumerate(base.servos, start=1)
+    ]
     return replace(base, name="hidden robot (test_identify)", servos=tuple(servos))
 
 
@@ -164,12 +159,6 @@ def test_identification_recovers_a_hidden_robot_over_the_pty(
     print(table)
     fitted = RobotProfile.load(fitted_path)
     base = RobotProfile.default()
-    getters = {
-        "stiffness": RobotProfile.stiffness,
-        "damping": RobotProfile.damping,
-        "coulomb_friction": RobotProfile.coulomb_friction,
-        "armature": RobotProfile.armature,
-    }
     identified = 0
     for servo_id in darwin.JOINT_IDS:
         servo = fitted.servo(servo_id)
@@ -178,10 +167,10 @@ def test_identification_recovers_a_hidden_robot_over_the_pty(
             if figure is None:  # not identified: the base value was kept
                 continue
             identified += 1
-            truth = getters[name](hidden, servo_id).value
+            truth = figure_of(hidden, name, servo_id).value
             assert figure.value == pytest.approx(truth, rel=0.10), (servo_id, name)
             assert figure.low <= figure.value <= figure.high
-            was = getters[name](base, servo_id)
+            was = figure_of(base, name, servo_id)
             assert figure.high - figure.low < was.high - was.low  # the range narrowed to the fit's
     assert identified >= 3 * 20  # stiffness, damping and friction of every servo at least
     assert math.isfinite(float(table.rsplit("fit took ", 1)[1].split(" s")[0]))

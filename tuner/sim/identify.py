@@ -37,6 +37,7 @@ import math
 import os
 import time
 from dataclasses import dataclass, replace
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -270,14 +271,16 @@ def _prepare(
     )
 
 
+def figure_of(profile: RobotProfile, name: str, servo_id: int) -> Figure:
+    """Figure ``name`` (one of :data:`FIGURES`) of ``servo_id``: measured, or derived / shared."""
+    if name not in FIGURES:
+        raise ValueError(f"{name!r} is not a fitted figure; expected one of {FIGURES}")
+    return getattr(profile, name)(servo_id)
+
+
 def _figures(profile: RobotProfile, columns: np.ndarray) -> dict[str, np.ndarray]:
-    ids = [int(c) + 1 for c in columns]
-    return {
-        "stiffness": np.array([profile.stiffness(i).value for i in ids]),
-        "damping": np.array([profile.damping(i).value for i in ids]),
-        "coulomb_friction": np.array([profile.coulomb_friction(i).value for i in ids]),
-        "armature": np.array([profile.armature(i).value for i in ids]),
-    }
+    """Each of :data:`FIGURES` of the servos in ``columns`` (ID order columns)."""
+    return {name: np.array([figure_of(profile, name, int(c) + 1).value for c in columns]) for name in FIGURES}
 
 
 def _configure(replay: _Replay, figures: dict[str, np.ndarray], torque_limit: float) -> mujoco.MjModel:
@@ -452,16 +455,11 @@ def _write(profile: RobotProfile, fitted: GroupFit, source: str) -> RobotProfile
     servos = list(profile.servos)
     for servo_id in fitted.group.ids:
         servo = servos[servo_id - 1]
-        changes = {}
+        changes: dict[str, Any] = {}
         for f in fitted.figures:
             if not f.identified:
                 continue
-            own = {
-                "stiffness": profile.stiffness,
-                "damping": profile.damping,
-                "coulomb_friction": profile.coulomb_friction,
-                "armature": profile.armature,
-            }[f.figure](servo_id).value
+            own = figure_of(profile, f.figure, servo_id).value
             scale = f.value / f.base  # the group's factor, applied to this servo's own base value
             changes[f.figure] = Figure(
                 own * scale,
