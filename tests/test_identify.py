@@ -174,3 +174,19 @@ def test_identification_recovers_a_hidden_robot_over_the_pty(
             assert figure.high - figure.low < was.high - was.low  # the range narrowed to the fit's
     assert identified >= 3 * 20  # stiffness, damping and friction of every servo at least
     assert math.isfinite(float(table.rsplit("fit took ", 1)[1].split(" s")[0]))
+
+
+def test_the_excitation_side_needs_only_numpy_and_pyserial() -> None:
+    """``identify excite`` runs on the robot's PC: no MuJoCo, scipy, viser or rerun on its path."""
+    from test_deploy import BLOCK
+
+    script = BLOCK + "import tuner.identify, tuner.cli\nprint(len(tuner.identify.plan_excitation().q))\n"
+    out = subprocess.run(
+        [sys.executable, "-c", script],
+        capture_output=True,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(ROOT)},
+        timeout=60,
+    )
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) == len(plan_excitation().q)
