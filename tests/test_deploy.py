@@ -107,7 +107,7 @@ def test_streamed_goals_are_the_gait_in_ticks_plus_offsets(emulator: Emulator) -
     assert np.abs(log.goal_ticks[log.gait_start - 1] - expected[0]).max() <= MAX_TICKS_PER_TICK
     for i, servo in emulator.servos.items():
         assert servo.table[MX28.TORQUE_ENABLE] == 1
-        assert servo.table[MX28.P_GAIN] == (8 if i <= 6 else 32)
+        assert servo.table[MX28.P_GAIN] == RobotProfile.default().gains(i).p  # soft arms: P 8
         assert word(servo.table, MX28.MOVING_SPEED) == 0
     np.testing.assert_allclose(np.nanmean(log.accel, axis=0), [0, 0, 1], atol=1e-9)
     assert np.nanmean(log.voltage) == 12.0
@@ -313,7 +313,8 @@ def test_stop_mid_stream_holds_the_last_pose(emulator: Emulator) -> None:
 def test_sync_write_packet_is_the_framework_cycle() -> None:
     packet = sync_write_packet(np.full(20, 2048) + np.arange(20))
     assert len(packet) == 148 and packet[5:7] == bytes((26, 6))
-    assert packet[7:14] == bytes((1, 0, 0, 8, 0, 0x00, 0x08))  # ID 1: D, I, P=8 (arm), 0, goal 2048
+    d, i, p = RobotProfile.default().gains(1)
+    assert packet[7:14] == bytes((1, d, i, p, 0, 0x00, 0x08))  # ID 1: D, I, P (arm), 0, goal 2048
 
 
 WALKED = {"walked": True}
