@@ -29,7 +29,7 @@ from tuner.identify import GROUPS, HANG_POSE, IdentifyError, plan_excitation
 from tuner.profile import RobotProfile
 from tuner.robot.checks import DeployConfig, check_gait
 from tuner.robot.log import DeployLog
-from tuner.sim.identify import FIGURES, figure_of, fit
+from tuner.sim.identify import FIGURES, figure_of, fit, scaled_profile
 from tuner.sim.model import joint_qpos_adr, load_model
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -43,14 +43,7 @@ process on a loaded machine, and deploy's fault handling is test_deploy's subjec
 
 
 def hidden_profile() -> RobotProfile:
-    base = RobotProfile.default()
-    servos = [
-        replace(
-            servo, **{k: figure_of(base, k, i).scaled(f, "hidden by the test") for k, f in HIDDEN.items()}
-        )
-        for i, servo in enumerate(base.servos, start=1)
-    ]
-    return replace(base, name="hidden robot (test_identify)", servos=tuple(servos))
+    return scaled_profile(RobotProfile.default(), HIDDEN, "hidden robot (test_identify)")
 
 
 def test_the_hang_pose_is_the_walk_ready_keyframe() -> None:

@@ -278,6 +278,19 @@ def figure_of(profile: RobotProfile, name: str, servo_id: int) -> Figure:
     return getattr(profile, name)(servo_id)
 
 
+def scaled_profile(base: RobotProfile, factors: dict[str, float], name: str) -> RobotProfile:
+    """``base`` with every servo's figures (:data:`FIGURES` named in ``factors``) times the factor,
+    written per servo: a robot other than the profile's, e.g. the hidden one an identification is
+    tested against (``emulate --physics --robot``)."""
+    servos = []
+    for i, servo in enumerate(base.servos, start=1):
+        scaled: dict[str, Any] = {
+            k: figure_of(base, k, i).scaled(f, f"{name}: ×{f:g}") for k, f in factors.items()
+        }
+        servos.append(replace(servo, **scaled))
+    return replace(base, name=name, servos=tuple(servos))
+
+
 def _figures(profile: RobotProfile, columns: np.ndarray) -> dict[str, np.ndarray]:
     """Each of :data:`FIGURES` of the servos in ``columns`` (ID order columns)."""
     return {name: np.array([figure_of(profile, name, int(c) + 1).value for c in columns]) for name in FIGURES}
