@@ -175,7 +175,7 @@ class _Replay:
     ctrl: np.ndarray
     """(steps, nu) goals per physics step; rad."""
     reading_step: np.ndarray
-    """(r,) physics step after which each reading was taken (its state is the output at step − 1)."""
+    """(r,) physics steps from the start to each reading (its state is rollout's output ``step − 1``)."""
     measured_q: np.ndarray
     """(r, g) measured positions of the group's servos (NaN: not read); rad."""
     measured_load: np.ndarray
@@ -228,9 +228,8 @@ def _latest_reading(log: DeployLog, row: int) -> np.ndarray:
     return out
 
 
-def _prepare(
-    log: DeployLog, exc: Excitation, group: JointGroup, a: int, b: int, offsets: np.ndarray, delay: int
-) -> _Replay:
+def _prepare(log: DeployLog, group: JointGroup, a: int, b: int, offsets: np.ndarray, delay: int) -> _Replay:
+    """The replay of excitation rows [a, b) (the group's part) from the log."""
     g0 = log.gait_start
     start, end = g0 + a, g0 + b
     # Every joint at rest at the part's start: its latest reading (the 20 in turn, every 160 ms).
@@ -403,7 +402,7 @@ def fit(log: DeployLog, base: RobotProfile, *, source: str = "identification run
     for group, a, b in exc.segments:
         if log.gait_start + b > rows:
             continue
-        replay = _prepare(log, exc, group, a, b, offsets, delay)
+        replay = _prepare(log, group, a, b, offsets, delay)
         threads = [mujoco.MjData(replay.model) for _ in range(_cores())]
         problem = _GroupProblem(replay, profile, threads)
         x0 = np.zeros(len(FIGURES))
