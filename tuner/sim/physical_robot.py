@@ -14,8 +14,9 @@ The bus side stays in ``tuner.robot`` (numpy and pyserial only); this is its
 - **Commands.** After every write, the backend reads each servo's goal position, P gain, torque
   enable and torque limit registers. Goal -> ``ctrl`` (DESIGN.md §2: 0 rad = tick 2048); the
   actuator's stiffness scales with P (the firmware's Kp = P/8 acts on the duty cycle, so the
-  stall-side torque per radian is linear in P; the model's figures are for P =
-  :data:`REFERENCE_P_GAIN`); the torque clip scales with the torque limit (address 34, 1023 =
+  stall-side torque per radian is linear in P; the model's figure of each joint is the profile's
+  stiffness at that joint's profile P, so deploy's gains give the profile's robot, soft arms
+  included); the torque clip scales with the torque limit (address 34, 1023 =
   the model's stall torque); a servo with torque off exerts nothing (back-EMF damping and gear
   friction stay: they are joint properties of the model). I and D gains are not modelled (deploy
   writes 0; the model card's servo section says what the P-only servo leaves out).
