@@ -183,3 +183,12 @@ def test_the_excitation_side_needs_only_numpy_and_pyserial() -> None:
     )
     assert out.returncode == 0, out.stderr
     assert int(out.stdout) == len(plan_excitation().q)
+
+
+def test_a_bad_robot_profile_is_one_line_before_anything_moves(tmp_path: Path, capsys) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(RobotProfile.default().to_toml().replace("p_gain = 32", "p_gain = 300", 1))
+    assert main(["identify", "excite", "--port", "/dev/null", "--robot", str(bad), "--yes"]) == 2
+    assert main(["emulate", "--robot", str(bad)]) == 2  # --robot needs --physics
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 2 and "servo.7.p_gain=300" in err[0] and "only with --physics" in err[1]
