@@ -21,6 +21,7 @@ from tuner import gaitfile
 from tuner.cli import DEPLOY_COMPLETED, DEPLOY_LOG_LOST, DEPLOY_MOVED, DEPLOY_NOT_MOVED, main
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.errors import FileFormatError
+from tuner.profile import RobotProfile
 from tuner.robot.checks import DeployConfig, DeployRefused, GaitFrames, check_gait, ramp
 from tuner.robot.connect import connect, list_ports
 from tuner.robot.devices import MX28, word, word_bytes
@@ -106,7 +107,7 @@ def test_streamed_goals_are_the_gait_in_ticks_plus_offsets(emulator: Emulator) -
     assert np.abs(log.goal_ticks[log.gait_start - 1] - expected[0]).max() <= MAX_TICKS_PER_TICK
     for i, servo in emulator.servos.items():
         assert servo.table[MX28.TORQUE_ENABLE] == 1
-        assert servo.table[MX28.P_GAIN] == (8 if i <= 6 else 32)
+        assert servo.table[MX28.P_GAIN] == RobotProfile.default().gains(i).p  # soft arms: P 8
         assert word(servo.table, MX28.MOVING_SPEED) == 0
     np.testing.assert_allclose(np.nanmean(log.accel, axis=0), [0, 0, 1], atol=1e-9)
     assert np.nanmean(log.voltage) == 12.0
@@ -118,6 +119,28 @@ def test_streamed_goals_are_the_gait_in_ticks_plus_offsets(emulator: Emulator) -
         r"streaming thread: (SCHED_RR priority 31|real-time .*); memory (locked|not locked .*)",
         log.events[0][1],
     )
+
+
+def test_deploy_writes_exactly_the_profiles_gains(emulator: Emulator) -> None:
+    """Issue 9: the gains come from the robot profile, the only copy (no 32 / 8 in deploy)."""
+    profile = RobotProfile.default()
+    for servo_id in range(1, 21):  # every servo its own D, I, P, none of them the shipped ones
+        profile = profile.with_gains(servo_id, p=40 + servo_id, i=servo_id % 3, d=2 * servo_id)
+    config = replace(FAST, profile=profile)
+    robot = connect(emulator.port, config)
+    try:
+        deployment = Deployment(robot, synthetic_gait(0.2), config=config)
+        deployment.start()
+        assert deployment.wait(20.0)
+    finally:
+        robot.close()
+    assert deployment.log.outcome == "completed", deployment.log.reason
+    for i, servo in emulator.servos.items():
+        d, ig, p = profile.gains(i)
+        assert (servo.table[MX28.D_GAIN], servo.table[MX28.I_GAIN], servo.table[MX28.P_GAIN]) == (d, ig, p)
+    assert any("P 41 I 1 D 2 on ID 1" in text for _, text in deployment.log.events)
+    packet = sync_write_packet(np.full(20, 2048), config)
+    assert packet[7:14] == bytes((1, 2, 1, 41, 0, 0x00, 0x08))  # ID 1: D, I, P, 0, goal 2048
 
 
 def test_real_planned_gait_is_checked_and_deployed(emulator: Emulator) -> None:
@@ -290,7 +313,8 @@ def test_stop_mid_stream_holds_the_last_pose(emulator: Emulator) -> None:
 def test_sync_write_packet_is_the_framework_cycle() -> None:
     packet = sync_write_packet(np.full(20, 2048) + np.arange(20))
     assert len(packet) == 148 and packet[5:7] == bytes((26, 6))
-    assert packet[7:14] == bytes((1, 0, 0, 8, 0, 0x00, 0x08))  # ID 1: D, I, P=8 (arm), 0, goal 2048
+    d, i, p = RobotProfile.default().gains(1)
+    assert packet[7:14] == bytes((1, d, i, p, 0, 0x00, 0x08))  # ID 1: D, I, P (arm), 0, goal 2048
 
 
 WALKED = {"walked": True}
@@ -502,6 +526,7 @@ def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) 
         gyro=log.gyro[:0],
         voltage=log.voltage[:0],
         present_ticks=log.present_ticks[:0],
+        present_load=log.present_load[:0],
         events=(),
     )
     empty.save(path)

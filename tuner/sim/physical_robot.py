@@ -14,8 +14,9 @@ The bus side stays in ``tuner.robot`` (numpy and pyserial only); this is its
 - **Commands.** After every write, the backend reads each servo's goal position, P gain, torque
   enable and torque limit registers. Goal -> ``ctrl`` (DESIGN.md §2: 0 rad = tick 2048); the
   actuator's stiffness scales with P (the firmware's Kp = P/8 acts on the duty cycle, so the
-  stall-side torque per radian is linear in P; the model's figures are for P =
-  :data:`REFERENCE_P_GAIN`); the torque clip scales with the torque limit (address 34, 1023 =
+  stall-side torque per radian is linear in P; the model's figure of each joint is the profile's
+  stiffness at that joint's profile P, so deploy's gains give the profile's robot, soft arms
+  included); the torque clip scales with the torque limit (address 34, 1023 =
   the model's stall torque); a servo with torque off exerts nothing (back-EMF damping and gear
   friction stay: they are joint properties of the model). I and D gains are not modelled (deploy
   writes 0; the model card's servo section says what the P-only servo leaves out).
@@ -89,7 +90,8 @@ HANG_XML = MODEL_DIR / "hang.xml"
 HANG_LIFT = 0.10
 """How far above its standing pose the hung torso is held: the soles clear the floor; m."""
 REFERENCE_P_GAIN = 32
-"""The P gain the model's servo figures are for (tuner.sim.model.ServoParams: an MX-28 at P = 32)."""
+"""The P gain a bare model's servo figures are taken to be for (:meth:`PhysicalRobot.for_variant`
+passes each joint's profile P instead: the model's stiffness is the profile's at that gain)."""
 MAX_BATCH = 0.05
 """Most physics one real-time batch advances before the state is published again; s."""
 MAX_TORQUE_REGISTER = 1023
@@ -272,7 +274,16 @@ class PhysicalRobot:
         if latency is None:
             latency = variant.delay_ticks * darwin.CONTROL_PERIOD
         model = load_model(variant, HANG_XML if hang else SCENE_XML)
-        return cls(model, hang=hang, lockstep=lockstep, latency=latency, realtime_priority=realtime_priority)
+        # The model's stiffness of each joint is the profile's at that joint's P gain (arms at 8).
+        reference = np.array([variant.profile.gains(i).p for i in darwin.JOINT_IDS])
+        return cls(
+            model,
+            hang=hang,
+            lockstep=lockstep,
+            reference_p_gain=reference,
+            latency=latency,
+            realtime_priority=realtime_priority,
+        )
 
     def _sensor_adr(self, name: str) -> int:
         sensor = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_SENSOR, name)

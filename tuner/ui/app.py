@@ -46,6 +46,7 @@ from tuner.evaluation import EvaluationCancelled, Evaluator
 from tuner.gait import Gait, GaitParams
 from tuner.profile import RobotProfile
 from tuner.recording import Recording
+from tuner.robot.checks import DeployConfig
 from tuner.sim import BodyPoses, RobustnessReport
 from tuner.sim.model import BodyGeometry
 from tuner.ui import panels, scene, trials
@@ -145,7 +146,13 @@ class TunerApp:
         self.controls.show(self.defaults)
         self._build_playback()
         self._build_trials()
-        self.deploy = DeployPanel(server, self.gaits_dir, recording, on_robot=self._robot_changed)
+        self.deploy = DeployPanel(  # deploy writes the gains of the profile the simulations use
+            server,
+            self.gaits_dir,
+            recording,
+            config=DeployConfig(lock_memory=False, profile=self.pipeline.evaluator.variant.profile),
+            on_robot=self._robot_changed,
+        )
         sliders = lambda: self.params_cls.from_dict(self.controls.values())  # noqa: E731
         self.autotune = AutoTunePanel(server, sliders, self.load_params)  # issue 11
         self.stability = StabilityPanel(server, sliders, self.load_params)
