@@ -1,4 +1,4 @@
-"""The DARwIn-OP gait tuner: serve | plan | simulate | optimize | map | deploy | emulate | identify | review.
+"""gait-tuner serve | plan | simulate | optimize | map | deploy | emulate | identify | review: DARwIn-OP.
 
 Heavy modules are imported inside each command so that ``deploy`` and ``emulate`` run with only
 numpy and pyserial (the robot's onboard PC, the core install) and ``--help`` is instant. A
