@@ -1,5 +1,6 @@
 """Deploying a gait over a real pty to the emulator: what is streamed, what is refused, how it stops."""
 
+import json
 import math
 import os
 import re
@@ -448,6 +449,20 @@ def test_cli_deploy_keeps_its_log_next_to_the_gait(
         np.testing.assert_array_equal(
             saved.goal_ticks[saved.gait_start :], angle_to_ticks(synthetic_gait(1.2).q)
         )
+
+
+def test_cli_deploy_json_prints_one_summary_and_nothing_else(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """Issue 13: ``deploy --json`` reports like every other command: one JSON object on stdout."""
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.4), WALKED)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--yes", "--json"]) == DEPLOY_COMPLETED
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["outcome"] == "completed" and summary["moved"] and summary["exit_code"] == 0
+    assert summary["gait_rows_sent"] == len(synthetic_gait(0.4).t)
+    assert DeployLog.load(summary["log"]).outcome == "completed"
 
 
 INTERRUPTED = (

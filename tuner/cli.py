@@ -518,6 +518,7 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     from tuner.robot.connect import connect
     from tuner.robot.log import default_log_path, open_journal
 
+    say = log.info if args.json else print  # --json: stdout carries only the summary
     config = checks.DEFAULT_CONFIG
     if args.robot is not None:  # the profile whose gains deploy writes (default: the shipped one)
         config = dataclasses.replace(config, profile=_robot(args))
@@ -526,16 +527,16 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
     checked = check_gait(frames, offsets, force=args.force, config=config)  # refuses before connecting
     rows = len(checked.goals)
-    print(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
+    say(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
     journal = open_journal(log_path, args.port, frames.name) if log_path is not None else None
     started = False
     try:
         robot = connect(args.port, config)
         try:
-            print(robot.describe())
+            say(robot.describe())
             deployment = stream.Deployment(robot, checked, config=config, journal=journal)
             if deployment.warning:
-                print(f"WARNING: {deployment.warning}")
+                log.warning("%s", deployment.warning)
             if not args.yes:
                 if not sys.stdin or not sys.stdin.isatty():
                     raise DeployRefused(
@@ -545,7 +546,7 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
                     print("not moved")
                     return DEPLOY_NOT_MOVED
             started = True
-            return _stream(deployment, log_path)
+            return _stream(deployment, log_path, as_json=args.json)
         finally:
             robot.close()
     finally:
@@ -553,11 +554,35 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
             journal.remove()  # nothing was streamed: no log, no journal
 
 
-def _stream(deployment: Deployment, log_path: Path | None) -> int:
-    """Run a checked deployment to its end (Ctrl-C stops it); keep its log; the exit code."""
+def _stream(deployment: Deployment, log_path: Path | None, as_json: bool = False) -> int:
+    """Run a checked deployment to its end (Ctrl-C stops it); keep its log; the exit code.
+
+    ``as_json``: the summary is one JSON object on stdout (outcome, reason, moved, rows, log, exit
+    code) and the progress lines go to the log (stderr)."""
+
+    code, where = _run_stream(deployment, log_path, quiet=as_json)
+    if as_json:
+        result = deployment.log
+        summary = {
+            "outcome": result.outcome,
+            "reason": result.reason,
+            "moved": deployment.moved,
+            "rows_sent": len(result.goal_ticks),
+            "gait_rows_sent": max(0, len(result.goal_ticks) - result.gait_start),
+            "log": where,
+            "exit_code": code,
+        }
+        json.dump(summary, sys.stdout)
+        print()
+    return code
+
+
+def _run_stream(deployment: Deployment, log_path: Path | None, quiet: bool) -> tuple[int, str | None]:
+    """The stream itself (see :func:`_stream`); the exit code and where the log was kept."""
     from tuner.robot.log import keep_log
 
-    terminal = sys.stdout.isatty()
+    say = log.info if quiet else print
+    terminal = sys.stdout.isatty() and not quiet
     deployment.start()
     try:
         while not deployment.wait(0.5):
@@ -569,21 +594,23 @@ def _stream(deployment: Deployment, log_path: Path | None) -> int:
         deployment.stop()
         deployment.wait()
     result = deployment.log
-    print(("\r" if terminal else "") + deployment.status)
-    print(next((text for _, text in result.events if text.startswith("streaming thread")), ""))
+    if terminal:
+        print("\r", end="")
+    say(deployment.status)
+    say(next((text for _, text in result.events if text.startswith("streaming thread")), ""))
     if not deployment.moved:
         code = DEPLOY_NOT_MOVED
     else:
         code = DEPLOY_COMPLETED if result.outcome == "completed" else DEPLOY_MOVED
     if log_path is None:
-        return code
+        return code, None
     try:
         where = keep_log(result, log_path, deployment.journal)
     except OSError as exc:
         print(f"error: cannot keep the whole deployment log {log_path}: {exc}", file=sys.stderr)
-        return DEPLOY_LOG_LOST if deployment.moved else code
-    print(f"deployment log: {where}")
-    return code
+        return (DEPLOY_LOG_LOST if deployment.moved else code), None
+    say(f"deployment log: {where}")
+    return code, where
 
 
 def _cmd_identify_excite(args: argparse.Namespace) -> int:
@@ -748,6 +775,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "deploy-logs/<gait>-<YYYYmmdd-HHMMSS>.npz next to the gait), also after a fault or Ctrl-C",
     )
     keep.add_argument("--no-log", action="store_true", help="keep no deployment log")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
     p.set_defaults(func=_cmd_deploy)
 
     p = command_parser(
