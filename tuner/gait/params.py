@@ -171,6 +171,46 @@ class GaitParams:
         ("zero", "level"),
     )
 
+    # --- the per-tick controller (tuner/control.py): feed-forward and IMU balance feedback -------
+    feedforward: str = _choice(
+        "off",
+        "Compliance + lag feed-forward: 'on' adds to each servo goal the deflection its planned load "
+        "will cause (inverse-dynamics torque / the profile's stiffness), sent the profile's bus delay early",
+        ("off", "on"),
+    )
+    feedforward_gain: float = _num(
+        1.0,
+        "Share of the planned load deflection added to the goals when feedforward = 'on'; 1",
+        "1",
+        0.0,
+        1.5,
+    )
+    balance: str = _choice(
+        "off",
+        "IMU balance feedback: 'on' corrects the support legs' ankle (and hip) pitch and roll every tick "
+        "from the gyro and the accelerometer's tilt, against what the plan makes the IMU read",
+        ("off", "on"),
+    )
+    balance_tilt_gain: float = _num(
+        0.0,
+        "Ankle correction per radian of torso tilt away from the planned attitude (accelerometer); rad/rad",
+        "1",
+        0.0,
+        3.0,
+    )
+    balance_rate_gain: float = _num(
+        0.05, "Ankle correction per rad/s of torso angular rate (gyro); s", "s", 0.0, 0.5
+    )
+    balance_hip_gain: float = _num(
+        0.0, "Stance hip correction per rad/s of torso angular rate (gyro); s", "s", 0.0, 0.5
+    )
+    balance_limit: float = _num(
+        6.0 * _DEG, "Largest balance correction of any joint (clipped); rad", "rad", 0.0, 20.0 * _DEG
+    )
+    balance_cutoff: float = _num(
+        8.0, "Cut-off of the first-order low-pass on the gyro and the tilt; Hz", "Hz", 0.5, 50.0
+    )
+
     def __post_init__(self) -> None:
         # Store plain Python numbers (numpy scalars, TOML ints, UI floats like 20.0 for an int field),
         # so the parameters stay hashable, comparable and JSON-safe; anything else fails validate().

@@ -139,6 +139,12 @@ class Verdict:
     """Steps that landed farther than :data:`FOOTPRINT_TOLERANCE` from their footprint; count."""
     corridor_deviation_max: float = 0.0
     """Largest sideways distance of the CoM from the planned CoM path during the walk; m."""
+    tracking_error_rms: float | None = None
+    """RMS over the walk (until a fall) and the 12 leg joints of simulated − planned joint angle:
+    how far the soft, late servos follow the plan (the feed-forward of :mod:`tuner.control` shrinks
+    it); None when the joints were not measured; rad."""
+    tracking_error_max: float | None = None
+    """Largest |simulated − planned| leg joint angle over the same ticks; rad."""
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe dict (floats, ints, bools, strings, lists, None; never NaN)."""
@@ -178,6 +184,11 @@ class Verdict:
             f" standing at end: {'yes' if self.standing_at_end else 'no'},"
             f" IK reach margin {mm(self.reach_margin)}",
         ]
+        if self.tracking_error_rms is not None and self.tracking_error_max is not None:
+            lines.append(
+                f"  leg joints vs plan: rms {_fmt(math.degrees(self.tracking_error_rms), 2)}°,"
+                f" max {_fmt(math.degrees(self.tracking_error_max), 2)}°"
+            )
         return "\n".join(lines)
 
 
@@ -297,6 +308,8 @@ class Measurements:
     """From inverse dynamics of the planned motion, if computed; dimensionless."""
     unstable_steps: int = 0
     """Physics steps MuJoCo flagged as numerically unstable (it then resets the state); count."""
+    q: np.ndarray | None = None
+    """(k, 20) joint angles, for the tracking error against ``gait.q``; None = not measured; rad."""
 
 
 def fall_index(base_pos: np.ndarray, base_rot: np.ndarray, settled_height: float) -> int | None:
@@ -548,4 +561,20 @@ def judge(gait: Gait, m: Measurements) -> Verdict:
         footprint_error_max=footprint_max,
         footprints_missed=missed,
         corridor_deviation_max=corridor,
+        **_tracking_error(gait, m.q, end),
     )
+
+
+LEG_COLUMNS = slice(6, 18)
+"""Columns of the leg joints (IDs 7..18) in ID order."""
+
+
+def _tracking_error(gait: Gait, q: np.ndarray | None, end: int) -> dict[str, float | None]:
+    """``tracking_error_rms`` / ``_max`` of the leg joints over the first ``end`` ticks (Verdict)."""
+    if q is None or end < 1:
+        return {"tracking_error_rms": None, "tracking_error_max": None}
+    err = np.asarray(q[:end, LEG_COLUMNS], dtype=float) - np.asarray(gait.q[:end, LEG_COLUMNS], dtype=float)
+    return {
+        "tracking_error_rms": float(np.sqrt(np.mean(err * err))),
+        "tracking_error_max": float(np.abs(err).max()),
+    }

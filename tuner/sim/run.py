@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import functools
 import math
+from collections import deque
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -30,6 +31,16 @@ import mujoco
 import numpy as np
 
 from tuner import darwin, quaternion
+from tuner.control import Controller, ControllerPlan, ControllerSettings, ImuReading, tilt_from_accel
+from tuner.profile import RobotProfile
+from tuner.robot.devices import (
+    ACCEL_COUNTS_PER_G,
+    GYRO_COUNTS_PER_DPS,
+    accel_counts_to_g,
+    accel_g_to_counts,
+    gyro_counts_to_dps,
+    gyro_dps_to_counts,
+)
 from tuner.sim import contact
 from tuner.sim.metrics import (
     AFTER_FALL,
@@ -58,6 +69,12 @@ HOLD_TIME = 1.0
 """Time the gait's last pose is held after the gait (recorded: it shows whether it stands); s."""
 SUPPORT_LOAD_FRACTION = 0.02
 """A foot is part of the support polygon when it carries more than this fraction of the weight."""
+IMU_NOISE_COUNTS = 1.0
+"""Standard deviation of the simulated CM-730 gyro / accelerometer noise, in the CM-730's own counts
+(≈ 1 °/s, 0.008 g), on top of its 10-bit quantisation: the framework's gyro calibration accepts a
+still robot only when the counts' standard deviation is below 2 (bus facts, MotionManager); counts."""
+IMU_NOISE_SEED = 0
+"""Seed of the IMU noise: every run of a gait on a variant is the same run."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -230,7 +247,12 @@ def simulate(
     n_gait = len(t_gait)
     n_hold = round(HOLD_TIME / ts)
     k_max = n_gait + n_hold
-    commands = servo_commands(gait.q, k_max, variant.delay_ticks)
+    controller = controller_for(gait, variant)
+    # Without feedback the goals are known before the run: one vectorised quantise-and-delay.
+    commands = servo_commands(controller.goals, k_max, variant.delay_ticks)
+    closed_loop = controller.feedback
+    if closed_loop:
+        imu = _ImuSensor(model, variant.delay_ticks)
 
     data = mujoco.MjData(model)
     data.qpos[:] = _initial_qpos(robot, gait)
@@ -278,7 +300,11 @@ def simulate(
         if fell_at is None and (xpos[torso, 2] < low or xmat[torso, 8] < cos_tilt):
             fell_at = k
             stop_at = min(k_max, k + 1 + round(AFTER_FALL / ts))
-        ctrl[:] = commands[k]
+        if closed_loop:
+            # The goal of tick k from the reading of tick k - 1, reaching the motor delay ticks later.
+            ctrl[:] = imu.command(controller.step(k, imu.reading), data)
+        else:
+            ctrl[:] = commands[k]
         if k == push_from:
             xfrc_torso[:] = push_force
         elif k == push_to:
@@ -326,6 +352,7 @@ def simulate(
             if planned_torque_peak is None
             else planned_torque_peak
         ),
+        q=q,
     )
     return SimResult(
         gait=gait,
@@ -347,6 +374,98 @@ def simulate(
         body_quat=body_quat,
         verdict=judge(gait, measurements),
     )
+
+
+def controller_for(gait: Gait, variant: ModelVariant) -> Controller:
+    """The per-tick controller of ``gait``'s settings (its GaitParams) for the robot of ``variant``.
+
+    It knows only what the robot's owner knows: the profile's nominal stiffness and bus delay, and
+    the plan computed on the nominal robot (:func:`controller_plan`), not the variant's perturbation.
+    """
+    settings = ControllerSettings.from_params(gait.params.to_dict())
+    needs_plan = settings.feedforward or settings.balance
+    profile = variant.profile
+    return Controller(
+        gait.q,
+        gait.stance,
+        gait.double_support,
+        settings,
+        plan=controller_plan(gait, profile) if needs_plan else None,
+        stiffness=profile.servo_arrays()["kp"],
+        delay_ticks=round(profile.bus.delay_ticks.value),
+        dt=float(gait.params.sample_time),
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def controller_plan(gait: Gait, profile: RobotProfile | None = None) -> ControllerPlan:
+    """The arrays the controller needs of ``gait`` (:class:`~tuner.control.ControllerPlan`), on the
+    nominal robot of ``profile``: :func:`planned_torque`, and what the planned motion makes the IMU read.
+
+    Cached per gait object (a Gait compares by identity), so the perturbed runs of a robustness check
+    — forked after the nominal one — reuse the nominal run's.
+    """
+    variant = ModelVariant() if profile is None else ModelVariant(profile=profile)
+    robot = robot_for(variant)
+    model = robot.model
+    pos, quat = _bodies_on_unmoved_torso(robot, np.asarray(gait.q, dtype=float))
+    base_pos, base_quat = _pinned_base(robot, gait, pos, quat)
+    rot = quaternion.to_matrix(base_quat)  # (n, 3, 3) torso in world
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, darwin.IMU_SITE)
+    site_world = base_pos + rot @ model.site_pos[site]
+    dt = float(gait.params.sample_time)
+    n = len(gait.t)
+    if n >= 3:
+        accel_world = np.gradient(np.gradient(site_world, dt, axis=0), dt, axis=0)
+        drot = np.gradient(rot, dt, axis=0)
+        omega_skew = np.einsum("nji,njk->nik", rot, drot)  # Rᵀ Ṙ = [ω]× in the torso frame
+        rate = 0.5 * np.stack(
+            [omega_skew[:, 2, 1] - omega_skew[:, 1, 2], omega_skew[:, 0, 2] - omega_skew[:, 2, 0]], axis=1
+        )
+    else:
+        accel_world, rate = np.zeros((n, 3)), np.zeros((n, 2))
+    specific_force = np.einsum("nji,nj->ni", rot, accel_world + np.array([0.0, 0.0, darwin.GRAVITY]))
+    tilt = tilt_from_accel(specific_force)
+    imu = np.column_stack([tilt, rate[:, 1], rate[:, 0]])  # tilt pitch, roll; rate pitch (about y), roll (x)
+    return ControllerPlan(torque=planned_torque(gait, variant), imu=imu)
+
+
+class _ImuSensor:
+    """The CM-730 as the closed loop sees it in simulation: the IMU site's gyro and accelerometer in
+    the CM-730's 10-bit counts with noise (:data:`IMU_NOISE_COUNTS`), read one tick before the goal it
+    feeds is sent, and the goals quantised and delayed by the bus as :func:`servo_commands` does."""
+
+    def __init__(self, model: mujoco.MjModel, delay_ticks: int) -> None:
+        self._gyro = _sensor_slice(model, darwin.GYRO_SENSOR)
+        self._accel = _sensor_slice(model, darwin.ACCEL_SENSOR)
+        self._rng = np.random.default_rng(IMU_NOISE_SEED)
+        self.reading = ImuReading.upright()
+        """The reading the next goal is computed from (the previous tick's)."""
+        self._pending: deque[np.ndarray] = deque()
+        self._delay = delay_ticks
+
+    def command(self, goal: np.ndarray, data: mujoco.MjData) -> np.ndarray:
+        """What the servos act on this tick, given this tick's ``goal``; then read the IMU for the next."""
+        pending = self._pending
+        pending.append(darwin.ticks_to_angle(darwin.angle_to_ticks(goal)))
+        # The first goal is held until the bus delivers the next (as servo_commands does).
+        acting = pending.popleft() if len(pending) > self._delay else pending[0]
+        sensors = data.sensordata
+        noise = self._rng.normal(0.0, IMU_NOISE_COUNTS, 6)
+        gyro_counts = gyro_dps_to_counts(np.degrees(sensors[self._gyro]) + noise[:3] / GYRO_COUNTS_PER_DPS)
+        accel_counts = accel_g_to_counts(
+            sensors[self._accel] / darwin.GRAVITY + noise[3:] / ACCEL_COUNTS_PER_G
+        )
+        self.reading = ImuReading(
+            np.radians(gyro_counts_to_dps(gyro_counts)), accel_counts_to_g(accel_counts)
+        )
+        return acting
+
+
+def _sensor_slice(model: mujoco.MjModel, name: str) -> slice:
+    sensor = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, name)
+    adr = int(model.sensor_adr[sensor])
+    return slice(adr, adr + int(model.sensor_dim[sensor]))
 
 
 def servo_commands(targets: np.ndarray, n_ticks: int, delay_ticks: int) -> np.ndarray:

@@ -1,0 +1,260 @@
+"""The per-tick walking controller: the planned goals, a compliance + lag feed-forward, IMU balance feedback.
+
+One object, two places (DESIGN.md §1: deploy is one more consumer of a Gait, never a second
+controller): the simulation (:func:`tuner.sim.run.simulate`) calls :meth:`Controller.step` every
+8 ms with the simulated IMU, deploy (:mod:`tuner.robot.stream`) with the CM-730's readings. numpy
+only — no scipy, no MuJoCo — so it runs on the robot's PC; what needs MuJoCo (the planned motion's
+inverse dynamics and the IMU it implies) is computed on the simulation side once per gait and handed
+over as a :class:`ControllerPlan` of plain arrays (saved in the gait file, :mod:`tuner.gaitfile`).
+
+Three layers, each off by default (:class:`ControllerSettings`, from the GaitParams fields of the
+Advanced group):
+
+1. **Open loop** — the gait's planned angles, exactly (the replay of a saved gait; bit-identical).
+2. **Compliance + lag feed-forward** — an MX-28 is a stiff spring to its goal, not a position source:
+   under a load τ it stands τ/K off its goal, and it acts on a goal the bus delay d late. So goal k
+   is the plan at k + d plus the deflection its planned load will cause, ``τ_plan[k + d] / K``
+   (per joint, K from the robot profile). ``τ_plan`` is the planned motion's inverse dynamics with
+   the planned support's contact forces (:func:`tuner.sim.run.planned_torque`); it includes the
+   back-EMF damping D·q̇ and the armature's inertia, so the servo's own first-order lag (time
+   constant D/K ≈ 35 ms) is led by the same term — the bus delay is the only lead left to add.
+3. **IMU balance feedback** (thesis §4.3, future work: "the inputs from the gyroscope and
+   accelerometer could be … used to … adjust"): per tick, the torso's tilt as the accelerometer
+   sees it and its pitch / roll rate (gyro), each against what the plan makes the IMU read
+   (:attr:`ControllerPlan.imu`), low-passed; the error turns the support leg(s)' ankle pitch and
+   roll (and, with ``hip_gain``, the stance hip) so as to rotate the torso back — the ankle
+   strategy. Comparing the accelerometer with the *planned specific force* rather than with gravity
+   keeps the planned sway's acceleration (≈ 0.04 g) out of the tilt. Corrections are clipped to
+   ``limit`` and change by at most :data:`MAX_CORRECTION_STEP` per tick.
+
+Joint signs come from the model (pinned by tests/test_controller.py): with the foot held, +1 rad on
+the right ankle pitch servo pitches the torso forward by 1 rad, on the left one backward, etc.
+(:data:`TORSO_PITCH_PER_JOINT`, :data:`TORSO_ROLL_PER_JOINT`). Frames: torso frame T, x forward,
+y left, z up; pitch > 0 leans forward, roll > 0 leans right (rotation about +x).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from tuner.darwin import CONTROL_PERIOD, JOINT_INDEX, NUM_JOINTS
+from tuner.errors import ParameterError
+
+_L, _R = 0, 1
+ANKLE_PITCH = (JOINT_INDEX["l_ankle_pitch"], JOINT_INDEX["r_ankle_pitch"])
+"""Columns of the (left, right) ankle pitch servos."""
+ANKLE_ROLL = (JOINT_INDEX["l_ankle_roll"], JOINT_INDEX["r_ankle_roll"])
+HIP_PITCH = (JOINT_INDEX["l_hip_pitch"], JOINT_INDEX["r_hip_pitch"])
+HIP_ROLL = (JOINT_INDEX["l_hip_roll"], JOINT_INDEX["r_hip_roll"])
+
+TORSO_PITCH_PER_JOINT = {
+    ANKLE_PITCH[_L]: -1.0,
+    ANKLE_PITCH[_R]: 1.0,
+    HIP_PITCH[_L]: 1.0,
+    HIP_PITCH[_R]: -1.0,
+}
+"""Torso pitch (forward +) per +1 rad of the joint with that leg's foot held flat; rad/rad."""
+TORSO_ROLL_PER_JOINT = {
+    ANKLE_ROLL[_L]: -1.0,
+    ANKLE_ROLL[_R]: -1.0,
+    HIP_ROLL[_L]: 1.0,
+    HIP_ROLL[_R]: 1.0,
+}
+"""Torso roll (lean right +) per +1 rad of the joint with that leg's foot held flat; rad/rad."""
+
+MAX_CORRECTION_STEP = 0.01
+"""Largest change of a balance correction from one tick to the next (1.25 rad/s at 8 ms: a fifth
+of the MX-28's no-load speed, so a corrected goal stays within deploy's per-tick step); rad."""
+IMU_COLUMNS = ("tilt pitch", "tilt roll", "rate pitch", "rate roll")
+"""Columns of :attr:`ControllerPlan.imu`."""
+
+
+class ImuReading(NamedTuple):
+    """One tick's IMU sample, as the CM-730 gives it (converted to SI)."""
+
+    gyro: np.ndarray
+    """(3,) angular rate about the torso's x, y, z; rad/s."""
+    accel: np.ndarray
+    """(3,) specific force along the torso's x, y, z (+1 on z standing upright); g."""
+
+    @classmethod
+    def upright(cls) -> ImuReading:
+        """The reading of a robot standing still and level."""
+        return cls(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+
+
+def tilt_from_accel(accel: np.ndarray) -> np.ndarray:
+    """(..., 2) pitch (forward +) and roll (right +) of the torso from the specific force (..., 3).
+
+    Standing still the accelerometer reads gravity's reaction, ``Rᵀ e_z``: leaning forward by θ
+    it reads x = −sin θ, z = cos θ; leaning right by φ, y = sin φ (``stream._judge`` names falls
+    the same way); rad.
+    """
+    a = np.asarray(accel, dtype=float)
+    return np.stack([np.arctan2(-a[..., 0], a[..., 2]), np.arctan2(a[..., 1], a[..., 2])], axis=-1)
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """Which layers run and their gains (GaitParams' controller fields; module docstring)."""
+
+    feedforward: bool = False
+    feedforward_gain: float = 1.0
+    """Share of τ_plan / K added; 1."""
+    balance: bool = False
+    tilt_gain: float = 0.0
+    """Ankle correction per rad of tilt error; rad/rad."""
+    rate_gain: float = 0.0
+    """Ankle correction per rad/s of rate error; s."""
+    hip_gain: float = 0.0
+    """Stance hip correction per rad/s of rate error; s."""
+    limit: float = 0.0
+    """Largest correction of any joint; rad."""
+    cutoff: float = 8.0
+    """Low-pass cut-off on tilt and rate; Hz."""
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, Any]) -> ControllerSettings:
+        """The settings of a GaitParams mapping (``GaitParams.to_dict()`` or a gait file's ``params``);
+        a mapping without the controller fields (a gait saved before them) is the open loop."""
+        balance = params.get("balance", "off") == "on"
+        feedforward = params.get("feedforward", "off") == "on"
+        return cls(
+            feedforward=feedforward,
+            feedforward_gain=float(params["feedforward_gain"]) if feedforward else 1.0,
+            balance=balance,
+            tilt_gain=float(params["balance_tilt_gain"]) if balance else 0.0,
+            rate_gain=float(params["balance_rate_gain"]) if balance else 0.0,
+            hip_gain=float(params["balance_hip_gain"]) if balance else 0.0,
+            limit=float(params["balance_limit"]) if balance else 0.0,
+            cutoff=float(params["balance_cutoff"]) if balance else 8.0,
+        )
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerPlan:
+    """What the controller needs of a gait beyond its angles; computed where MuJoCo is, once per gait."""
+
+    torque: np.ndarray
+    """(n, 20) joint torques of the planned motion with the planned support's contact forces; N·m."""
+    imu: np.ndarray
+    """(n, 4) what the plan makes the IMU read (:data:`IMU_COLUMNS`): the tilt of the planned specific
+    force (rad) and the planned torso pitch / roll rate (rad/s)."""
+
+
+class Controller:
+    """Goals for every 8 ms tick of one walk: the plan, its feed-forward, and the balance feedback.
+
+    ``q``, ``stance`` (+1 left / −1 right / 0 both), ``double_support``: the gait's arrays (n rows).
+    ``plan`` is needed by the feed-forward and the feedback; ``stiffness`` (20,) N·m/rad and
+    ``delay_ticks`` are the robot profile's (its nominal servo stiffness and bus delay).
+    """
+
+    def __init__(
+        self,
+        q: np.ndarray,
+        stance: np.ndarray,
+        double_support: np.ndarray,
+        settings: ControllerSettings,
+        *,
+        plan: ControllerPlan | None = None,
+        stiffness: np.ndarray | None = None,
+        delay_ticks: int = 0,
+        dt: float = CONTROL_PERIOD,
+    ) -> None:
+        q = np.asarray(q, dtype=float)
+        n = len(q)
+        if q.ndim != 2 or q.shape[1] != NUM_JOINTS or n < 1:
+            raise ParameterError("q", q.shape, f"(n >= 1, {NUM_JOINTS}) planned servo angles (rad)")
+        if (settings.feedforward or settings.balance) and plan is None:
+            raise ParameterError("plan", None, "a ControllerPlan: feed-forward and balance need one")
+        if plan is not None and (plan.torque.shape != (n, NUM_JOINTS) or plan.imu.shape != (n, 4)):
+            raise ParameterError(
+                "plan", (plan.torque.shape, plan.imu.shape), f"torque ({n}, {NUM_JOINTS}) and imu ({n}, 4)"
+            )
+        if not (isinstance(delay_ticks, int) and delay_ticks >= 0):
+            raise ParameterError("delay_ticks", delay_ticks, "an int >= 0")
+        self.settings = settings
+        self.plan = plan
+        self.n = n
+        self.dt = dt
+        self.goals = self._open_loop(q, settings, plan, stiffness, delay_ticks)
+        """(n, 20) the goals without feedback (the plan, with the feed-forward when on); rad."""
+        stance = np.asarray(stance)
+        both = np.asarray(double_support, dtype=bool) | (stance == 0)
+        self._support = np.stack([both | (stance > 0), both | (stance < 0)], axis=1).astype(float)
+        self._alpha = 1.0 - math.exp(-2.0 * math.pi * settings.cutoff * dt)
+        self.reset()
+
+    @staticmethod
+    def _open_loop(
+        q: np.ndarray,
+        settings: ControllerSettings,
+        plan: ControllerPlan | None,
+        stiffness: np.ndarray | None,
+        delay_ticks: int,
+    ) -> np.ndarray:
+        if not settings.feedforward or plan is None:
+            return q
+        if stiffness is None:
+            raise ParameterError(
+                "stiffness", None, f"({NUM_JOINTS},) servo stiffness (N·m/rad) for the feed-forward"
+            )
+        k = np.asarray(stiffness, dtype=float)
+        if k.shape != (NUM_JOINTS,) or not np.all(np.isfinite(k) & (k > 0)):
+            raise ParameterError("stiffness", k, f"({NUM_JOINTS},) finite values > 0 (N·m/rad)")
+        ahead = np.minimum(np.arange(len(q)) + delay_ticks, len(q) - 1)
+        return q[ahead] + settings.feedforward_gain * plan.torque[ahead] / k
+
+    @property
+    def feedback(self) -> bool:
+        """True when :meth:`step` reads the IMU (balance on); otherwise the goals are :attr:`goals`."""
+        return self.settings.balance
+
+    def reset(self) -> None:
+        """Forget the filter state and corrections (before a new walk)."""
+        self._filtered: np.ndarray | None = None
+        self._correction = np.zeros(NUM_JOINTS)
+
+    def step(self, k: int, reading: ImuReading) -> np.ndarray:
+        """(20,) goals of tick ``k`` (clipped to the walk's last row) from the latest IMU reading; rad."""
+        k = min(max(int(k), 0), self.n - 1)
+        if not self.feedback:
+            return self.goals[k]
+        return self.goals[k] + self.correct(k, reading)
+
+    def correct(self, k: int, reading: ImuReading) -> np.ndarray:
+        """(20,) the balance correction of tick ``k`` (updates the filter); rad."""
+        s, plan = self.settings, self.plan
+        assert plan is not None  # checked in __init__ when balance is on
+        gyro = np.asarray(reading.gyro, dtype=float)
+        measured = np.array([*tilt_from_accel(reading.accel), gyro[1], gyro[0]])
+        if not np.all(np.isfinite(measured)):
+            measured = plan.imu[k]  # a lost reading corrects nothing (deploy stops on silence)
+        error = measured - plan.imu[k]
+        if self._filtered is None:
+            self._filtered = error
+        else:
+            self._filtered = self._filtered + self._alpha * (error - self._filtered)
+        e_pitch, e_roll, w_pitch, w_roll = self._filtered
+        # The torso rotation that undoes the error (the ankle strategy) and the hip's rate damping.
+        ankle = -np.array(
+            [s.tilt_gain * e_pitch + s.rate_gain * w_pitch, s.tilt_gain * e_roll + s.rate_gain * w_roll]
+        )
+        hip = -s.hip_gain * np.array([w_pitch, w_roll])
+        target = np.zeros(NUM_JOINTS)
+        for side in (_L, _R):
+            w = self._support[k, side]
+            target[ANKLE_PITCH[side]] = w * TORSO_PITCH_PER_JOINT[ANKLE_PITCH[side]] * ankle[0]
+            target[ANKLE_ROLL[side]] = w * TORSO_ROLL_PER_JOINT[ANKLE_ROLL[side]] * ankle[1]
+            target[HIP_PITCH[side]] = w * TORSO_PITCH_PER_JOINT[HIP_PITCH[side]] * hip[0]
+            target[HIP_ROLL[side]] = w * TORSO_ROLL_PER_JOINT[HIP_ROLL[side]] * hip[1]
+        target = np.clip(target, -s.limit, s.limit)
+        step = np.clip(target - self._correction, -MAX_CORRECTION_STEP, MAX_CORRECTION_STEP)
+        self._correction = self._correction + step
+        return self._correction.copy()
