@@ -193,7 +193,7 @@ class GaitParams:
     )
     balance_tilt_gain: float = _num(
         0.0,
-        "Ankle correction per radian of torso tilt away from the planned attitude (accelerometer); rad/rad",
+        "Ankle correction per radian of torso tilt away from what the plan makes the accelerometer read; 1",
         "1",
         0.0,
         3.0,

@@ -1,0 +1,201 @@
+"""tuner.control: the open loop is the plan exactly, the feedback's signs, the feed-forward and the push."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mujoco
+import numpy as np
+import pytest
+
+from tuner import darwin
+from tuner.control import (
+    ANKLE_PITCH,
+    ANKLE_ROLL,
+    MAX_CORRECTION_STEP,
+    TORSO_PITCH_PER_JOINT,
+    TORSO_ROLL_PER_JOINT,
+    Controller,
+    ControllerPlan,
+    ControllerSettings,
+    ImuReading,
+    tilt_from_accel,
+)
+from tuner.errors import ParameterError
+from tuner.gait import GaitParams, plan
+from tuner.sim.model import ModelVariant, Push
+from tuner.sim.run import _bodies_on_unmoved_torso, controller_for, robot_for, simulate
+
+N = 50
+LEG = slice(6, 18)
+SETTINGS = ControllerSettings(
+    balance=True, tilt_gain=0.5, rate_gain=0.05, hip_gain=0.02, limit=0.2, cutoff=50.0
+)
+
+
+def _mirror(q: np.ndarray) -> np.ndarray:
+    """The left/right mirror image of servo angles (20,): every leg joint's twin, negated (the twins'
+    axes are mirrored or shared, DESIGN.md §2), hip yaw included."""
+    out = q.copy()
+    for i in range(6, 18, 2):  # (right, left) pairs in ID order: 7/8 hip yaw … 17/18 ankle roll
+        out[i], out[i + 1] = -q[i + 1], -q[i]
+    return out
+
+
+def _controller(stance: int, settings: ControllerSettings = SETTINGS) -> Controller:
+    q = np.zeros((N, darwin.NUM_JOINTS))
+    plan_ = ControllerPlan(torque=np.zeros((N, darwin.NUM_JOINTS)), imu=np.zeros((N, 4)))
+    return Controller(q, np.full(N, stance), np.zeros(N, dtype=bool), settings, plan=plan_)
+
+
+def _leaning(
+    pitch: float = 0.0, roll: float = 0.0, rate_pitch: float = 0.0, rate_roll: float = 0.0
+) -> ImuReading:
+    """What a still IMU reads on a torso leaning ``pitch`` forward and ``roll`` right."""
+    accel = np.array([-math.sin(pitch) * math.cos(roll), math.sin(roll), math.cos(pitch) * math.cos(roll)])
+    return ImuReading(np.array([rate_roll, rate_pitch, 0.0]), accel)
+
+
+def test_tilt_from_accel_reads_forward_and_right_lean() -> None:
+    pitch, roll = tilt_from_accel(_leaning(0.1, 0.05).accel)
+    assert pitch == pytest.approx(0.1, abs=1e-3) and roll == pytest.approx(0.05, abs=1e-3)
+
+
+@pytest.mark.parametrize("name", ["l_ankle_pitch", "r_ankle_pitch", "l_hip_pitch", "r_hip_pitch"])
+def test_the_pitch_sign_tables_match_the_model(name: str) -> None:
+    _check_sign(name, TORSO_PITCH_PER_JOINT, axis=1)
+
+
+@pytest.mark.parametrize("name", ["l_ankle_roll", "r_ankle_roll", "l_hip_roll", "r_hip_roll"])
+def test_the_roll_sign_tables_match_the_model(name: str) -> None:
+    _check_sign(name, TORSO_ROLL_PER_JOINT, axis=0)
+
+
+def _check_sign(name: str, table: dict[int, float], axis: int) -> None:
+    """+0.05 rad on the joint, that leg's foot held: the torso turns by table[joint] × 0.05 (FK)."""
+    robot = robot_for(ModelVariant())
+    col = darwin.JOINT_INDEX[name]
+    q = np.zeros((2, darwin.NUM_JOINTS))
+    q[1, col] = 0.05
+    _, quat = _bodies_on_unmoved_torso(robot, q)
+    foot = robot.foot_body[0 if name.startswith("l_") else 1] - 1
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, quat[1, foot])
+    torso_in_foot = mat.reshape(3, 3).T
+    rotation = 0.5 * np.array(
+        [
+            torso_in_foot[2, 1] - torso_in_foot[1, 2],
+            torso_in_foot[0, 2] - torso_in_foot[2, 0],
+            torso_in_foot[1, 0] - torso_in_foot[0, 1],
+        ]
+    )
+    assert rotation[axis] == pytest.approx(table[col] * 0.05, abs=1e-3)
+
+
+@pytest.mark.parametrize("stance", [1, -1])
+def test_a_torso_pitched_forward_gets_the_ankle_command_that_pitches_it_back(stance: int) -> None:
+    ctrl = _controller(stance)
+    side = 0 if stance > 0 else 1
+    col = ANKLE_PITCH[side]
+    correction = ctrl.correct(0, _leaning(pitch=0.1))
+    assert TORSO_PITCH_PER_JOINT[col] * correction[col] < 0  # rotates the torso backward
+    other = ANKLE_PITCH[1 - side]
+    assert correction[other] == 0.0  # the swing leg is left alone
+    back = _controller(stance).correct(0, _leaning(pitch=-0.1))
+    assert back[col] == -correction[col]
+
+
+@pytest.mark.parametrize("stance", [1, -1])
+def test_a_torso_rolling_right_gets_the_ankle_command_that_rolls_it_left(stance: int) -> None:
+    col = ANKLE_ROLL[0 if stance > 0 else 1]
+    correction = _controller(stance).correct(0, _leaning(roll=0.05, rate_roll=0.5))
+    assert TORSO_ROLL_PER_JOINT[col] * correction[col] < 0
+
+
+@pytest.mark.parametrize("stance", [1, -1, 0])
+def test_the_feedback_is_mirror_symmetric(stance: int) -> None:
+    reading = _leaning(pitch=0.04, roll=0.03, rate_pitch=0.7, rate_roll=-0.4)
+    mirrored = ImuReading(
+        reading.gyro * np.array([-1.0, 1.0, -1.0]), reading.accel * np.array([1.0, -1.0, 1.0])
+    )
+    correction = _controller(stance).correct(0, reading)
+    mirrored_correction = _controller(-stance).correct(0, mirrored)
+    assert np.count_nonzero(correction[LEG]) >= 4
+    np.testing.assert_allclose(mirrored_correction, _mirror(correction), atol=1e-12)
+
+
+def test_corrections_are_clipped_and_rate_limited() -> None:
+    settings = dataclasses.replace(SETTINGS, tilt_gain=3.0, limit=0.05)
+    ctrl = _controller(1, settings)
+    steps = [ctrl.correct(k, _leaning(pitch=0.5)) for k in range(20)]
+    assert np.abs(np.diff([s[ANKLE_PITCH[0]] for s in steps])).max() <= MAX_CORRECTION_STEP + 1e-12
+    assert abs(steps[0][ANKLE_PITCH[0]]) == pytest.approx(MAX_CORRECTION_STEP)
+    assert abs(steps[-1][ANKLE_PITCH[0]]) == pytest.approx(0.05)
+
+
+def test_a_lost_reading_corrects_nothing() -> None:
+    ctrl = _controller(1)
+    lost = ImuReading(np.full(3, np.nan), np.full(3, np.nan))
+    assert np.all(ctrl.step(3, lost) == 0.0)
+
+
+def test_feedback_needs_a_plan_and_feedforward_a_stiffness() -> None:
+    q = np.zeros((N, darwin.NUM_JOINTS))
+    with pytest.raises(ParameterError, match="plan"):
+        Controller(q, np.ones(N), np.zeros(N, dtype=bool), SETTINGS)
+    plan_ = ControllerPlan(torque=np.zeros((N, darwin.NUM_JOINTS)), imu=np.zeros((N, 4)))
+    with pytest.raises(ParameterError, match="stiffness"):
+        Controller(q, np.ones(N), np.zeros(N, dtype=bool), ControllerSettings(feedforward=True), plan=plan_)
+
+
+def test_settings_from_params_default_to_the_open_loop() -> None:
+    assert ControllerSettings.from_params(GaitParams().to_dict()) == ControllerSettings()
+    assert ControllerSettings.from_params({}) == ControllerSettings()
+    on = ControllerSettings.from_params(GaitParams(feedforward="on", balance="on").to_dict())
+    assert on.feedforward and on.balance and on.rate_gain == GaitParams().balance_rate_gain
+
+
+def test_the_open_loop_is_the_saved_gait_exactly() -> None:
+    gait = plan(GaitParams(num_steps=4))
+    ctrl = controller_for(gait, ModelVariant())
+    assert not ctrl.feedback and ctrl.plan is None
+    assert ctrl.goals is gait.q or np.array_equal(ctrl.goals, gait.q)
+    assert all(np.array_equal(ctrl.step(k, ImuReading.upright()), gait.q[k]) for k in (0, 7, len(gait.q) - 1))
+
+
+def test_feedforward_leads_by_the_bus_delay_and_adds_the_load_deflection() -> None:
+    q = np.cumsum(np.full((N, darwin.NUM_JOINTS), 0.001), axis=0)
+    torque = np.full((N, darwin.NUM_JOINTS), 0.5)
+    ctrl = Controller(
+        q,
+        np.ones(N),
+        np.zeros(N, dtype=bool),
+        ControllerSettings(feedforward=True, feedforward_gain=0.8),
+        plan=ControllerPlan(torque=torque, imu=np.zeros((N, 4))),
+        stiffness=np.full(darwin.NUM_JOINTS, 10.0),
+        delay_ticks=2,
+    )
+    np.testing.assert_allclose(ctrl.goals[5], q[7] + 0.8 * 0.05)
+    np.testing.assert_allclose(ctrl.goals[-1], q[-1] + 0.8 * 0.05)
+
+
+def test_feedforward_shrinks_the_tracking_error_on_the_same_servo_model() -> None:
+    params = GaitParams(num_steps=6)
+    open_loop = simulate(plan(params)).verdict
+    fed = simulate(plan(dataclasses.replace(params, feedforward="on"))).verdict
+    assert open_loop.walked and fed.walked
+    assert open_loop.tracking_error_rms is not None and fed.tracking_error_rms is not None
+    assert fed.tracking_error_rms < 0.3 * open_loop.tracking_error_rms
+    assert fed.tracking_error_max is not None and open_loop.tracking_error_max is not None
+    assert fed.tracking_error_max < open_loop.tracking_error_max
+
+
+def test_balance_feedback_survives_a_lateral_push_the_open_loop_does_not() -> None:
+    """0.6 N·s to the left mid-walk: the feed-forward alone falls, with the gyro feedback it walks."""
+    params = GaitParams(num_steps=8, feedforward="on")
+    push = ModelVariant(push=Push(0.5, (0.0, 6.0, 0.0), 0.1), name="push left 0.6 N·s")
+    open_loop = simulate(plan(params), push).verdict
+    closed = simulate(plan(dataclasses.replace(params, balance="on")), push).verdict
+    assert open_loop.fell and open_loop.fall_direction == "left"
+    assert closed.walked, closed.reasons
