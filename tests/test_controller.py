@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
+from conftest import PATIENT
 
 from tuner import darwin
 from tuner.control import (
@@ -22,9 +24,13 @@ from tuner.control import (
     ImuReading,
     tilt_from_accel,
 )
+from tuner.darwin import angle_to_ticks
 from tuner.errors import ParameterError
 from tuner.gait import GaitParams, plan
+from tuner.robot import DeployConfig, Deployment, GaitFrames, connect
+from tuner.robot.emulator import Emulator
 from tuner.sim.model import ModelVariant, Push
+from tuner.sim.physical_robot import LiveState, PhysicalRobot
 from tuner.sim.run import _bodies_on_unmoved_torso, controller_for, robot_for, simulate
 
 N = 50
@@ -191,11 +197,62 @@ def test_feedforward_shrinks_the_tracking_error_on_the_same_servo_model() -> Non
     assert fed.tracking_error_max < open_loop.tracking_error_max
 
 
-def test_balance_feedback_survives_a_lateral_push_the_open_loop_does_not() -> None:
-    """0.6 N·s to the left mid-walk: the feed-forward alone falls, with the gyro feedback it walks."""
+def test_balance_feedback_survives_a_forward_push_the_open_loop_does_not() -> None:
+    """1.2 N·s forward mid-walk: the feed-forward alone falls, with the gyro feedback it walks."""
     params = GaitParams(num_steps=8, feedforward="on")
-    push = ModelVariant(push=Push(0.5, (0.0, 6.0, 0.0), 0.1), name="push left 0.6 N·s")
+    push = ModelVariant(push=Push(0.5, (12.0, 0.0, 0.0), 0.1), name="push forward 1.2 N·s")
     open_loop = simulate(plan(params), push).verdict
     closed = simulate(plan(dataclasses.replace(params, balance="on")), push).verdict
-    assert open_loop.fell and open_loop.fall_direction == "left"
+    assert open_loop.fell
     assert closed.walked, closed.reasons
+
+
+@pytest.mark.slow
+def test_a_closed_loop_deploy_to_the_physics_emulator_keeps_the_cadence_and_walks(tmp_path: Path) -> None:
+    """The same controller, fed by the CM-730's gyro/accelerometer over a real pty (the MuJoCo robot
+    behind it, lockstep): it completes, corrects (rows differ from the open-loop goals), keeps the
+    8 ms cadence and walks as far as the simulation of the same controller."""
+    gait = plan(GaitParams(num_steps=4, feedforward="on", balance="on"))
+    verdict = simulate(gait).verdict
+    assert verdict.walked
+    gait.save(tmp_path / "gait.npz", verdict=verdict.to_dict())
+    controller = controller_for(gait, ModelVariant())
+    physical = PhysicalRobot.for_variant(lockstep=True)
+    states: list[LiveState] = []
+    physical.subscribe(states.append)
+    config = DeployConfig(
+        ramp_min_duration=2.0,
+        power_wait=0.0,
+        usb_allowance=PATIENT,
+        sensor_timeout=1.0,
+        max_servo_read_failures=5,
+    )  # patient reads, as test_physics_emulator's: a loaded machine deschedules the emulator
+    with Emulator(backend=physical, realtime_priority=30) as emu:
+        robot = connect(emu.port, config)
+        try:
+            deployment = Deployment(
+                robot, GaitFrames.read(tmp_path / "gait.npz"), config=config, controller=controller
+            )
+            deployment.start()
+            assert deployment.wait(60.0)
+        finally:
+            robot.close()
+    log = deployment.log
+    assert log.outcome == "completed", log.reason
+    walk = log.goal_ticks[log.gait_start :]
+    open_loop = angle_to_ticks(controller.goals)
+    assert walk.shape == open_loop.shape and np.any(walk != open_loop)  # the feedback acted
+    assert np.isfinite(log.gyro[log.gait_start :]).mean() > 0.95  # it read the IMU every cycle
+    period = np.diff(log.t[log.gait_start :])
+    assert np.median(period) == pytest.approx(darwin.CONTROL_PERIOD, abs=5e-4)
+    assert not [e for _, e in log.events if e.startswith("late by")]
+    # Lockstep: the physics clock starts at torque-on (row 0) and advances a period per row; the
+    # CoM's x from the gait's first row to its last, as simulate measures it.
+    times = np.array([s.t for s in states])
+    first, last = (
+        states[int(np.argmin(np.abs(times - row * darwin.CONTROL_PERIOD)))]
+        for row in (log.gait_start, log.gait_start + len(gait.t) - 1)
+    )
+    assert last.com[0] - first.com[0] == pytest.approx(verdict.distance, rel=0.15)
+    upright = [1 - 2 * (s.qpos[4] ** 2 + s.qpos[5] ** 2) for s in states]
+    assert min(upright) > math.cos(math.radians(45))

@@ -42,7 +42,7 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from tuner.darwin import CONTROL_PERIOD, JOINT_INDEX, NUM_JOINTS
+from tuner.darwin import CONTROL_PERIOD, JOINT_INDEX, NO_LOAD_SPEED, NUM_JOINTS
 from tuner.errors import ParameterError
 
 _L, _R = 0, 1
@@ -70,8 +70,36 @@ TORSO_ROLL_PER_JOINT = {
 MAX_CORRECTION_STEP = 0.01
 """Largest change of a balance correction from one tick to the next (1.25 rad/s at 8 ms: a fifth
 of the MX-28's no-load speed, so a corrected goal stays within deploy's per-tick step); rad."""
+FEEDFORWARD_SMOOTHING = 0.1
+"""Width of the centred moving average over the planned load deflection τ/K. The plan hands the
+weight from one foot to the other in a tick at each support change (the torques jump: 0.2 rad of knee
+deflection at once), the robot over its double support (~0.1 s); the average spreads the jump over
+that time, so the fed-forward goals stay within deploy's per-tick step; s."""
+GOAL_SPEED_LIMIT = 0.9 * NO_LOAD_SPEED
+"""The fed-forward goals move no faster than this (deploy's default per-tick limit, 90 % of the
+MX-28's no-load speed): the added deflection must not make a deployable plan undeployable; rad/s."""
 IMU_COLUMNS = ("tilt pitch", "tilt roll", "rate pitch", "rate roll")
 """Columns of :attr:`ControllerPlan.imu`."""
+
+
+def _moving_average(x: np.ndarray, width: int) -> np.ndarray:
+    """Centred moving average of ``width`` rows over axis 0, the ends padded with the end rows."""
+    if width <= 1:
+        return x
+    before = width // 2
+    padded = np.concatenate(
+        [np.repeat(x[:1], before, axis=0), x, np.repeat(x[-1:], width - 1 - before, axis=0)]
+    )
+    sums = np.cumsum(np.concatenate([np.zeros((1, *x.shape[1:])), padded]), axis=0)
+    return (sums[width:] - sums[:-width]) / width
+
+
+def _slew_limited(goals: np.ndarray, max_step: float) -> np.ndarray:
+    """``goals`` (n, 20) with each row at most ``max_step`` from the previous output row."""
+    out = goals.copy()
+    for i in range(1, len(out)):
+        np.clip(out[i], out[i - 1] - max_step, out[i - 1] + max_step, out=out[i])
+    return out
 
 
 class ImuReading(NamedTuple):
@@ -183,7 +211,7 @@ class Controller:
         self.plan = plan
         self.n = n
         self.dt = dt
-        self.goals = self._open_loop(q, settings, plan, stiffness, delay_ticks)
+        self.goals = self._open_loop(q, settings, plan, stiffness, delay_ticks, dt)
         """(n, 20) the goals without feedback (the plan, with the feed-forward when on); rad."""
         stance = np.asarray(stance)
         both = np.asarray(double_support, dtype=bool) | (stance == 0)
@@ -198,6 +226,7 @@ class Controller:
         plan: ControllerPlan | None,
         stiffness: np.ndarray | None,
         delay_ticks: int,
+        dt: float,
     ) -> np.ndarray:
         if not settings.feedforward or plan is None:
             return q
@@ -209,7 +238,8 @@ class Controller:
         if k.shape != (NUM_JOINTS,) or not np.all(np.isfinite(k) & (k > 0)):
             raise ParameterError("stiffness", k, f"({NUM_JOINTS},) finite values > 0 (N·m/rad)")
         ahead = np.minimum(np.arange(len(q)) + delay_ticks, len(q) - 1)
-        return q[ahead] + settings.feedforward_gain * plan.torque[ahead] / k
+        deflection = _moving_average(plan.torque / k, max(1, round(FEEDFORWARD_SMOOTHING / dt)))
+        return _slew_limited(q[ahead] + settings.feedforward_gain * deflection[ahead], GOAL_SPEED_LIMIT * dt)
 
     @property
     def feedback(self) -> bool:

@@ -28,7 +28,14 @@ The sequence (DESIGN.md §8), once :mod:`~tuner.robot.checks` and :mod:`~tuner.r
    ``sensor_window``). After a stop **nothing more is sent**: torque stays on and every servo
    holds the last goal it was given, which was at most one checked step away from the one
    before — never a jump, never a limp robot.
-6. **Keep the record**: every row sent and every reading is in :attr:`Deployment.log`
+6. **Closed loop** (a :class:`~tuner.control.Controller` with balance feedback): each gait row is
+   the controller's goal for that tick from the CM-730 reading of the previous cycle (the gyro and
+   accelerometer of the BULK_READ above), computed before the deadline and sent on it. Its
+   open-loop rows (the plan with any feed-forward) are checked with the ramp before the first byte;
+   each corrected goal is checked again as it is made: a NaN stops the stream (hold), a goal outside
+   the limits or more than ``max_step_ticks`` from the row before is clipped to them (an event
+   counts the clipped rows), so no row leaves the checked envelope.
+7. **Keep the record**: every row sent and every reading is in :attr:`Deployment.log`
    (:class:`~tuner.robot.log.DeployLog`) and, when a :class:`~tuner.robot.log.Journal` is given,
    appended to it as it streams.
 """
@@ -44,7 +51,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tuner.darwin import NUM_JOINTS
+from tuner.control import Controller, ImuReading
+from tuner.darwin import NUM_JOINTS, TICK_MAX, angle_to_ticks
 from tuner.robot.bus import (
     BusTimeout,
     PortGone,
@@ -63,6 +71,7 @@ from tuner.robot.checks import (
     check_present,
     check_rows,
     goal_limits,
+    joint_name,
     ramp,
 )
 from tuner.robot.connect import Robot, check_robot
@@ -124,11 +133,14 @@ class Deployment:
         force: bool = False,
         config: DeployConfig = DEFAULT_CONFIG,
         journal: Journal | None = None,
+        controller: Controller | None = None,
     ) -> None:
         """``gait``: frames, checked here (:func:`check_gait` with ``offsets`` and ``force``), or a
         :class:`CheckedGait` the caller already checked with the same ``config`` (the CLI checks
         before connecting; the checks run once per deploy). :func:`check_robot` runs here.
-        ``journal`` receives every row as it streams (:class:`Journal`; closed, not removed, at the end)."""
+        ``journal`` receives every row as it streams (:class:`Journal`; closed, not removed, at the end).
+        ``controller`` (built from the same gait) streams its goals instead of the frames': with
+        feedback, each from the previous cycle's IMU reading (module docstring, step 6)."""
         if isinstance(gait, CheckedGait):
             if offsets is not None or force:
                 raise ValueError("a CheckedGait carries its offsets and verdict check already")
@@ -139,6 +151,10 @@ class Deployment:
         self.frames = checked.frames
         self.config = config
         self.goals = checked.goals
+        self.controller = controller
+        if controller is not None:
+            self.goals = _controller_rows(controller, checked, config)
+        self.offsets = checked.offsets
         self.warning = checked.warning
         check_robot(robot, self.goals, config)
         self.limits = goal_limits(checked.offsets, robot.servo_limits())
@@ -160,6 +176,8 @@ class Deployment:
         self._thread: threading.Thread | None = None
         self._t0 = 0.0
         self._switch_interval = sys.getswitchinterval()
+        self._imu = ImuReading.upright()
+        self._clipped = 0
 
     # -- the UI side -----------------------------------------------------------------------------
 
@@ -336,9 +354,18 @@ class Deployment:
             f"gains set (P legs/arms/head {cfg.leg_p_gain}/{cfg.arm_p_gain}/{cfg.head_p_gain}); torque on"
         )
         start = time.perf_counter()
+        controller = self.controller if self.controller is not None and self.controller.feedback else None
+        if controller is not None:
+            self._event("closed loop: each gait row from the previous cycle's gyro and accelerometer")
+            controller.reset()
         for k in range(1, len(rows)):
             if self._stop.is_set():
                 return "stopped", f"stop requested at row {k} of {len(rows)}"
+            if controller is not None and k >= self._gait_start:
+                row = self._corrected_row(controller, k - self._gait_start, self._rec.goals[-1])
+                if row is None:
+                    return "fault", f"the controller's goal for row {k} is not finite; holding the last goal"
+                rows[k] = row
             deadline = start + (k - 1) * cfg.period
             late = sleep_until(deadline)
             if late > cfg.period:
@@ -356,7 +383,25 @@ class Deployment:
                 self._write_journal()
             phase = "ramp" if k < self._gait_start else "walking"
             self._set_status(f"{phase}: {self._now():.1f} s, row {k + 1} of {len(rows)}", (k + 1) / len(rows))
+        if self._clipped:
+            self._event(
+                f"closed loop: {self._clipped} rows had a corrected goal clipped to the limits or the step"
+            )
         return "completed", f"streamed all {len(rows)} rows ({len(rows) * cfg.period:.2f} s)"
+
+    def _corrected_row(self, controller: Controller, tick: int, previous: np.ndarray) -> np.ndarray | None:
+        """The controller's goal ticks for gait tick ``tick`` from the latest reading, clipped into
+        the goal limits and within ``max_step_ticks`` of ``previous``; None if it is not finite."""
+        q = controller.step(tick, self._imu)
+        if not np.all(np.isfinite(q)):
+            return None
+        wanted = angle_to_ticks(q) + self.offsets
+        lo, hi = self.limits
+        step = self.config.max_step_ticks
+        row = np.clip(np.clip(wanted, previous - step, previous + step), lo, hi)
+        if np.any(row != wanted):
+            self._clipped += 1
+        return row
 
     def _send(self, goal: np.ndarray, gains: Sequence[tuple[int, int, int]]) -> None:
         entries = [
@@ -393,8 +438,11 @@ class Deployment:
         if cm is not None:
             watch.cm730_seen = now
             reading = SensorReading.from_bytes(cm)
+            self._imu = ImuReading(np.radians(reading.gyro), np.asarray(reading.accel))
             with self._lock:
                 self._rec.sensors[-1] = (*reading.accel, *reading.gyro, reading.voltage)
+        else:
+            self._imu = _LOST_READING
         if state is not None:
             watch.servo_failures[servo] = 0
             with self._lock:
@@ -434,6 +482,27 @@ class Deployment:
                 f"limit {math.degrees(self.config.fall_tilt):.0f}°"
             )
         return None
+
+
+_LOST_READING = ImuReading(np.full(3, math.nan), np.full(3, math.nan))
+"""What the controller is given when the CM-730's reading was lost (it then corrects nothing)."""
+
+
+def _controller_rows(controller: Controller, checked: CheckedGait, config: DeployConfig) -> np.ndarray:
+    """The controller's open-loop goals as goal ticks (offsets included), or DeployRefused."""
+    if controller.n != len(checked.goals):
+        raise DeployRefused(
+            f"the controller has {controller.n} ticks but the gait streams {len(checked.goals)} rows: "
+            f"a controller needs the gait sampled every {config.period * 1e3:.0f} ms"
+        )
+    if not np.all(np.isfinite(controller.goals)):
+        raise DeployRefused("the controller's goals are not all finite; nothing was moved")
+    goals = angle_to_ticks(controller.goals) + checked.offsets
+    outside = (goals < 0) | (goals > TICK_MAX)
+    if outside.any():
+        k, i = np.argwhere(outside)[0]
+        raise DeployRefused(f"{joint_name(i)} row {k} needs goal {goals[k, i]} ticks; allowed 0..{TICK_MAX}")
+    return goals
 
 
 def sync_write_packet(goal: np.ndarray, config: DeployConfig = DEFAULT_CONFIG) -> bytes:
