@@ -100,6 +100,7 @@ def _robot(args: argparse.Namespace):
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tuner.sim import ModelVariant, evaluate_robustness, simulate
+    from tuner.sim.run import controller_arrays
 
     gait = _gait_from_args(args)
     profile = _robot(args)
@@ -109,7 +110,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         robustness = evaluate_robustness(gait, nominal=result)
         report["robustness"] = robustness.to_dict()
     if args.output is not None:
-        gait.save(args.output, verdict=result.verdict.to_dict(), robustness=report.get("robustness"))
+        gait.save(
+            args.output,
+            verdict=result.verdict.to_dict(),
+            robustness=report.get("robustness"),
+            controller_arrays=controller_arrays(gait, profile),
+        )
     if args.record is not None:
         from tuner.recording import Recording
 
@@ -174,6 +180,9 @@ stream ended). docs/robot.md, "Exit codes"."""
 
 def _cmd_deploy(args: argparse.Namespace) -> int:
     """Check, connect, ask, stream; the log is journaled as it streams and kept as .npz at the end."""
+    from tuner import gaitfile
+    from tuner.control import controller_from_file
+    from tuner.profile import RobotProfile
     from tuner.robot import checks, stream
     from tuner.robot.calibration import load_offsets
     from tuner.robot.checks import DeployRefused, GaitFrames, check_gait
@@ -185,6 +194,8 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     frames = GaitFrames.read(args.gait)
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
     checked = check_gait(frames, offsets, force=args.force, config=config)  # refuses before connecting
+    controller = controller_from_file(gaitfile.read(args.gait), RobotProfile.default())
+    uses_controller = controller.feedback or controller.settings.feedforward
     rows = len(checked.goals)
     print(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
     journal = open_journal(log, args.port, frames.name) if log is not None else None
@@ -193,7 +204,13 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
         robot = connect(args.port, config)
         try:
             print(robot.describe())
-            deployment = stream.Deployment(robot, checked, config=config, journal=journal)
+            deployment = stream.Deployment(
+                robot,
+                checked,
+                config=config,
+                journal=journal,
+                controller=controller if uses_controller else None,
+            )
             if deployment.warning:
                 print(f"WARNING: {deployment.warning}")
             if not args.yes:

@@ -44,6 +44,8 @@ import numpy as np
 
 from tuner.darwin import CONTROL_PERIOD, JOINT_INDEX, NO_LOAD_SPEED, NUM_JOINTS
 from tuner.errors import ParameterError
+from tuner.gaitfile import GaitFile
+from tuner.profile import RobotProfile
 
 _L, _R = 0, 1
 ANKLE_PITCH = (JOINT_INDEX["l_ankle_pitch"], JOINT_INDEX["r_ankle_pitch"])
@@ -174,6 +176,17 @@ class ControllerPlan:
     """(n, 4) what the plan makes the IMU read (:data:`IMU_COLUMNS`): the tilt of the planned specific
     force (rad) and the planned torso pitch / roll rate (rad/s)."""
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The gait file's members (:data:`tuner.gaitfile.CONTROLLER_ARRAYS`)."""
+        return {"planned_torque": self.torque, "imu_plan": self.imu}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, np.ndarray]) -> ControllerPlan | None:
+        """The plan saved in a gait file's arrays, or None if it holds none."""
+        if "planned_torque" not in arrays or "imu_plan" not in arrays:
+            return None
+        return cls(torque=np.asarray(arrays["planned_torque"]), imu=np.asarray(arrays["imu_plan"]))
+
 
 class Controller:
     """Goals for every 8 ms tick of one walk: the plan, its feed-forward, and the balance feedback.
@@ -288,3 +301,37 @@ class Controller:
         step = np.clip(target - self._correction, -MAX_CORRECTION_STEP, MAX_CORRECTION_STEP)
         self._correction = self._correction + step
         return self._correction.copy()
+
+
+def build_controller(
+    arrays: Mapping[str, np.ndarray],
+    params: Mapping[str, Any],
+    profile: RobotProfile,
+    plan: ControllerPlan | None = None,
+) -> Controller:
+    """The controller of a gait (its ``q``, ``stance``, ``double_support`` arrays and its GaitParams
+    mapping) for the robot of ``profile``: its nominal stiffness and bus delay. Feed-forward or
+    balance without a ``plan`` raises :class:`ParameterError`."""
+    settings = ControllerSettings.from_params(params)
+    if (settings.feedforward or settings.balance) and plan is None:
+        raise ParameterError(
+            "plan",
+            None,
+            "the controller arrays of the gait (feed-forward / balance are on): save the gait from "
+            "`gait-tuner simulate -o` or the browser's Accept, which add them",
+        )
+    return Controller(
+        arrays["q"],
+        arrays["stance"],
+        arrays["double_support"],
+        settings,
+        plan=plan,
+        stiffness=profile.servo_arrays()["kp"],
+        delay_ticks=round(profile.bus.delay_ticks.value),
+        dt=float(params.get("sample_time", CONTROL_PERIOD)),
+    )
+
+
+def controller_from_file(saved: GaitFile, profile: RobotProfile) -> Controller:
+    """The controller of a saved gait (:func:`tuner.gaitfile.read`), as deploy runs it."""
+    return build_controller(saved.arrays, saved.params, profile, ControllerPlan.from_arrays(saved.arrays))

@@ -13,7 +13,9 @@ Layout (version 1): every member is a ``.npy`` array.
 * ``reach_margin`` (0-d float, m); ``params`` (JSON object: GaitParams), ``violations`` (JSON list
   of objects: ReachViolation fields);
 * optional ``verdict_json`` (JSON object with at least ``"walked": bool``) and ``robustness_json``
-  (JSON object).
+  (JSON object);
+* optional per-sample arrays :data:`CONTROLLER_ARRAYS` (n rows): what the per-tick controller
+  (:mod:`tuner.control`) needs of the gait beyond its angles and cannot compute without MuJoCo.
 
 The reader never trusts the archive: sizes come from the zip directory and every ``.npy`` header
 (dtype, shape) is checked against the schema **before** a byte of data is decompressed, so a
@@ -72,6 +74,11 @@ SAMPLE_ARRAYS: tuple[ArraySpec, ...] = (
 FOOTPRINTS = ArraySpec("footprints", _F8, 4, "sole placements: x, y, side, time; m, m, 1, s")
 ARRAYS: tuple[ArraySpec, ...] = (*SAMPLE_ARRAYS, FOOTPRINTS)
 """Every numeric (n, …) or (k, 4) member."""
+CONTROLLER_ARRAYS: tuple[ArraySpec, ...] = (
+    ArraySpec("planned_torque", _F8, NUM_JOINTS, "inverse-dynamics joint torques of the planned motion; N·m"),
+    ArraySpec("imu_plan", _F8, 4, "planned IMU tilt pitch, roll (rad) and torso pitch, roll rate (rad/s)"),
+)
+"""Optional per-sample members (all or none; :class:`tuner.control.ControllerPlan`)."""
 _TEXTS = ("format", "params", "violations")
 _OPTIONAL_TEXTS = (VERDICT_KEY, ROBUSTNESS_KEY)
 
@@ -85,7 +92,7 @@ MAX_TEXT_BYTES = 16 << 20
 MAX_HEADER_BYTES = 4096
 """Allowance for a ``.npy`` member's header on top of its data; bytes."""
 MAX_MEMBERS = 32
-"""A gait has 18 members; a directory listing thousands is not a gait."""
+"""A gait has 18 members (20 with the controller arrays); a directory listing thousands is not a gait."""
 
 
 @dataclass(frozen=True)
@@ -118,6 +125,11 @@ def write(path: Path | str, gait: GaitFile) -> None:
         "violations": np.array(json.dumps(gait.violations)),
         "reach_margin": np.array(float(gait.reach_margin)),
         **{spec.name: np.asarray(gait.arrays[spec.name], dtype=spec.dtype) for spec in ARRAYS},
+        **{
+            spec.name: np.asarray(gait.arrays[spec.name], dtype=spec.dtype)
+            for spec in CONTROLLER_ARRAYS
+            if spec.name in gait.arrays
+        },
     }
     for key, value in ((VERDICT_KEY, gait.verdict), (ROBUSTNESS_KEY, gait.robustness)):
         if value is not None:
@@ -158,6 +170,12 @@ def _read(path: Path, archive: zipfile.ZipFile) -> GaitFile:
         raise FileFormatError(f"{path}: t has shape {t_shape}; a gait has 2..{MAX_SAMPLES} samples, (n,)")
     arrays = {spec.name: member.array(spec, n) for spec in SAMPLE_ARRAYS}
     arrays[FOOTPRINTS.name] = member.array(FOOTPRINTS, None)
+    present = [spec.name in members for spec in CONTROLLER_ARRAYS]
+    if any(present) and not all(present):
+        names = [spec.name for spec in CONTROLLER_ARRAYS]
+        raise FileFormatError(f"{path}: the controller arrays {names} come all together or not at all")
+    if all(present):
+        arrays.update({spec.name: member.array(spec, n) for spec in CONTROLLER_ARRAYS})
     t = arrays["t"]
     if t[0] < 0 or np.any(np.diff(t) <= 0):
         raise FileFormatError(f"{path}: t must start at ≥ 0 s and increase strictly")

@@ -106,17 +106,26 @@ class Gait:
             lines.append(f"  … and {len(self.violations) - 5} more")
         return "\n".join(lines)
 
-    def save(self, path: str | Path, *, verdict: dict | None = None, robustness: dict | None = None) -> None:
+    def save(
+        self,
+        path: str | Path,
+        *,
+        verdict: dict | None = None,
+        robustness: dict | None = None,
+        controller_arrays: dict[str, np.ndarray] | None = None,
+    ) -> None:
         """Write the gait as ``.npz`` atomically (:func:`tuner.gaitfile.write`).
 
         ``verdict`` / ``robustness`` (``Verdict.to_dict()``, ``RobustnessReport.to_dict()``) ride
         along under :data:`VERDICT_KEY` / :data:`ROBUSTNESS_KEY`: the deploy path refuses a gait
-        without a walking verdict.
+        without a walking verdict. ``controller_arrays`` (``ControllerPlan.arrays()``,
+        :data:`tuner.gaitfile.CONTROLLER_ARRAYS`) let deploy run the feed-forward and the feedback.
         """
         gaitfile.write(
             path,
             gaitfile.GaitFile(
-                arrays={spec.name: getattr(self, spec.name) for spec in gaitfile.ARRAYS},
+                arrays={spec.name: getattr(self, spec.name) for spec in gaitfile.ARRAYS}
+                | (controller_arrays or {}),
                 params=self.params.to_dict(),
                 violations=[asdict(v) for v in self.violations],
                 reach_margin=self.reach_margin,

@@ -31,7 +31,14 @@ import mujoco
 import numpy as np
 
 from tuner import darwin, quaternion
-from tuner.control import Controller, ControllerPlan, ControllerSettings, ImuReading, tilt_from_accel
+from tuner.control import (
+    Controller,
+    ControllerPlan,
+    ControllerSettings,
+    ImuReading,
+    build_controller,
+    tilt_from_accel,
+)
 from tuner.profile import RobotProfile
 from tuner.robot.devices import (
     ACCEL_COUNTS_PER_G,
@@ -382,19 +389,21 @@ def controller_for(gait: Gait, variant: ModelVariant) -> Controller:
     It knows only what the robot's owner knows: the profile's nominal stiffness and bus delay, and
     the plan computed on the nominal robot (:func:`controller_plan`), not the variant's perturbation.
     """
-    settings = ControllerSettings.from_params(gait.params.to_dict())
+    params = gait.params.to_dict()
+    settings = ControllerSettings.from_params(params)
     needs_plan = settings.feedforward or settings.balance
-    profile = variant.profile
-    return Controller(
-        gait.q,
-        gait.stance,
-        gait.double_support,
-        settings,
-        plan=controller_plan(gait, profile) if needs_plan else None,
-        stiffness=profile.servo_arrays()["kp"],
-        delay_ticks=round(profile.bus.delay_ticks.value),
-        dt=float(gait.params.sample_time),
-    )
+    arrays = {"q": gait.q, "stance": gait.stance, "double_support": gait.double_support}
+    plan = controller_plan(gait, variant.profile) if needs_plan else None
+    return build_controller(arrays, params, variant.profile, plan)
+
+
+def controller_arrays(gait: Gait, profile: RobotProfile | None = None) -> dict[str, np.ndarray] | None:
+    """The gait file's controller members (:data:`tuner.gaitfile.CONTROLLER_ARRAYS`) when ``gait``'s
+    settings use them (feed-forward or balance on), else None: what ``Gait.save`` is handed."""
+    settings = ControllerSettings.from_params(gait.params.to_dict())
+    if not (settings.feedforward or settings.balance):
+        return None
+    return controller_plan(gait, profile).arrays()
 
 
 @functools.lru_cache(maxsize=8)

@@ -290,7 +290,14 @@ def save_gait(folder: Path, name: str, trial: Trial, overwrite: bool = True) -> 
     if final.exists() and not overwrite:
         raise TrialError(f"{final} exists; choose another name")
     robustness = None if trial.robustness is None else trial.robustness.to_dict()
-    trial.gait.save(final, verdict=trial.result.verdict.to_dict(), robustness=robustness)
+    from tuner.sim.run import controller_arrays  # MuJoCo: only when a gait is saved
+
+    trial.gait.save(
+        final,
+        verdict=trial.result.verdict.to_dict(),
+        robustness=robustness,
+        controller_arrays=controller_arrays(trial.gait, trial.result.variant.profile),
+    )
     return final
 
 
