@@ -11,10 +11,11 @@ import numpy as np
 import pytest
 from conftest import PATIENT
 
-from tuner import darwin
+from tuner import darwin, gaitfile
 from tuner.control import (
     ANKLE_PITCH,
     ANKLE_ROLL,
+    GOAL_SPEED_LIMIT,
     MAX_CORRECTION_STEP,
     TORSO_PITCH_PER_JOINT,
     TORSO_ROLL_PER_JOINT,
@@ -22,16 +23,18 @@ from tuner.control import (
     ControllerPlan,
     ControllerSettings,
     ImuReading,
+    controller_from_file,
     tilt_from_accel,
 )
 from tuner.darwin import angle_to_ticks
-from tuner.errors import ParameterError
+from tuner.errors import FileFormatError, ParameterError
 from tuner.gait import GaitParams, plan
+from tuner.profile import RobotProfile
 from tuner.robot import DeployConfig, Deployment, GaitFrames, connect
 from tuner.robot.emulator import Emulator
 from tuner.sim.model import ModelVariant, Push
 from tuner.sim.physical_robot import LiveState, PhysicalRobot
-from tuner.sim.run import _bodies_on_unmoved_torso, controller_for, robot_for, simulate
+from tuner.sim.run import _bodies_on_unmoved_torso, controller_arrays, controller_for, robot_for, simulate
 
 N = 50
 LEG = slice(6, 18)
@@ -256,3 +259,28 @@ def test_a_closed_loop_deploy_to_the_physics_emulator_keeps_the_cadence_and_walk
     assert last.com[0] - first.com[0] == pytest.approx(verdict.distance, rel=0.15)
     upright = [1 - 2 * (s.qpos[4] ** 2 + s.qpos[5] ** 2) for s in states]
     assert min(upright) > math.cos(math.radians(45))
+
+
+def test_the_controller_arrays_round_trip_through_the_gait_file(tmp_path: Path) -> None:
+    gait = plan(GaitParams(num_steps=3, feedforward="on", balance="on"))
+    assert controller_arrays(plan(GaitParams(num_steps=3))) is None  # nothing to save in open loop
+    arrays = controller_arrays(gait)
+    assert arrays is not None
+    gait.save(tmp_path / "closed.npz", controller_arrays=arrays)
+    from_file = controller_from_file(gaitfile.read(tmp_path / "closed.npz"), RobotProfile.default())
+    np.testing.assert_array_equal(from_file.goals, controller_for(gait, ModelVariant()).goals)
+    assert from_file.feedback
+    gait.save(tmp_path / "bare.npz")
+    with pytest.raises(ParameterError, match="controller arrays"):
+        controller_from_file(gaitfile.read(tmp_path / "bare.npz"), RobotProfile.default())
+    gait.save(tmp_path / "half.npz", controller_arrays={"planned_torque": arrays["planned_torque"]})
+    with pytest.raises(FileFormatError, match="all together"):
+        gaitfile.read(tmp_path / "half.npz")
+
+
+def test_feedforward_goals_stay_within_deploys_step() -> None:
+    gait = plan(GaitParams(feedforward="on"))
+    goals = controller_for(gait, ModelVariant()).goals
+    assert np.abs(np.diff(gait.q, axis=0)).max() <= GOAL_SPEED_LIMIT * darwin.CONTROL_PERIOD  # the plan
+    assert np.abs(np.diff(goals, axis=0)).max() <= GOAL_SPEED_LIMIT * darwin.CONTROL_PERIOD + 1e-12
+    assert np.abs(goals - gait.q).max() > 0.05  # the deflection is there (the stance knee: ~0.2 rad)
