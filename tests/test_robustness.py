@@ -2,17 +2,31 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pytest
 import sim_gaits
 
+from tuner.errors import ParameterError
 from tuner.gait import GaitParams, plan
 from tuner.profile import SAGITTAL_IDS, Figure, RobotProfile
 from tuner.sim.model import ModelVariant, Push
-from tuner.sim.robustness import PERTURBATION_RUNS, evaluate_robustness, perturbation_set
+from tuner.sim.robustness import (
+    PERTURBATION_RUNS,
+    PoolRunner,
+    evaluate_robustness,
+    perturbation_set,
+    run_variants,
+)
 from tuner.sim.run import simulate
 
 
@@ -125,10 +139,99 @@ def test_the_default_gait_walks_in_every_perturbation_run() -> None:
 
 
 def test_a_nominal_run_of_another_variant_is_refused() -> None:
-    from tuner.errors import ParameterError
 
     gait = sim_gaits.standing(0.1)
     variants = perturbation_set(runs=4)
     other = simulate(gait, variants[3])
     with pytest.raises(ParameterError, match="first variant"):
         evaluate_robustness(gait, nominal=other, variants=variants)
+
+
+def test_child_process_runner_matches_in_process_simulation_and_stops_when_cancelled() -> None:
+    from tuner.sim import simulate
+    from tuner.sim.variant_runner import ChildProcessRunner
+
+    gait = plan(dataclasses.replace(GaitParams(), num_steps=2))
+    variant = perturbation_set()[1]
+    runner = ChildProcessRunner()
+    try:
+        verdicts = run_variants(runner, gait, [variant])
+        assert verdicts == [simulate(gait, variant).verdict]
+        t0 = time.monotonic()
+        late = run_variants(runner, gait, [variant] * 4, cancelled=lambda: time.monotonic() - t0 > 0.05)
+        assert late is None and runner.restarts == 1
+        assert run_variants(runner, gait, [variant]) == verdicts, "a fresh child takes over"
+    finally:
+        runner.close()
+    assert runner._proc is None
+
+
+def test_pool_runner_stops_at_the_first_failure_and_reports_progress() -> None:
+    import math
+
+    gait = sim_gaits.topple(lean_start=0.3, duration=2.0, lean=math.radians(25.0))
+    variants = perturbation_set(runs=3)
+    seen: list[tuple[int, int]] = []
+    for workers in (1, 2):
+        seen.clear()
+        verdicts = run_variants(
+            PoolRunner(workers),
+            gait,
+            variants,
+            stop_at_first_failure=True,
+            on_progress=lambda k, n: seen.append((k, n)),
+        )
+        assert verdicts is not None and len(verdicts) == 1 and not verdicts[0].walked
+        assert seen == [(1, 3)]
+    assert run_variants(PoolRunner(2), gait, variants, cancelled=lambda: True) is None
+    with pytest.raises(ParameterError):
+        PoolRunner(0)
+
+
+def _state(pid: int) -> tuple[str, float]:
+    """The process state letter (R, S, Z, …) of ``pid`` and the CPU time it used (s); ("gone", 0)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        return "gone", 0.0
+    return fields[0], (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc")
+def test_a_killed_parent_leaves_no_child_behind() -> None:
+    """Issue 14: after ``kill -9`` of serve the perturbation child kept simulating, orphaned. It must
+    end at once — judged by the CPU time it still uses (it runs at nice 19: on a loaded machine its
+    wall-clock time says little), against the seconds of CPU its simulation needs."""
+    parent = (
+        "import dataclasses\n"
+        "from tuner.gait import GaitParams, plan\n"
+        "from tuner.sim import perturbation_set\n"
+        "from tuner.sim.variant_runner import ChildProcessRunner\n"
+        "gait = plan(GaitParams(num_steps=60))\n"
+        "runner = ChildProcessRunner()\n"
+        "runner.start()\n"
+        "print(runner._proc.pid, flush=True)\n"
+        "list(runner.verdicts(gait, list(perturbation_set()[1:]), None, lambda: False))\n"
+    )
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True, env=env)
+    child = int(proc.stdout.readline())
+    try:
+        deadline = time.monotonic() + 60
+        while _state(child)[1] < 2.0 and time.monotonic() < deadline:  # imported, compiled, simulating
+            time.sleep(0.05)
+        state, cpu_at_kill = _state(child)
+        assert state in ("R", "S"), state
+        proc.kill()  # SIGKILL: the parent cannot tell the child anything
+        proc.wait()
+        cpu = cpu_at_kill
+        while state not in ("gone", "Z") and time.monotonic() < deadline:
+            time.sleep(0.02)
+            state, used = _state(child)
+            cpu = max(cpu, used)
+        assert state in ("gone", "Z"), "the child outlived its parent"
+        assert cpu - cpu_at_kill < 0.2, f"the orphan simulated on for {cpu - cpu_at_kill:.2f} s of CPU"
+    finally:
+        if _state(child)[0] not in ("gone", "Z"):
+            os.kill(child, signal.SIGKILL)

@@ -14,6 +14,7 @@ import resource
 import threading
 import time
 import urllib.request
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -24,10 +25,12 @@ from hypothesis import strategies as st
 
 from tuner import darwin
 from tuner.errors import TunerError
-from tuner.gait import GaitParams
+from tuner.evaluation import Evaluator
+from tuner.gait import Gait, GaitParams
 from tuner.gait.trajectory import ROBUSTNESS_KEY, VERDICT_KEY
 from tuner.sim import body_geometry, load_model
 from tuner.sim.metrics import Verdict
+from tuner.sim.model import ModelVariant
 from tuner.ui import app as ui_app
 from tuner.ui import panels, playback, scene, trials
 from tuner.ui.worker import LatestWorker
@@ -38,34 +41,8 @@ DEFAULT = GaitParams()
 NBODY = len(GEOMETRY)
 
 
-@dataclasses.dataclass(frozen=True)
-class FakeGait:
-    params: GaitParams
-    t: np.ndarray
-    q: np.ndarray
-    com: np.ndarray
-    zmp_ref: np.ndarray
-    zmp_plan: np.ndarray
-    left_ankle: np.ndarray
-    right_ankle: np.ndarray
-    stance: np.ndarray
-    double_support: np.ndarray
-    footprints: np.ndarray
-    violations: tuple = ()
-    reach_margin: float = 0.01
-
-    @property
-    def buildable(self) -> bool:
-        return True
-
-    def save(self, path: Path, *, verdict: dict | None = None, robustness: dict | None = None) -> None:
-        notes = {VERDICT_KEY: verdict, ROBUSTNESS_KEY: robustness}
-        notes = {k: np.array(json.dumps(v)) for k, v in notes.items() if v is not None}
-        with open(path, "wb") as fh:  # Gait.save writes the exact path, not path + ".npz"
-            np.savez(fh, t=self.t, q=self.q, params_json=np.array(json.dumps(self.params.to_dict())), **notes)
-
-
-def fake_plan(params: GaitParams, delay: float = 0.0) -> FakeGait:
+def fake_plan(params: GaitParams, delay: float = 0.0) -> Gait:
+    """A real Gait of made-up, cheap trajectories (no preview control, no IK)."""
     if delay:
         time.sleep(delay)
     n = 100
@@ -80,12 +57,12 @@ def fake_plan(params: GaitParams, delay: float = 0.0) -> FakeGait:
     ds = (t % params.step_period) < 0.1 * params.step_period
     feet = np.array([[0.0, 0.037, 1, 0.0], [0.05, -0.037, -1, 0.4], [0.1, 0.037, 1, 0.8]])
     q = np.tile(np.linspace(-0.1, 0.1, 20), (n, 1)) + params.body_pitch
-    return FakeGait(params, t, q, com, zmp, zmp * 0.99, left, right, stance, ds, feet)
+    return Gait(params, t, q, com, zmp, zmp * 0.99, left, right, stance, ds, feet, reach_margin=0.01)
 
 
 @dataclasses.dataclass(frozen=True)
 class FakeResult:
-    gait: FakeGait
+    gait: Gait
     t: np.ndarray
     com: np.ndarray
     cop: np.ndarray
@@ -131,7 +108,7 @@ def make_verdict(speed: float, walked: bool = True) -> Verdict:
     )
 
 
-def fake_simulate(gait: FakeGait, delay: float = 0.0) -> FakeResult:
+def fake_simulate(gait: Gait, delay: float = 0.0) -> FakeResult:
     if delay:
         time.sleep(delay)
     n = len(gait.t)
@@ -155,7 +132,7 @@ def fake_simulate(gait: FakeGait, delay: float = 0.0) -> FakeResult:
     )
 
 
-def fake_playback(gait: FakeGait):
+def fake_playback(gait: Gait):
     n = len(gait.t)
     return playback_poses(
         np.repeat(gait.com[:, None, :], NBODY, axis=1), np.tile([1.0, 0, 0, 0], (n, NBODY, 1))
@@ -190,39 +167,40 @@ class Counting:
         self.fail_sim_when = None
         self.plan_delay, self.sim_delay = plan_delay, sim_delay
 
-    def pipeline(self) -> trials.Pipeline:
+    def pipeline(self) -> ui_app.Pipeline:
+        counting = self
+
         def plan(p):
             self.plans += 1
             return fake_plan(p, self.plan_delay)
 
-        def run_variants(g, variants, stale, on_progress=None):
-            verdicts = []
-            for k, _variant in enumerate(variants):
-                if stale():
-                    return None
-                self.robust += 1
-                if on_progress is not None:
-                    on_progress(k, len(variants))
-                verdicts.append(fake_simulate(g, self.sim_delay).verdict)
-            return verdicts
+        class Runner:
+            def verdicts(self, g, variants, _planned_torque_peak, cancelled):
+                for _variant in variants:
+                    if cancelled():
+                        return
+                    counting.robust += 1
+                    yield fake_simulate(g, counting.sim_delay).verdict
 
-        def simulate(g):
+            def start(self) -> None:
+                pass
+
+            def close(self) -> None:
+                pass
+
+        def simulate(g, _variant):
             self.sims += 1
             if self.fail_sim_when is not None and self.fail_sim_when(g.params):
                 raise RuntimeError("solver diverged (injected)")
             return fake_simulate(g, self.sim_delay)
 
-        return trials.Pipeline(
+        evaluator = Evaluator(
             plan=plan,
             simulate=simulate,
-            kinematic_playback=fake_playback,
-            perturbation_set=lambda: ("nominal", *[f"v{i}" for i in range(8)]),
-            run_variants=run_variants,
-            robustness_report=lambda variants, verdicts: FakeReport(
-                sum(v.walked for v in verdicts), len(verdicts)
-            ),
-            geometry=lambda: GEOMETRY,
+            perturbation_set=lambda base: (base, *[ModelVariant(name=f"v{i}") for i in range(8)]),
+            runner=Runner(),
         )
+        return ui_app.Pipeline(evaluator, kinematic_playback=fake_playback, geometry=lambda: GEOMETRY)
 
 
 @pytest.fixture
@@ -755,13 +733,8 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
         assert app.deploy.deploy_button.disabled, "not connected: nothing to deploy to"
         assert app.accept("bad/name") is None and "Not saved" in app.message.content
 
-        loaded = trials.SavedGait(
-            path=path,
-            gait=fake_plan(dataclasses.replace(GaitParams(), stride_length=0.07)),
-            verdict={"walked": True},
-            robustness=None,
-        )
-        monkeypatch.setattr(trials, "load_gait", lambda p: loaded)
+        loaded = fake_plan(dataclasses.replace(GaitParams(), stride_length=0.07))
+        monkeypatch.setattr(ui_app.Gait, "load", lambda p: loaded)
         plans = counting.plans
         app.load("first-gait")
         assert wait_for(lambda: app.current.source == "loaded first-gait.npz")
@@ -785,11 +758,12 @@ def test_real_pipeline_end_to_end_on_a_short_walk(server, tmp_path):
         assert wait_for(lambda: app.current.robustness is not None, timeout=90), app.message.content
         assert app.current.robustness.total == 18 and " of 18" in app.verdict.content
         path = app.accept("short-walk")
-        saved = trials.load_gait(path)
-        assert saved.verdict["walked"] == trial.result.verdict.walked
-        assert saved.robustness["total"] == 18
-        np.testing.assert_allclose(saved.gait.q, trial.gait.q)
-        assert darwin.NUM_JOINTS == saved.gait.q.shape[1]
+        saved = Gait.load(path)
+        with np.load(path) as data:
+            assert json.loads(str(data[VERDICT_KEY]))["walked"] == trial.result.verdict.walked
+            assert json.loads(str(data[ROBUSTNESS_KEY]))["total"] == 18
+        np.testing.assert_allclose(saved.q, trial.gait.q)
+        assert darwin.NUM_JOINTS == saved.q.shape[1]
     except TunerError as exc:
         pytest.fail(f"the real pipeline raised {exc}")
     finally:
@@ -811,10 +785,22 @@ class FakeRecording:
     def __init__(self) -> None:
         self.logged: list[tuple[float, dict | None]] = []
         self.accepted: list[tuple[int, str]] = []
+        self.shown: Callable[[], int | None] = lambda: None
+        """The index of the trial on screen (set by the test once the app exists)."""
+        self.flushed: list[tuple[int, int | None]] = []
+        """(trials logged, trial on screen) at each flush."""
 
     def log_trial(self, result, robustness=None) -> int:
-        self.logged.append((result.gait.params.stride_length, robustness))
+        assert robustness is None, "the browser logs a trial when it shows it, its report later"
+        self.logged.append((result.gait.params.stride_length, None))
         return len(self.logged)
+
+    def flush(self) -> None:
+        self.flushed.append((len(self.logged), self.shown()))
+
+    def log_robustness(self, trial: int, robustness: dict) -> None:
+        count = {k: robustness[k] for k in ("walked", "total")}
+        self.logged[trial - 1] = (self.logged[trial - 1][0], count)
 
     def mark_accepted(self, trial: int, name: str) -> None:
         self.accepted.append((trial, name))
@@ -824,6 +810,7 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
     counting = Counting(sim_delay=0.01)
     rec = FakeRecording()
     app = ui_app.TunerApp(server, tmp_path / "gaits", rec, pipeline=counting.pipeline())
+    rec.shown = lambda: None if app.current is None else app.current.index
     try:
         assert app.wait_idle(20)
         assert rec.logged == [(DEFAULT.stride_length, {"walked": 9, "total": 9})]
@@ -834,7 +821,12 @@ def test_every_trial_is_recorded_once_in_order_with_its_robustness(server, tmp_p
         simulated = [t.params.stride_length for t in app.history.snapshot() if t.verdict is not None]
         assert [length for length, _ in rec.logged] == simulated, "each simulated trial once, in order"
         assert simulated[-1] == pytest.approx(0.062) and rec.logged[-1][1] == {"walked": 9, "total": 9}
-        assert [t.recording_index for t in app.history.snapshot()] == list(range(1, len(simulated) + 1))
+        history = app.history.snapshot()
+        assert [t.recording_index for t in history] == list(range(1, len(simulated) + 1))
+        # each trial was in the file before it was shown (a crash cannot lose the trial on screen)
+        index_of = {t.recording_index: t.index for t in history}
+        assert [n for n, _ in rec.flushed] == list(range(1, len(simulated) + 1))
+        assert all(on_screen is None or on_screen < index_of[n] for n, on_screen in rec.flushed[1:])
         path = app.accept("recorded")
         assert path is not None and rec.accepted == [(len(rec.logged), "recorded")]
     finally:
@@ -877,26 +869,6 @@ def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c_or_kill(tmp_pa
     finally:
         if proc.poll() is None:
             proc.kill()
-
-
-def test_variant_runner_child_matches_in_process_simulation_and_stops_when_superseded():
-    from tuner.gait import plan
-    from tuner.sim import perturbation_set, simulate
-    from tuner.ui.robust import VariantRunner
-
-    gait = plan(dataclasses.replace(GaitParams(), num_steps=2))
-    variant = perturbation_set()[1]
-    runner = VariantRunner()
-    try:
-        verdicts = runner(gait, [variant], lambda: False)
-        assert verdicts == [simulate(gait, variant).verdict]
-        t0 = time.monotonic()
-        assert runner(gait, [variant] * 4, lambda: time.monotonic() - t0 > 0.05) is None
-        assert runner.restarts == 1
-        assert runner(gait, [variant], lambda: False) == verdicts, "a fresh child takes over"
-    finally:
-        runner.close()
-    assert runner._proc is None
 
 
 def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):

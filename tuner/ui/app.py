@@ -4,10 +4,12 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
 
 * GUI callbacks only read controls and hand a :class:`~tuner.ui.trials.Request` to the worker.
 * The nominal worker (:class:`~tuner.ui.worker.LatestWorker`, debounced, newest wins) plans and
-  simulates, shows the verdict, publishes the trial to the presenter and hands it to the robustness
-  worker, which runs the perturbation set in a low-priority child process (:mod:`tuner.ui.robust`;
-  stopped when superseded) and then logs the trial to the session recording, with its report if it
-  finished — so every trial is recorded once, in order.
+  simulates (:meth:`tuner.evaluation.Evaluator.nominal`), logs the trial to the session recording and
+  waits until it is in the file (so the trial on screen survives a crash), shows the verdict,
+  publishes the trial to the presenter and hands it to the robustness worker, which runs the
+  perturbation set (:meth:`~tuner.evaluation.Evaluator.robustness`) in a low-priority child process
+  (:mod:`tuner.sim.variant_runner`; stopped when superseded) and adds the report to the trial's entry
+  in the recording when the set finished — so every shown trial is recorded once, in order.
 * The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scene and
   the charts, paced at 50 Hz while playing.
 * The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
@@ -21,20 +23,28 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import functools
 import signal
 import threading
 import time
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 
 import viser
 
 from tuner.errors import TunerError
+from tuner.evaluation import EvaluationCancelled, Evaluator
+from tuner.gait import Gait, GaitParams
+from tuner.profile import RobotProfile
+from tuner.recording import Recording
+from tuner.sim import BodyPoses, RobustnessReport
+from tuner.sim.model import BodyGeometry
 from tuner.ui import panels, scene, trials
 from tuner.ui.deploy_panel import DeployPanel
 from tuner.ui.playback import SPEEDS, PlaybackClock, Presenter, Replay
 from tuner.ui.plots import Plots
-from tuner.ui.trials import Pipeline, Request, Trial, TrialHistory
+from tuner.ui.trials import Request, Trial, TrialHistory
 from tuner.ui.worker import CancelToken, LatestWorker
 
 SOURCES = {"simulated (physics)": "simulated", "planned (kinematic)": "planned"}
@@ -57,6 +67,38 @@ def _logo_data_url() -> str:
     return "data:image/svg+xml;base64," + base64.b64encode(svg).decode()
 
 
+@dataclasses.dataclass
+class Pipeline:
+    """What the tuner evaluates and draws with (tuner.evaluation and tuner.sim; fast fakes in tests).
+
+    The perturbation set runs in a low-priority child process (:mod:`tuner.sim.variant_runner`), not in
+    forked workers: forking a process that runs a web server's threads is unsafe, a pool cannot be
+    stopped when the user moves on, and it would take every core from the next nominal trial.
+    """
+
+    evaluator: Evaluator
+    kinematic_playback: Callable[[Gait], BodyPoses]
+    """Gait -> the plan's body poses (the "planned" playback)."""
+    geometry: Callable[[], tuple[BodyGeometry, ...]]
+    """() -> the robot's bodies (what the 3D view draws)."""
+    profile_name: str = ""
+    """The robot profile the simulations use (shown in the verdict panel)."""
+
+    @classmethod
+    def default(cls, profile: RobotProfile | None = None) -> Pipeline:
+        """tuner.evaluation on ``profile`` (default: the shipped one; ``--robot``)."""
+        from tuner.sim import ModelVariant, body_geometry, kinematic_playback, load_model
+        from tuner.sim.variant_runner import ChildProcessRunner
+
+        profile = RobotProfile.default() if profile is None else profile
+        return cls(
+            evaluator=Evaluator(variant=ModelVariant(profile=profile), runner=ChildProcessRunner()),
+            kinematic_playback=kinematic_playback,
+            geometry=lambda: body_geometry(load_model()),
+            profile_name=profile.name,
+        )
+
+
 class TunerApp:
     """One tuning session on one viser server."""
 
@@ -64,14 +106,12 @@ class TunerApp:
         self,
         server: viser.ViserServer,
         gaits_dir: Path,
-        recording=None,
+        recording: Recording | None = None,
         *,
         pipeline: Pipeline | None = None,
-        initial_params=None,
+        initial_params: GaitParams | None = None,
         debounce: float = 0.15,
     ) -> None:
-        from tuner.gait import GaitParams
-
         self.server = server
         self.gaits_dir = Path(gaits_dir)
         self.recording = recording
@@ -79,10 +119,7 @@ class TunerApp:
         self.params_cls = GaitParams
         self.defaults = initial_params if initial_params is not None else GaitParams()
         self.history = TrialHistory()
-        self._recording_on = bool(getattr(recording, "enabled", False))
-        self._log_lock = threading.Lock()
-        self._unlogged: dict[int, Trial] = {}
-        self._recorded: dict[int, int] = {}
+        self._recording_on = recording is not None and recording.enabled
         self.current: Trial | None = None
         self._lock = threading.Lock()
         self._help = panels.load_help()
@@ -108,7 +145,7 @@ class TunerApp:
             on_busy=self._busy_changed,
             name="trial-worker",
         )
-        self.robust_worker: LatestWorker[Trial, object] = LatestWorker(
+        self.robust_worker: LatestWorker[Trial, RobustnessReport | None] = LatestWorker(
             self._robustness,
             self._show_robustness,
             self._robustness_failed,
@@ -118,7 +155,7 @@ class TunerApp:
         )
         self.presenter = Presenter(self.clock, self._draw, self._apply, self._on_tick)
         self.submit(Request(self.defaults))
-        self.pipeline.start()
+        self.pipeline.evaluator.start()
 
     # -- layout ------------------------------------------------------------------------------------
     def _configure_theme(self) -> None:
@@ -208,7 +245,7 @@ class TunerApp:
             gui.add_markdown(f"Recording: `{rec_path}`" if rec_path else "Recording: off")
             self.history_folder = gui.add_folder("History")
         self._history_buttons: list[viser.GuiButtonHandle] = []
-        self.accept_button.on_click(lambda _e: self.accept(self.gait_name.value))
+        self.accept_button.on_click(self._accept_clicked)
         self.load_button.on_click(lambda _e: self.load(self.saved.value))
 
     def _build_help(self) -> None:
@@ -248,9 +285,17 @@ class TunerApp:
         self.submit(Request(self.defaults))
 
     def _evaluate(self, request: Request, token: CancelToken) -> Trial:
-        return trials.evaluate(self.pipeline, self.history.next_index(), request, token.stale)
+        evaluation = self.pipeline.evaluator.nominal(request.candidate, token.stale)
+        planned = None
+        if evaluation.gait is not None and evaluation.error is None:
+            try:
+                planned = self.pipeline.kinematic_playback(evaluation.gait)
+            except TunerError as exc:
+                evaluation = dataclasses.replace(evaluation, result=None, verdict=None, error=str(exc))
+        return Trial.of(self.history.next_index(), evaluation, planned, request.source)
 
     def _show_trial(self, _generation: int, _request: Request, trial: Trial) -> None:
+        trial, unrecorded = self._record(trial)
         self.history.add(trial)
         with self._lock:
             self.current = trial
@@ -258,7 +303,7 @@ class TunerApp:
         if trial.error:
             self._message(f"**Trial #{trial.index} failed:** {trial.error}")
         else:
-            self._message(None)
+            self._message(unrecorded)
         # the verdict goes out on its own first; the heavier scene and chart data follow a moment later,
         # so the browser renders the verdict without waiting for them (benchmarks/bench_ui.py)
         self.server.flush()
@@ -266,51 +311,52 @@ class TunerApp:
             self.presenter.publish(trial, delay=VERDICT_FIRST)
         self._add_history_button(trial)
         if trial.result is not None:
-            if self._recording_on:
-                with self._log_lock:
-                    self._unlogged[trial.index] = trial
             self.robust_worker.submit(trial)
+
+    def _record(self, trial: Trial) -> tuple[Trial, str | None]:
+        """Log a simulated trial to the session recording and wait until it is in the file, so the
+        trial on screen survives a crash (issue 14); the trial with its recording index, and the
+        message to show when it could not be recorded."""
+        if self.recording is None or not self._recording_on or trial.result is None:
+            return trial, None
+        try:
+            index = self.recording.log_trial(trial.result)
+            self.recording.flush()
+        except TunerError as exc:
+            return trial, f"**Not recorded:** {exc}"
+        return dataclasses.replace(trial, recording_index=index), None
 
     def _show_failure(self, _generation: int, request: Request, exc: BaseException) -> None:
         self._message(f"**Simulation failed:** {type(exc).__name__}: {exc}")
 
     # -- robustness --------------------------------------------------------------------------------
-    def _robustness(self, trial: Trial, token: CancelToken):
+    def _robustness(self, trial: Trial, token: CancelToken) -> RobustnessReport | None:
         """Walked k of N over the perturbation set; None if a newer trial superseded it meanwhile.
 
-        The trial is logged to the recording here, with its robustness report when the set finished
-        (without it when superseded), so every trial is recorded once and in order.
+        A finished report is added to the trial's entry in the session recording.
         """
-        report = None
-        try:
-            variants = tuple(self.pipeline.perturbation_set())
-
-            def progress(k: int, n: int) -> None:
-                self.status.content = f"Running the perturbation set… {k}/{n}"
-
-            verdicts = self.pipeline.run_variants(trial.gait, variants[1:], token.stale, progress)
-            if verdicts is None or token.stale():
-                return None
-            report = self.pipeline.robustness_report(variants, [trial.result.verdict, *verdicts])
-            return report
-        finally:
-            self._log(trial.index, None if report is None else report.to_dict())
-
-    def _log(self, index: int, robustness: dict | None = None) -> int | None:
-        """Log every not yet logged trial up to ``index`` (older ones without robustness), in order;
-        the recording's index of trial ``index`` (None when not recording or not simulated)."""
-        if not self._recording_on:
+        if trial.gait is None or trial.verdict is None:
             return None
-        with self._log_lock:
-            for k in sorted(k for k in self._unlogged if k <= index):
-                trial = self._unlogged.pop(k)
-                self._recorded[k] = self.recording.log_trial(
-                    trial.result, robustness=robustness if k == index else None
-                )
-                self.history.update(k, recording_index=self._recorded[k])
-            return self._recorded.get(index)
 
-    def _show_robustness(self, _generation: int, trial: Trial, report) -> None:
+        def progress(k: int, n: int) -> None:
+            self.status.content = f"Running the perturbation set… {k}/{n}"
+
+        try:
+            report = self.pipeline.evaluator.robustness(
+                trial.gait, trial.verdict, cancelled=token.stale, on_progress=progress
+            )
+        except EvaluationCancelled:
+            return None
+        if token.stale():
+            return None
+        if self.recording is not None and trial.recording_index is not None:
+            try:
+                self.recording.log_robustness(trial.recording_index, report.to_dict())
+            except TunerError as exc:
+                self._message(f"**Robustness of trial #{trial.index} not recorded:** {exc}")
+        return report
+
+    def _show_robustness(self, _generation: int, trial: Trial, report: RobustnessReport | None) -> None:
         if report is None:
             return
         updated = self.history.update(trial.index, robustness=report)
@@ -348,7 +394,7 @@ class TunerApp:
             button = self.server.gui.add_button(
                 trial.label(), order=-trial.index, hint="Restore this trial's parameters and replay it."
             )
-        button.on_click(lambda _e, index=trial.index: self.restore(index))
+        button.on_click(functools.partial(self._restore_clicked, trial.index))
         self._history_buttons.append(button)
         while len(self._history_buttons) > HISTORY_BUTTONS:
             self._history_buttons.pop(0).remove()
@@ -398,20 +444,29 @@ class TunerApp:
             kind = "" if isinstance(exc, TunerError) else f"{type(exc).__name__}: "
             self._message(f"**Not saved:** {kind}{exc}")
             return None
-        recorded = self._log(trial.index)
-        if recorded is not None:
-            self.recording.mark_accepted(recorded, path.stem)
+        note = ""
+        if self.recording is not None and trial.recording_index is not None:
+            try:
+                self.recording.mark_accepted(trial.recording_index, path.stem)
+            except TunerError as exc:
+                note = f" (not marked in the recording: {exc})"
         self.history.update(trial.index, accepted_as=path.stem)
         self._refresh_saved(path.stem)
-        self._message(f"Saved trial #{trial.index} to `{path}`.")
+        self._message(f"Saved trial #{trial.index} to `{path}`{note}.")
         return path
+
+    def _restore_clicked(self, index: int, _event: viser.GuiEvent) -> None:
+        self.restore(index)
+
+    def _accept_clicked(self, _event: viser.GuiEvent) -> None:
+        self.accept(self.gait_name.value)
 
     def _refresh_saved(self, select: str | None = None) -> None:
         names = trials.list_saved(self.gaits_dir)
         if not names:
             return
         self.saved.options = tuple(names)
-        self.saved.value = select if select in names else names[0]
+        self.saved.value = select if select in names else names[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         self.saved.disabled = False
         self.load_button.disabled = False
         self.deploy.refresh_gaits(select)
@@ -419,15 +474,14 @@ class TunerApp:
     def load(self, name: str) -> None:
         """Load a saved gait, show its parameters and simulate it exactly as saved."""
         try:
-            saved = trials.load_gait(self.gaits_dir / f"{trials.check_name(name)}.npz")
+            path = self.gaits_dir / f"{trials.check_name(name)}.npz"
+            gait = Gait.load(path)
         except (TunerError, OSError) as exc:
             self._message(f"**Not loaded:** {exc}")
             return
-        self.controls.show(saved.gait.params)
-        verdict = saved.verdict or {}
-        outcome = "walked" if verdict.get("walked") else "did not walk" if verdict else "no saved verdict"
-        self._message(f"Loaded `{saved.path.name}` (saved verdict: {outcome}); simulating it again…")
-        self.submit(Request(saved.gait.params, gait=saved.gait, source=f"loaded {saved.path.name}"))
+        self.controls.show(gait.params)
+        self._message(f"Loaded `{path.name}`; simulating it as saved…")
+        self.submit(Request(gait.params, gait=gait, source=f"loaded {path.name}"))
 
     # -- playback ----------------------------------------------------------------------------------
     def set_playing(self, playing: bool) -> None:
@@ -466,7 +520,7 @@ class TunerApp:
 
     def _apply(self, trial: Trial | None) -> None:
         """Presenter thread: install a trial's replays, static overlays and chart data."""
-        if trial is not None:
+        if trial is not None and trial.gait is not None:
             replays = {}
             if trial.result is not None:
                 replays["simulated"] = Replay(trial.gait, "simulated", result=trial.result)
@@ -493,7 +547,7 @@ class TunerApp:
         now = time.perf_counter()
         if not playing or now - self._last_scrub >= SCRUBBER_PERIOD:
             self._last_scrub = now
-            self.scrubber.value = round(t / 0.008) * 0.008
+            self.scrubber.value = round(t / 0.008) * 0.008  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def wait_idle(self, timeout: float = 60.0) -> bool:
@@ -513,9 +567,7 @@ class TunerApp:
         self.worker.close()
         self.robust_worker.close()
         self.presenter.close()
-        self.pipeline.close()
-        if self._unlogged:
-            self._log(max(self._unlogged))
+        self.pipeline.evaluator.close()
 
 
 def _recording_path(recording) -> Path | None:
@@ -530,7 +582,11 @@ def _recording_path(recording) -> Path | None:
 
 
 def serve(
-    host: str = "127.0.0.1", port: int = 8080, gaits_dir: Path = Path("gaits"), recording=None, profile=None
+    host: str = "127.0.0.1",
+    port: int = 8080,
+    gaits_dir: Path = Path("gaits"),
+    recording: Path | str | None = None,
+    profile: RobotProfile | None = None,
 ) -> None:
     """Run the tuner until Ctrl-C; ``recording`` is a .rrd path, a sessions folder, or None; ``profile``
     a RobotProfile the simulations use (default: the shipped one)."""
