@@ -187,7 +187,7 @@ def save_gait(folder: Path, name: str, trial: Trial, overwrite: bool = True) -> 
         final,
         verdict=trial.result.verdict.to_dict(),
         robustness=robustness,
-        controller_arrays=controller_arrays(trial.gait, trial.result.variant.profile),
+        controller_arrays=controller_arrays(trial.gait),  # on the shipped profile, as deploy reads it
     )
     return final
 
