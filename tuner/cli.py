@@ -268,6 +268,7 @@ def _robot(args: argparse.Namespace):
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tuner.evaluation import evaluate
     from tuner.sim import ModelVariant, perturbation_set
+    from tuner.sim.run import controller_arrays
 
     report_text = _reporter(args)
     gait = _gait_from_args(args)
@@ -286,7 +287,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.output is not None:
         _write_output(
             args.output,
-            lambda p: gait.save(p, verdict=verdict.to_dict(), robustness=report.get("robustness")),
+            lambda p: gait.save(
+                p,
+                verdict=verdict.to_dict(),
+                robustness=report.get("robustness"),
+                controller_arrays=controller_arrays(gait, profile),
+            ),
             binary=True,
         )
     if args.record is not None:
@@ -512,6 +518,8 @@ stream ended). docs/robot.md, "Exit codes"."""
 
 def _cmd_deploy(args: argparse.Namespace) -> int:
     """Check, connect, ask, stream; the log is journaled as it streams and kept as .npz at the end."""
+    from tuner import gaitfile
+    from tuner.control import controller_from_file
     from tuner.robot import checks, stream
     from tuner.robot.calibration import load_offsets
     from tuner.robot.checks import DeployRefused, GaitFrames, check_gait
@@ -523,9 +531,12 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     if args.robot is not None:  # the profile whose gains deploy writes (default: the shipped one)
         config = dataclasses.replace(config, profile=_robot(args))
     log_path = None if args.no_log else args.log or default_log_path(args.gait)
-    frames = GaitFrames.read(args.gait)
+    saved = gaitfile.read(args.gait)
+    frames = GaitFrames.of(saved, args.gait.stem)
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
     checked = check_gait(frames, offsets, force=args.force, config=config)  # refuses before connecting
+    controller = controller_from_file(saved, config.profile)  # feed-forward from the deployed profile
+    uses_controller = controller.feedback or controller.settings.feedforward
     rows = len(checked.goals)
     say(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
     journal = open_journal(log_path, args.port, frames.name) if log_path is not None else None
@@ -534,7 +545,13 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
         robot = connect(args.port, config)
         try:
             say(robot.describe())
-            deployment = stream.Deployment(robot, checked, config=config, journal=journal)
+            deployment = stream.Deployment(
+                robot,
+                checked,
+                config=config,
+                journal=journal,
+                controller=controller if uses_controller else None,
+            )
             if deployment.warning:
                 log.warning("%s", deployment.warning)
             if not args.yes:

@@ -142,8 +142,12 @@ class GaitFrames:
     @classmethod
     def read(cls, path: Path | str) -> GaitFrames:
         """The frames of a saved gait, read and checked by :func:`tuner.gaitfile.read`."""
-        saved = gaitfile.read(path)
-        return cls(saved.t, saved.q, saved.verdict, Path(path).stem)
+        return cls.of(gaitfile.read(path), Path(path).stem)
+
+    @classmethod
+    def of(cls, saved: gaitfile.GaitFile, name: str) -> GaitFrames:
+        """The frames of a gait file already read (deploy reads the file once)."""
+        return cls(saved.t, saved.q, saved.verdict, name)
 
 
 def joint_name(col: int) -> str:

@@ -528,7 +528,9 @@ class TunerApp:
             self._trials_message("Nothing to accept yet: wait for the first trial.")
             return None
         try:
-            path = trials.save_gait(self.gaits_dir, name, trial)
+            path = trials.save_gait(
+                self.gaits_dir, name, trial, profile=self.pipeline.evaluator.variant.profile
+            )
         except Exception as exc:  # the panel shows every failure to save; the session goes on
             kind = "" if isinstance(exc, TunerError) else f"{type(exc).__name__}: "
             self._trials_message(f"**Not saved:** {kind}{exc}")

@@ -21,6 +21,7 @@ from typing import Any
 from tuner.errors import TunerError
 from tuner.evaluation import Evaluation
 from tuner.gait import Gait, GaitParams
+from tuner.profile import RobotProfile
 from tuner.sim import BodyPoses, RobustnessReport, SimResult, Verdict
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}$")
@@ -170,8 +171,11 @@ def check_name(name: str) -> str:
     return name
 
 
-def save_gait(folder: Path, name: str, trial: Trial, overwrite: bool = True) -> Path:
-    """Write ``trial``'s gait + verdict to ``folder/name.npz`` atomically; the path written."""
+def save_gait(
+    folder: Path, name: str, trial: Trial, overwrite: bool = True, profile: RobotProfile | None = None
+) -> Path:
+    """Write ``trial``'s gait + verdict to ``folder/name.npz`` atomically; the path written. With the
+    controller on, its planned arrays are computed on ``profile`` (the one the session simulates)."""
     if trial.gait is None or trial.result is None:
         raise TrialError(f"trial #{trial.index} has no simulated gait to save ({trial.error or 'no result'})")
     name = check_name(name)
@@ -181,7 +185,14 @@ def save_gait(folder: Path, name: str, trial: Trial, overwrite: bool = True) -> 
     if final.exists() and not overwrite:
         raise TrialError(f"{final} exists; choose another name")
     robustness = None if trial.robustness is None else trial.robustness.to_dict()
-    trial.gait.save(final, verdict=trial.result.verdict.to_dict(), robustness=robustness)
+    from tuner.sim.run import controller_arrays  # MuJoCo: only when a gait is saved
+
+    trial.gait.save(
+        final,
+        verdict=trial.result.verdict.to_dict(),
+        robustness=robustness,
+        controller_arrays=controller_arrays(trial.gait, profile),
+    )
     return final
 
 
