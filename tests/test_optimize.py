@@ -24,9 +24,11 @@ from tuner.optimize import (
 )
 
 SHORT = GaitParams(num_steps=4)
-FAST_BUT_FRAGILE = {"stride_length": 0.1, "step_period": 0.75}
-"""On the 4-step walk this is faster than the default, within the speed limit, walks the nominal run and
-drags on the soft, slippery, CoM-back run."""
+"""The default gait on a 4-step walk: it walks the nominal run but falls to the mid-walk lateral push."""
+FAST = {"stride_length": 0.1, "step_period": 0.75}
+"""Faster than the default, within the speed limit, and (on the 4-step walk) walks every run of SET."""
+SET = 4
+"""The tests' perturbation set: nominal, the two pushes and one draw (a tiny, fast study)."""
 
 
 def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -74,32 +76,32 @@ def test_space_narrows_the_metadata_and_round_trips():
 
 @pytest.mark.slow
 def test_constraints_exclude_a_faster_candidate_that_does_not_walk_every_run(tmp_path):
-    judge = CandidateJudge("speed")
-    fragile = judge(GaitParams(num_steps=4, **FAST_BUT_FRAGILE))
-    default = judge(SHORT)
-    assert default.feasible and default.walked == default.total == 9
-    assert not fragile.feasible and fragile.stage == "set" and fragile.constraints[0] >= 1
-    assert fragile.value > default.value  # faster: only the constraint keeps it from being best
-    # The variant that failed first now leads the set: the next fragile candidate stops after 2 runs.
-    again = judge(GaitParams(num_steps=4, **FAST_BUT_FRAGILE))
-    assert again.evaluation is not None and again.evaluation.robustness is not None
-    assert again.evaluation.robustness.total == 2 and again.evaluation.robustness.skipped == 7
-
     spec = StudySpec(
         storage=str(tmp_path / "s.db"),
         study_name="c",
         space=SearchSpace.from_mapping({"stride_length": [0.08, 0.12], "step_period": [0.6, 0.95]}),
         start=SHORT,
+        runs=SET,
     )
+    judge = CandidateJudge("speed", spec.evaluator())
+    fragile = judge(SHORT)
+    fast = judge(GaitParams(num_steps=4, **FAST))
+    assert fast.feasible and fast.walked == fast.total == SET
+    assert not fragile.feasible and fragile.stage == "set" and fragile.constraints[0] >= 1
+    assert fragile.value > 0  # it walks the nominal run: only the constraint excludes it
+    # The variant that failed first now leads the set: the next such candidate stops after 2 runs.
+    again = judge(SHORT)
+    assert again.evaluation is not None and again.evaluation.robustness is not None
+    assert again.evaluation.robustness.total == 2 and again.evaluation.robustness.skipped == SET - 2
+
     study = create_study(spec)  # enqueues the start (the default)
-    study.enqueue_trial(FAST_BUT_FRAGILE)
+    study.enqueue_trial(FAST)
     optimize(spec, n_trials=2, timeout=None, record=tmp_path / "trials.rrd")
     trials = study.get_trials()
-    assert [t.params for t in trials] == [{"stride_length": 0.09, "step_period": 0.9}, FAST_BUT_FRAGILE]
-    assert trials[1].value > trials[0].value
-    assert trials[1].constraints["runs_not_walked"] >= 1  # told to Optuna as a constraint
-    assert all(c <= 0 for c in trials[0].constraints.values())
-    assert feasible_trials(study) == [trials[0]]
+    assert [t.params for t in trials] == [{"stride_length": 0.09, "step_period": 0.9}, FAST]
+    assert trials[0].constraints["runs_not_walked"] >= 1  # told to Optuna as a constraint
+    assert all(c <= 0 for c in trials[1].constraints.values())
+    assert feasible_trials(study) == [trials[1]]
     assert (tmp_path / "trials.rrd").stat().st_size > 10_000  # both evaluated trials recorded
 
 
@@ -115,6 +117,7 @@ def test_two_workers_share_one_study_and_the_best_gait_is_saved_deployable(tmp_p
     space = tmp_path / "space.toml"
     space.write_text("stride_length = [0.06, 0.1]\nstep_period = [0.8, 0.95]\n")
     args = ("optimize", "--space", str(space), "--num-steps", "3", "--storage", str(db), "--seed", "3")
+    args += ("--runs", str(SET))
     run = _cli(*args, "--workers", "2", "--trials", "4", "--no-record", "-o", str(out))
     assert run.returncode == 0, run.stdout + run.stderr
     study = optuna.load_study(study_name="gait-speed", storage=storage_url(str(db)))

@@ -63,7 +63,7 @@ def test_the_cli_sweeps_the_set_per_cell_and_writes_a_png_and_json(tmp_path):
     data = json.loads(run.stdout)
     cells = [c for row in data["cells"] for c in row]
     assert data["xs"] == [0.06, 0.09] and data["ys"] == [0.9, 1.4] and len(cells) == 4
-    assert all(c["total"] == 9 for c in cells)  # every run of the set, no early stop
+    assert all(c["total"] == 18 for c in cells)  # every run of the set, no early stop
     # The same cell judged here agrees with the sweep's worker process.
     here = judge_cell(GaitParams(num_steps=3, stride_length=0.09, step_period=0.9))
     assert (here.walked, here.mode) == (data["cells"][0][1]["walked"], data["cells"][0][1]["mode"])

@@ -326,6 +326,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     )
     from tuner.recording import session_path
     from tuner.sim import ModelVariant
+    from tuner.sim.robustness import PERTURBATION_RUNS
 
     if args.space is not None and args.free is not None:
         raise TunerError("give either --space FILE or --free NAMES, not both")
@@ -346,6 +347,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         sampler=args.sampler,
         seed=args.seed,
         variant=ModelVariant(profile=_robot(args)),
+        runs=PERTURBATION_RUNS if args.runs is None else args.runs,
     )
     record = None if args.no_record else args.record or session_path(args.sessions)
     study = optimize(
@@ -432,6 +434,9 @@ def _add_search_commands(command_parser: Callable[..., argparse.ArgumentParser],
     p.add_argument("--no-record", action="store_true", help="do not record the trials")
     p.add_argument("-o", "--output", type=Path, help="save the best gait here (default gaits/<study>.npz)")
     p.add_argument("--robot", type=Path, help="robot profile (.toml) to search on; default: the shipped one")
+    p.add_argument(
+        "--runs", type=int, help="perturbation runs every candidate must walk (default: the whole set, 18)"
+    )
     p.set_defaults(func=_cmd_optimize)
 
     p = command_parser("map", help="stability map: walked k of N over a grid of two parameters (PNG)")

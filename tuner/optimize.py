@@ -9,7 +9,7 @@ gait that falls is infeasible, not merely worse (each is feasible at ≤ 0):
 1. the runs of the perturbation set that did not walk (DESIGN.md §4: a gait is only trusted when it
    walks on every plausible robot); count;
 2. the planned peak joint speed minus :data:`MAX_SPEED_FRACTION` × the MX-28 no-load speed (the
-   deploy path refuses more, ``tuner.robot.deploy``), as a fraction of the no-load speed;
+   deploy path refuses more, ``tuner.robot.checks``), as a fraction of the no-load speed;
 3. the planned torque (inverse dynamics of the planned motion) sustained over 40 ms, minus the stall
    torque, as a fraction of the stall torque (:func:`sustained_torque_fraction` says why not the
    single-tick peak).
@@ -33,6 +33,7 @@ after ``kill -9`` losing at most that trial.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 import multiprocessing
@@ -54,7 +55,7 @@ from tuner.evaluation import Evaluation, Evaluator
 from tuner.gait import Gait, GaitParams
 from tuner.sim.metrics import SWING_LOAD_WINDOW, planned_peak_speed_fraction
 from tuner.sim.model import ModelVariant
-from tuner.sim.robustness import Cancelled, PoolRunner
+from tuner.sim.robustness import PERTURBATION_RUNS, Cancelled, PoolRunner, perturbation_set
 from tuner.sim.run import SimResult, planned_torque, robot_for, simulate
 
 if TYPE_CHECKING:
@@ -402,6 +403,10 @@ def open_storage(storage: str) -> optuna.storages.RDBStorage:
         raise OptimizeError(f"cannot open the study storage {storage!r}: {exc}") from exc
 
 
+def _perturbation_set(base: ModelVariant, runs: int) -> tuple[ModelVariant, ...]:
+    return perturbation_set(base=base, runs=runs)
+
+
 @dataclass(frozen=True)
 class StudySpec:
     """Everything a study worker needs (picklable: workers are separate processes)."""
@@ -418,16 +423,34 @@ class StudySpec:
     seed: int | None = None
     variant: ModelVariant = field(default_factory=ModelVariant)
     """The nominal robot the set is built around."""
+    runs: int = PERTURBATION_RUNS
+    """Size of the perturbation set every candidate must walk (nominal first); count. Fewer runs
+    search faster but judge less: the shipped set is the one a gait must pass to be trusted."""
 
     def __post_init__(self) -> None:
         if self.objective not in OBJECTIVES:
             raise ParameterError("objective", self.objective, f"one of {', '.join(OBJECTIVES)}")
         if self.sampler not in ("tpe", "cmaes"):
             raise ParameterError("sampler", self.sampler, "tpe or cmaes")
+        if not (isinstance(self.runs, int) and 1 <= self.runs <= 64):
+            raise ParameterError("runs", self.runs, "an integer within 1..64")
+
+    def evaluator(self) -> Evaluator:
+        """The evaluator of this study's candidates: its robot and its perturbation set, serially."""
+        return Evaluator(
+            variant=self.variant,
+            perturbation_set=functools.partial(_perturbation_set, runs=self.runs),
+            runner=PoolRunner(1),
+        )
 
     def identity(self) -> dict[str, Any]:
         """What a study is created with and must be resumed with (stored in its ``user_attrs``)."""
-        return {"objective": self.objective, "space": self.space.to_dict(), "start": self.start.to_dict()}
+        return {
+            "objective": self.objective,
+            "space": self.space.to_dict(),
+            "start": self.start.to_dict(),
+            "runs": self.runs,
+        }
 
 
 def make_sampler(spec: StudySpec, worker: int = 0) -> optuna.samplers.BaseSampler:
@@ -508,7 +531,7 @@ def run_worker(
     study = optuna.load_study(
         study_name=spec.study_name, storage=open_storage(spec.storage), sampler=make_sampler(spec, worker)
     )
-    judge = CandidateJudge(spec.objective, Evaluator(variant=spec.variant, runner=PoolRunner(1)))
+    judge = CandidateJudge(spec.objective, spec.evaluator())
     from tuner.recording import Recording
 
     with Recording(record) as recording:
@@ -582,14 +605,20 @@ def save_best(spec: StudySpec, trial: optuna.trial.FrozenTrial, path: Path) -> t
     """Re-plan the trial's gait (planning is deterministic) and save it with its stored verdict and
     robustness report, like ``simulate -o``; returns the gait and whether ``deploy`` would take it."""
     from tuner.gait import plan
-    from tuner.robot.deploy import DeployRefused, check_gait, load_gait
+    from tuner.robot.checks import DeployRefused, GaitFrames, check_gait
+    from tuner.sim.run import controller_arrays
 
     gait = plan(trial_params(spec, trial))
     report = json.loads(trial.user_attrs["evaluation"])
     path.parent.mkdir(parents=True, exist_ok=True)
-    gait.save(path, verdict=report["verdict"], robustness=report.get("robustness"))
+    gait.save(
+        path,
+        verdict=report["verdict"],
+        robustness=report.get("robustness"),
+        controller_arrays=controller_arrays(gait, spec.variant.profile),
+    )
     try:
-        check_gait(load_gait(path))
+        check_gait(GaitFrames.read(path))
         deployable = "deployable (deploy's checks pass without --force)"
     except DeployRefused as exc:
         deployable = f"NOT deployable: {exc}"

@@ -72,6 +72,9 @@ class AutoTunePanel:
             self.objective = gui.add_dropdown("Objective", tuple(OBJECTIVES), initial_value="speed")
             self.trials = gui.add_number("Trials", 30, min=1, max=10000, step=1)
             self.minutes = gui.add_number("Minutes", 10.0, min=0.1, max=1440.0, step=0.5)
+            self.runs = gui.add_number(
+                "Perturbation runs", 18, min=1, max=64, step=1, hint="runs every candidate must walk"
+            )
             self.span = gui.add_slider(
                 "Range ± %", min=0, max=100, step=5, initial_value=30, hint="0 = each field's whole range"
             )
@@ -122,6 +125,7 @@ class AutoTunePanel:
                 objective=str(self.objective.value),
                 space=space,
                 start=start,
+                runs=int(self.runs.value),
             )
             create_study(spec)
         except TunerError as exc:
