@@ -389,11 +389,11 @@ def test_deploy_panel_connect_confirm_and_stop(page, tuner):
             page.set_viewport_size({"width": size[0], "height": size[1]})
             deployment = _deploy_from_the_page(page, tuner)
             strip_stop = page.locator("#tuner-strip-stop")
-            assert _wait(strip_stop.is_enabled, 10)
+            assert _wait(strip_stop.is_enabled, 20)
             assert _in_viewport(page, "#tuner-strip-stop"), f"the strip's STOP is off screen at {size}"
             assert _in_viewport(page, "#tuner-strip"), size
-            page.screenshot(path=f"/work/wt/ux/shots/deploy_{size[0]}.png")
-            page.get_by_text(re.compile("STREAMING")).first.wait_for(timeout=10000)
+            # a page busy with software WebGL can take seconds to redraw: the walk lasts over 20 s
+            page.get_by_text(re.compile("STREAMING")).first.wait_for(timeout=15000)
             assert not deployment.done, f"the stream ended before STOP: {deployment.status}"
             if how == "Esc":
                 page.mouse.click(size[0] // 2, size[1] - 40)  # focus on the 3D view, not a control
