@@ -132,3 +132,30 @@ def test_one_io_owner_under_concurrent_use(bus: Bus) -> None:
     for t in threads:
         t.join()
     assert errors == []
+
+
+def test_a_late_reply_from_the_same_servo_is_skipped_not_taken_for_the_answer() -> None:
+    """A BULK_READ whose budget ran out is answered during the next transaction: the torque-on WRITE
+    to ID 1 then first sees ID 1's 8-byte state reply. It is a late reply, not a malformed answer."""
+    import os
+    import tty
+
+    from tuner.robot.protocol import encode
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    stale, answer = encode(1, 0, bytes(8)), encode(1, 0)
+
+    def robot() -> None:
+        os.read(master, 64)  # the WRITE
+        os.write(master, stale + answer)
+
+    replier = threading.Thread(target=robot)
+    replier.start()
+    try:
+        with Bus(os.ttyname(slave), usb_allowance=PATIENT) as b:
+            b.write(1, MX28.TORQUE_ENABLE, b"\x01")
+    finally:
+        replier.join(5)
+        os.close(master)
+        os.close(slave)

@@ -263,8 +263,10 @@ class Bus:
             del buf[:used]
             for p in packets:
                 device_id, length = expect[len(out)]
-                if p.id != device_id:
-                    continue  # a late reply to an earlier request, or noise that looked like one
+                if p.id != device_id or (p.checksum_ok and not p.code and len(p.params) != length):
+                    # a late reply to an earlier request (e.g. a BULK_READ whose budget ran out,
+                    # answered during the next WRITE), or noise that looked like one
+                    continue
                 out.append(self._check(p, length, what))
                 if len(out) == len(expect):
                     return out
