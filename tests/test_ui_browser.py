@@ -305,6 +305,35 @@ def test_the_camera_keeps_the_robot_on_screen_at_the_end_of_a_long_walk(page, tu
         assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
 
 
+def test_negative_ticks_keep_their_minus_sign(page, tuner):
+    """ZMP x data down to -1,500 mm (a long backward walk) puts the chart's ticks at -1,000 and below:
+    the value axis is wide enough that no label is clipped at the chart's left edge (the minus sign
+    used to vanish)."""
+    from PIL import Image
+
+    from tuner.ui import plots
+
+    tuner.set_playing(False)
+    time.sleep(0.3)  # the presenter's last cursor update is out; paused, it sends nothing more
+    chart_x = tuner.plots.zmp["x"]
+    t = np.linspace(0.0, 10.0, 50)
+    chart_x.data = tuple([t] + [np.linspace(0.0, -1500.0, 50)] * (len(chart_x.data) - 1))  # type: ignore[misc]
+    try:
+        chart = page.locator(".uplot", has_text="ZMP x [mm]").locator("canvas").first
+        time.sleep(1.0)
+        shot = chart.screenshot(path=str(Path(__file__).resolve().parents[1] / "shots" / "zmp_x_ticks.png"))
+        image = np.asarray(Image.open(io.BytesIO(shot)).convert("L"))
+        scale = image.shape[1] / (chart.bounding_box() or {"width": image.shape[1]})["width"]
+        plot_top = image[: int(image.shape[0] * 0.75)]  # above the time axis' labels
+        edge = plot_top[:, : max(1, int(8 * scale))]
+        assert edge.min() > 160, "a tick label reaches the chart's left edge (clipped)"
+        labels = plot_top[:, int(10 * scale) : int((plots.VALUE_AXIS_SIZE - 16) * scale)]
+        assert labels.min() < 120, "the value axis shows no tick labels at all"
+    finally:
+        tuner.plots.set_trial(tuner.current.gait, tuner.current.result)
+        tuner.set_playing(True)
+
+
 def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
     assert tuner.wait_idle(60)
     close = page.locator("button.mantine-Notification-closeButton, .mantine-Notification-root button")

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 import viser
@@ -37,6 +37,15 @@ DEFAULT_JOINT = "r_hip_roll"
 _PHASE = "phase"
 _HIDDEN_SCALE: uplot.Scale = {"auto": False, "range": (0.0, 1.0)}
 _X_SCALE: uplot.Scale = {"time": False, "auto": True}
+VALUE_AXIS_SIZE = 64.0
+"""Width of a value axis (tick labels + gap + ticks); CSS px. uPlot's default (50) clips the left of
+labels like "-1,000" (the minus sign vanished on the ZMP x chart of a long backward walk); 64 holds
+"-10,000" in uPlot's 12 px axis font."""
+
+
+def _value_axis(scale: str = "y", side: Literal[1, 3] = 3) -> uplot.Axis:
+    """A value (vertical) axis wide enough for signed thousands (``VALUE_AXIS_SIZE``)."""
+    return uplot.Axis(scale=scale, side=side, size=VALUE_AXIS_SIZE)
 
 
 def _series(
@@ -79,7 +88,10 @@ class Plots:
         ds, fell, now = _phase_series()
         legend = uplot.Legend(live=False)
         common: dict[str, Any] = dict(
-            scales={"x": _X_SCALE, "y": {"auto": True}, _PHASE: _HIDDEN_SCALE}, height=190, legend=legend
+            scales={"x": _X_SCALE, "y": {"auto": True}, _PHASE: _HIDDEN_SCALE},
+            axes=(uplot.Axis(), _value_axis()),
+            height=190,
+            legend=legend,
         )
         empty1 = np.zeros(2)
         self.zmp = {}
@@ -116,7 +128,7 @@ class Plots:
             com_series,
             title="CoM lateral y / height z [mm]",
             scales={"x": _X_SCALE, "y": {"auto": True}, "z": {"auto": True}, _PHASE: _HIDDEN_SCALE},
-            axes=(uplot.Axis(), uplot.Axis(scale="y"), uplot.Axis(scale="z", side=1)),
+            axes=(uplot.Axis(), _value_axis(), _value_axis("z", side=1)),
             height=190,
             legend=legend,
         )
