@@ -8,6 +8,10 @@ goals never jump, nothing is sent after it — and find the deployment in the se
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -21,6 +25,7 @@ from test_recording import read
 from tuner.darwin import JOINT_INDEX, NO_LOAD_SPEED, RAD_PER_TICK, WALK_POSE_UPPER_BODY, angle_to_ticks
 from tuner.gait import GaitParams, plan
 from tuner.recording import Recording
+from tuner.robot import emulator as emulator_registry
 from tuner.robot.checks import DeployConfig, GaitFrames
 from tuner.robot.emulator import Emulator
 from tuner.sim import simulate
@@ -236,3 +241,42 @@ def test_a_pulled_cable_ends_the_stream_as_a_fault_and_disconnects(server, two_s
             assert panel.connect_button.visible and not panel.stop_button.visible
         finally:
             panel.close()
+
+
+def test_a_running_emulator_is_offered_first_and_fills_the_port_field(server, tmp_path, monkeypatch):
+    """``gait-tuner emulate`` (a real process) names its pty in the registry: the Deploy folder lists
+    it first and fills the empty Port field with it (not /dev/ttyS0); after Ctrl-C it is gone."""
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    cmd = [sys.executable, "-m", "tuner.cli", "emulate"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        port = proc.stdout.readline().rsplit(" on ", 1)[1].strip()
+        assert emulator_registry.running_ports() == [port]
+        panel = make_panel(server, tmp_path / "gaits")
+        try:
+            assert panel.ports.options[0] == port and panel.port.value == port
+        finally:
+            panel.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.communicate(timeout=10)
+    assert proc.returncode == 0
+    assert emulator_registry.running_ports() == [] and not any(emulator_registry.registry_dir().iterdir())
+    panel = make_panel(server, tmp_path / "gaits")
+    try:
+        assert port not in panel.ports.options
+        assert not panel.port.value.startswith("/dev/ttyS"), "a built-in serial port is no robot's bus"
+    finally:
+        panel.close()
+
+
+def test_an_entry_left_by_a_killed_emulator_is_dropped(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path))
+    folder = emulator_registry.registry_dir()
+    folder.mkdir()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    (folder / str(dead.pid)).write_text("/dev/pts/999\n")
+    (folder / str(os.getpid())).write_text("/dev/pts/no-such-pty\n")
+    assert emulator_registry.running_ports() == [] and not any(folder.iterdir())

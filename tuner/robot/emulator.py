@@ -18,18 +18,21 @@ Fault times count from the first SYNC_WRITE, i.e. from when the robot starts mov
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import math
 import os
 import random
 import select
 import struct
+import tempfile
 import termios
 import threading
 import time
 import tty
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Protocol
 
 import numpy as np
@@ -593,6 +596,58 @@ class Emulator:
             pass  # the client went away mid-reply; the next read will notice
 
 
+def registry_dir() -> Path:
+    """Where each running ``gait-tuner emulate`` names its pty (one file per process, named by its pid),
+    so the tuner's Deploy folder can offer it: $XDG_RUNTIME_DIR/gait-tuner-emulators (per user, wiped
+    at logout), else a per-user folder in the temp directory."""
+    base = os.environ.get("XDG_RUNTIME_DIR")
+    if base:
+        return Path(base) / "gait-tuner-emulators"
+    return Path(tempfile.gettempdir()) / f"gait-tuner-emulators-{os.getuid()}"
+
+
+@contextlib.contextmanager
+def registered(port: str) -> Iterator[Path]:
+    """List ``port`` in :func:`registry_dir` while the block runs (removed at exit, Ctrl-C included)."""
+    folder = registry_dir()
+    folder.mkdir(mode=0o700, parents=True, exist_ok=True)
+    entry = folder / str(os.getpid())
+    entry.write_text(port + "\n")
+    try:
+        yield entry
+    finally:
+        entry.unlink(missing_ok=True)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process with that pid: alive, though not ours
+        return True
+    return True
+
+
+def running_ports() -> list[str]:
+    """The ptys of the running emulators, newest first. An entry whose process or pty is gone (an
+    emulator killed with SIGKILL never removes its own) is deleted."""
+    folder = registry_dir()
+    if not folder.is_dir():
+        return []
+    found: list[tuple[float, str]] = []
+    for entry in folder.iterdir():
+        try:
+            pid, port, when = int(entry.name), entry.read_text().strip(), entry.stat().st_mtime
+        except (ValueError, OSError):
+            continue
+        if _alive(pid) and port and Path(port).exists():
+            found.append((when, port))
+        else:
+            entry.unlink(missing_ok=True)
+    return [port for _when, port in sorted(found, reverse=True)]
+
+
 def emulate_cli(
     wire_time: bool, faults: list[str], physics: bool = False, hang: bool = False, lockstep: bool = False
 ) -> int:
@@ -612,22 +667,27 @@ def emulate_cli(
         wire_time=wire_time, faults=faults, realtime_priority=CLI_PRIORITY, backend=physical
     ).start()
     try:
-        print(f"Emulated CM-730 (ID {CM730_ID}) + 20 MX-28 (IDs 1..20) on {emulator.port}", flush=True)
-        if physical is not None:
-            support = "hung by the torso" if hang else "standing on the floor"
-            clock = (
-                "in lockstep with the bus (one 8 ms tick per goal SYNC_WRITE)" if lockstep else "in real time"
+        with registered(emulator.port):  # the tuner's Deploy folder offers this port meanwhile
+            print(f"Emulated CM-730 (ID {CM730_ID}) + 20 MX-28 (IDs 1..20) on {emulator.port}", flush=True)
+            if physical is not None:
+                support = "hung by the torso" if hang else "standing on the floor"
+                clock = (
+                    "in lockstep with the bus (one 8 ms tick per goal SYNC_WRITE)"
+                    if lockstep
+                    else "in real time"
+                )
+                print(f"  servos and IMU: the MuJoCo robot, {support}, {clock}", flush=True)
+            for f in emulator.faults:
+                at = f" from {f.at:g} s after motion start" if math.isfinite(f.at) else ""
+                print(f"  fault: {f.kind} {f.value:g}{at}", flush=True)
+            print(
+                f"deploy with: gait-tuner deploy GAIT.npz --port {emulator.port}   (Ctrl-C stops)", flush=True
             )
-            print(f"  servos and IMU: the MuJoCo robot, {support}, {clock}", flush=True)
-        for f in emulator.faults:
-            at = f" from {f.at:g} s after motion start" if math.isfinite(f.at) else ""
-            print(f"  fault: {f.kind} {f.value:g}{at}", flush=True)
-        print(f"deploy with: gait-tuner deploy GAIT.npz --port {emulator.port}   (Ctrl-C stops)", flush=True)
-        # Block without waking: a main thread that wakes holds the GIL for a moment, and if the OS
-        # preempts it then, the real-time serving thread waits for it (priority inversion).
-        emulator.closed_by_fault.wait()
-        print("port closed by the 'close' fault", flush=True)
-        return 0
+            # Block without waking: a main thread that wakes holds the GIL for a moment, and if the OS
+            # preempts it then, the real-time serving thread waits for it (priority inversion).
+            emulator.closed_by_fault.wait()
+            print("port closed by the 'close' fault", flush=True)
+            return 0
     except KeyboardInterrupt:
         return 0
     finally:

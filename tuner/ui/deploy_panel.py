@@ -33,6 +33,7 @@ from pathlib import Path
 import viser
 
 from tuner.errors import TunerError
+from tuner.robot import emulator
 from tuner.robot.calibration import load_offsets
 from tuner.robot.checks import DeployConfig, GaitFrames
 from tuner.robot.connect import Robot, connect, list_ports
@@ -50,6 +51,12 @@ OUTCOME_COLOURS = {"completed": "#1a7f37", "stopped": "#9a6700", "fault": "#b000
 def _problem(exc: BaseException) -> str:
     """One line for a person: a TunerError's own text, anything else with its type (never a traceback)."""
     return str(exc) if isinstance(exc, TunerError) else f"{type(exc).__name__}: {exc}"
+
+
+def _is_usb(port: str) -> bool:
+    """A USB serial adapter (the CM-730's FTDI link shows up as ttyUSB*, some adapters as ttyACM*)."""
+    name = Path(port).name
+    return name.startswith(("ttyUSB", "ttyACM")) or "usb" in port.lower()
 
 
 def connection_markdown(robot: Robot, voltage: float | None) -> str:
@@ -162,7 +169,10 @@ class DeployPanel:
         gui = self.server.gui
         with gui.add_folder("Deploy to robot", order=order, expand_by_default=False):
             self.ports = gui.add_dropdown(
-                "Serial ports", (NO_PORTS,), hint="Serial ports on this machine, USB adapters first."
+                "Serial ports",
+                (NO_PORTS,),
+                hint="The ptys of running `gait-tuner emulate`s (newest first), then this machine's serial "
+                "ports, USB adapters first.",
             )
             self.refresh_ports_button = gui.add_button(
                 "Refresh ports", icon=viser.Icon.REFRESH, hint="List the serial ports again."
@@ -213,16 +223,19 @@ class DeployPanel:
 
     # -- lists ---------------------------------------------------------------------------------------
     def refresh_ports(self) -> None:
-        """List the serial ports; the first one fills the Port field if it is empty."""
+        """List the emulators' ptys and the serial ports; an empty Port field gets the first emulator or
+        USB adapter (never a built-in /dev/ttyS*, which is no robot's bus)."""
         try:
-            found = list_ports()
+            emulated = emulator.running_ports()
+            found = emulated + [p for p in list_ports() if p not in emulated]
         except Exception as exc:  # a broken port enumeration must not break the panel
-            found = []
+            emulated = found = []
             self._say(f"Could not list serial ports: {_problem(exc)}")
         self.ports.options = tuple(found) or (NO_PORTS,)
         self.ports.value = self.ports.options[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
-        if found and not self.port.value.strip():
-            self.port.value = found[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
+        likely = [p for p in found if p in emulated or _is_usb(p)]
+        if likely and not self.port.value.strip():
+            self.port.value = likely[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
         self._redraw()
 
     def _port_picked(self, event) -> None:
