@@ -1070,3 +1070,72 @@ def test_history_labels_say_what_changed_in_display_units():
     assert panels.change_label(specs, DEFAULT, DEFAULT) == ""
     many = dataclasses.replace(after, step_period=1.0, zmp_offset=0.02)
     assert panels.change_label(specs, DEFAULT, many).endswith("+1 more")
+
+
+# -- undo / redo, downloads -------------------------------------------------------------------------
+def test_undo_and_redo_step_through_parameter_changes_a_drag_being_one(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    stride = app.controls.handles["stride_length"]
+    try:
+        for value in (60.0, 61.0, 62.0):  # one drag: one change
+            stride.value = value
+        assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.062)) and app.wait_idle(
+            10
+        )
+        time.sleep(trials.UNDO_MERGE)
+        app.controls.handles["step_period"].value = 1.0
+        assert wait_for(lambda: app.current.params.step_period == pytest.approx(1.0)) and app.wait_idle(10)
+        app.undo()
+        assert stride.value == 62.0 and app.controls.handles["step_period"].value == pytest.approx(
+            DEFAULT.step_period
+        )
+        assert wait_for(lambda: app.current.params.step_period == pytest.approx(DEFAULT.step_period))
+        app.undo()
+        assert stride.value == pytest.approx(DEFAULT.stride_length * 1000)
+        assert wait_for(lambda: app.current.params == DEFAULT) and app.wait_idle(10)
+        app.undo()
+        assert "Nothing to undo" in app.trials_message.content and app.current.params == DEFAULT
+        app.redo()
+        assert stride.value == 62.0
+        assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.062)) and app.wait_idle(
+            10
+        )
+        stride.value = 70.0  # a new change drops what could be redone
+        app.redo()
+        assert "Nothing to redo" in app.trials_message.content and stride.value == 70.0
+    finally:
+        app.close()
+
+
+def test_downloads_are_the_trial_on_screen_as_toml_and_csv(server, tmp_path):
+    import csv
+    import io
+
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        app.controls.handles["stride_length"].value = 60.0
+        assert wait_for(lambda: app.current.index == 2) and app.wait_idle(10)
+        assert wait_for(
+            lambda: app.plots._trial is not None and app.plots._trial[0].params == app.current.params
+        )
+        name, content = app.export(ui_app.EXPORT_TOML)
+        assert name == "my-gait-trial2.toml"
+        assert GaitParams.from_toml(content) == app.current.params
+        name, content = app.export(ui_app.EXPORT_CSV)
+        assert name == "my-gait-trial2.csv"
+        rows = list(csv.reader(io.StringIO(content.decode())))
+        header, body = rows[0], rows[1:]
+        assert (
+            header[0] == "t [s]" and "ZMP planned x [mm]" in header and "r_hip_roll commanded [deg]" in header
+        )
+        t = app.plots.zmp["x"].data[0]
+        assert len(body) == len(t) and all(len(r) == len(header) for r in body)
+        col = header.index("ZMP planned x [mm]")
+        planned = np.array([float(r[col]) for r in body])
+        np.testing.assert_allclose(planned, app.plots.zmp["x"].data[4], rtol=1e-5, atol=1e-3)
+        with pytest.raises(TunerError, match="allowed"):
+            app.export("pdf")
+    finally:
+        app.close()

@@ -70,6 +70,8 @@ STEP_SECONDS = 0.04
 STEP_BACK, STEP_FORWARD = "◀ step", "step ▶"
 """The Step buttons' labels (web_assets/page.js clicks them for the arrow keys)."""
 SCRUBBER_PERIOD = 0.2
+UNDO, REDO = "↶ undo", "redo ↷"
+EXPORT_TOML, EXPORT_CSV = "parameters (TOML)", "plot data (CSV)"
 """Minimum wall time between two updates of the time scrubber while playing; s."""
 
 
@@ -137,6 +139,7 @@ class TunerApp:
         self.history = TrialHistory()
         self._recording_on = recording is not None and recording.enabled
         self.current: Trial | None = None
+        self.undo_stack = trials.ParamsUndo(self.defaults)
         self._lock = threading.Lock()
         self._help = panels.load_help()
         self._configure_theme()
@@ -279,6 +282,15 @@ class TunerApp:
                 disabled=not saved,
                 hint="Simulate the saved gait exactly as it was saved.",
             )
+            self.undo_buttons = gui.add_button_group(
+                "Change", (UNDO, REDO), hint="Undo or redo the last change of the parameters."
+            )
+            self.export_buttons = gui.add_button_group(
+                "Download",
+                (EXPORT_TOML, EXPORT_CSV),
+                hint="The trial on screen: its parameters as TOML (gait-tuner plan --params FILE), "
+                "or the plots' data as CSV.",
+            )
             self.trials_message = gui.add_markdown("", visible=False)
             self.gaits_info = gui.add_markdown(f"Gaits folder: `{self.gaits_dir}`")
             rec_path = getattr(self.recording, "path", None)
@@ -287,6 +299,8 @@ class TunerApp:
         self._history_buttons: list[viser.GuiButtonHandle] = []
         self.accept_button.on_click(self._accept_clicked)
         self.load_button.on_click(lambda _e: self.load(self.saved.value))
+        self.undo_buttons.on_click(lambda e: self.undo() if e.target.value == UNDO else self.redo())
+        self.export_buttons.on_click(self._export_clicked)
 
     def _build_help(self) -> None:
         rows = []
@@ -318,6 +332,7 @@ class TunerApp:
                 self._message(f"**Not evaluated:** {exc}")
             return
         self._message(None)
+        self.undo_stack.changed(params, time.monotonic())
         self.submit(Request(params))
 
     def submit(self, request: Request) -> int:
@@ -328,11 +343,54 @@ class TunerApp:
     def load_params(self, params) -> None:
         """Show ``params`` on the sliders and evaluate them like any trial (Auto-tune, Stability map)."""
         self.controls.show(params)
+        self.undo_stack.changed(params, time.monotonic())
         self.submit(Request(params))
 
     def _reset(self) -> None:
-        self.controls.show(self.defaults)
-        self.submit(Request(self.defaults))
+        self.load_params(self.defaults)
+
+    def undo(self) -> None:
+        """Show and evaluate the parameters before the last change (Trials → Change)."""
+        self._show_undone(self.undo_stack.undo(), "nothing to undo")
+
+    def redo(self) -> None:
+        self._show_undone(self.undo_stack.redo(), "nothing to redo")
+
+    def _show_undone(self, params: GaitParams | None, nothing: str) -> None:
+        if params is None:
+            self._trials_message(nothing.capitalize() + ".")
+            return
+        self._trials_message(None)
+        self.controls.show(params)
+        self.submit(Request(params))
+
+    def export(self, what: str) -> tuple[str, bytes]:
+        """(file name, content) of the trial on screen: its parameters as TOML or the plots' data as
+        CSV (``what``: EXPORT_TOML or EXPORT_CSV)."""
+        with self._lock:
+            trial = self.current
+        if trial is None:
+            raise TunerError("no trial on screen yet: wait for the first verdict, then download")
+        try:
+            name = trials.check_name(self.gait_name.value)
+        except TunerError:
+            name = "gait"
+        if what == EXPORT_TOML:
+            return f"{name}-trial{trial.index}.toml", trial.params.to_toml().encode()
+        if what == EXPORT_CSV:
+            return f"{name}-trial{trial.index}.csv", self.plots.to_csv().encode()
+        raise TunerError(f"export {what!r}; allowed: {EXPORT_TOML!r}, {EXPORT_CSV!r}")
+
+    def _export_clicked(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        try:
+            filename, content = self.export(event.target.value)
+        except TunerError as exc:
+            self._trials_message(f"**Not downloaded:** {exc}")
+            return
+        self._trials_message(f"Downloaded `{filename}`.")
+        event.client.send_file_download(filename, content, save_immediately=True)
 
     def _evaluate(self, request: Request, token: CancelToken) -> Trial:
         evaluation = self.pipeline.evaluator.nominal(request.candidate, token.stale)
@@ -499,6 +557,7 @@ class TunerApp:
             self._trials_message(f"Trial #{index} is not in this session's history.")
             return
         self.controls.show(trial.params)
+        self.undo_stack.changed(trial.params, time.monotonic())
         if trial.complete:
             self.worker.cancel()
             self.robust_worker.cancel()
@@ -562,6 +621,7 @@ class TunerApp:
             self._trials_message(f"**Not loaded:** {exc}")
             return
         self.controls.show(gait.params)
+        self.undo_stack.changed(gait.params, time.monotonic())
         self._trials_message(f"Loaded `{path.name}`; simulating it as saved…")
         self.submit(Request(gait.params, gait=gait, source=f"loaded {path.name}"))
 

@@ -13,6 +13,8 @@ hidden 0..1 scale at the sample nearest the replay time, re-sent a few times a s
 
 from __future__ import annotations
 
+import csv
+import io
 import threading
 import time
 from typing import TYPE_CHECKING, Any, Literal
@@ -250,6 +252,34 @@ class Plots:
         self.joint.title = f"{self.joint_dropdown.value} [deg]"
         if "joint" in self._base:
             self.joint.data = (*self._base["joint"], self._cursor_series(self._cursor_index))
+
+    # -- export ------------------------------------------------------------------------------------
+    def to_csv(self) -> str:
+        """The charted data of the trial on screen as CSV: one row per charted sample, one column per
+        curve (mm, deg; an empty cell where a curve has no value, e.g. the CoP in flight); "" before
+        the first trial. The Trials folder's export."""
+        with self._lock:
+            if "joint" not in self._base:
+                return ""
+            columns: dict[str, np.ndarray] = {"t [s]": self._t}
+            for axis in ("x", "y"):
+                _t, lo, hi, ref, planned, cop, _ds, _fell = self._base[f"zmp_{axis}"]
+                columns[f"support {axis} min [mm]"], columns[f"support {axis} max [mm]"] = lo, hi
+                columns[f"ZMP ref {axis} [mm]"], columns[f"ZMP planned {axis} [mm]"] = ref, planned
+                columns[f"CoP measured {axis} [mm]"] = cop
+            _t, com_y, com_y_sim, com_z_sim, ds, _fell = self._base["com"]
+            columns["CoM y planned [mm]"], columns["CoM y simulated [mm]"] = com_y, com_y_sim
+            columns["CoM height simulated [mm]"] = com_z_sim
+            _t, commanded, simulated, _ds, _fell = self._base["joint"]
+            joint = self.joint_dropdown.value
+            columns[f"{joint} commanded [deg]"], columns[f"{joint} simulated [deg]"] = commanded, simulated
+            columns["double support"] = ds
+        out = io.StringIO()
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(columns)
+        for row in zip(*columns.values(), strict=True):
+            writer.writerow("" if not np.isfinite(v) else f"{v:.6g}" for v in row)
+        return out.getvalue()
 
     # -- cursor ------------------------------------------------------------------------------------
     def _cursor_series(self, index: int) -> np.ndarray:

@@ -193,3 +193,63 @@ def list_saved(folder: Path) -> list[str]:
     files = [p for p in folder.glob("*.npz") if not p.name.startswith(".")]
     files.sort(key=lambda p: p.stat().st_mtime, reverse=True)
     return [p.stem for p in files]
+
+
+UNDO_DEPTH = 50
+"""Parameter changes kept for undo; count."""
+UNDO_MERGE = 1.0
+"""Changes of the same controls closer together than this are one change (a slider drag sends many
+values); s."""
+
+
+class ParamsUndo:
+    """Undo/redo of the parameters on the panel: every change from the panel (a control, Reset, a
+    restore, a load) is :meth:`changed`; :meth:`undo` and :meth:`redo` return the parameters to show.
+    A drag of one slider is one change: a change of fields the previous change touched, within
+    UNDO_MERGE of it, merges into it."""
+
+    def __init__(self, params: GaitParams) -> None:
+        self.current = params
+        self._undo: list[GaitParams] = []
+        self._redo: list[GaitParams] = []
+        self._last: tuple[frozenset[str], float] | None = None
+        self._lock = threading.Lock()
+
+    def changed(self, params: GaitParams, now: float) -> None:
+        with self._lock:
+            if params == self.current:
+                return
+            fields = frozenset(k for k, v in params.to_dict().items() if self.current.to_dict().get(k) != v)
+            merge = self._last is not None and fields <= self._last[0] and now - self._last[1] < UNDO_MERGE
+            if not merge:
+                self._undo.append(self.current)
+                del self._undo[:-UNDO_DEPTH]
+            self._redo.clear()
+            self._last = (self._last[0] if merge and self._last else fields, now)
+            self.current = params
+
+    def undo(self) -> GaitParams | None:
+        """The parameters before the last change (None: nothing to undo)."""
+        with self._lock:
+            if not self._undo:
+                return None
+            self._redo.append(self.current)
+            self.current, self._last = self._undo.pop(), None
+            return self.current
+
+    def redo(self) -> GaitParams | None:
+        """The parameters of the last undone change (None: nothing to redo)."""
+        with self._lock:
+            if not self._redo:
+                return None
+            self._undo.append(self.current)
+            self.current, self._last = self._redo.pop(), None
+            return self.current
+
+    @property
+    def can_undo(self) -> bool:
+        return bool(self._undo)
+
+    @property
+    def can_redo(self) -> bool:
+        return bool(self._redo)
