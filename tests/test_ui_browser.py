@@ -334,6 +334,19 @@ def test_negative_ticks_keep_their_minus_sign(page, tuner):
         tuner.set_playing(True)
 
 
+def test_download_the_parameters_as_toml(page, tuner, tmp_path):
+    """Trials → Download → parameters (TOML) saves a file in the browser that reads back to the
+    parameters of the trial on screen."""
+    assert tuner.wait_idle(60)
+    with page.expect_download(timeout=15000) as info:
+        page.get_by_role("button", name=ui_app.EXPORT_TOML).click()
+    download = info.value
+    assert download.suggested_filename == f"my-gait-trial{tuner.current.index}.toml"
+    path = tmp_path / download.suggested_filename
+    download.save_as(path)
+    assert GaitParams.from_toml(path.read_bytes()) == tuner.current.params
+
+
 def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
     assert tuner.wait_idle(60)
     close = page.locator("button.mantine-Notification-closeButton, .mantine-Notification-root button")
