@@ -807,10 +807,10 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
     counting = Counting()
     app = make_app(server, tmp_path, counting)
     try:
-        assert app.saved.disabled and app.load_button.disabled
+        assert app.saved.options == tuple(ui_app.PRESETS), "nothing saved yet: only the presets"
         path = app.accept("first-gait")
         assert path is not None and path.exists()
-        assert not app.load_button.disabled and app.saved.value == "first-gait"
+        assert app.saved.options == (*ui_app.PRESETS, "first-gait") and app.saved.value == "first-gait"
         assert app.deploy.gait.value == "first-gait", "the Deploy panel offers the gait just accepted"
         assert app.deploy.deploy_button.disabled, "not connected: nothing to deploy to"
         assert app.accept("bad/name") is None and "Not saved" in app.trials_message.content
@@ -1137,5 +1137,27 @@ def test_downloads_are_the_trial_on_screen_as_toml_and_csv(server, tmp_path):
         np.testing.assert_allclose(planned, app.plots.zmp["x"].data[4], rtol=1e-5, atol=1e-3)
         with pytest.raises(TunerError, match="allowed"):
             app.export("pdf")
+    finally:
+        app.close()
+
+
+def test_presets_load_the_thesis_trial_and_the_defaults(server, tmp_path):
+    counting = Counting()
+    app = make_app(
+        server, tmp_path, counting, initial_params=dataclasses.replace(DEFAULT, stride_length=0.05)
+    )
+    try:
+        default, thesis = list(ui_app.PRESETS)
+        app.load_preset(thesis)
+        assert wait_for(lambda: app.current.params == GaitParams.thesis_best_trial()) and app.wait_idle(10)
+        assert app.controls.handles["stride_length"].value == pytest.approx(
+            GaitParams.thesis_best_trial().stride_length * 1000
+        )
+        app.load_preset(default)
+        assert wait_for(lambda: app.current.params == GaitParams()) and app.wait_idle(10)
+        app.undo()
+        assert wait_for(lambda: app.current.params == GaitParams.thesis_best_trial())
+        app.load_preset("no-such-gait")
+        assert "Not loaded" in app.trials_message.content
     finally:
         app.close()

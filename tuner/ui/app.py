@@ -71,6 +71,11 @@ STEP_BACK, STEP_FORWARD = "◀ step", "step ▶"
 """The Step buttons' labels (web_assets/page.js clicks them for the arrow keys)."""
 SCRUBBER_PERIOD = 0.2
 UNDO, REDO = "↶ undo", "redo ↷"
+PRESETS: dict[str, Callable[[], GaitParams]] = {
+    "default parameters": GaitParams,
+    "thesis' best trial (Table 4.2, test 15)": GaitParams.thesis_best_trial,
+}
+"""The presets listed before the saved gaits in Trials → Preset."""
 EXPORT_TOML, EXPORT_CSV = "parameters (TOML)", "plot data (CSV)"
 """Minimum wall time between two updates of the time scrubber while playing; s."""
 
@@ -274,13 +279,16 @@ class TunerApp:
             )
             saved = trials.list_saved(self.gaits_dir)
             self.saved = gui.add_dropdown(
-                "Saved gaits", tuple(saved) or ("(none saved)",), disabled=not saved
+                "Preset",
+                (*PRESETS, *saved),
+                initial_value=saved[0] if saved else next(iter(PRESETS)),
+                hint="The default parameters, the thesis' best trial, or a gait saved in the gaits folder "
+                "(newest first).",
             )
             self.load_button = gui.add_button(
-                "Load saved gait",
+                "Load preset",
                 icon=viser.Icon.FOLDER_OPEN,
-                disabled=not saved,
-                hint="Simulate the saved gait exactly as it was saved.",
+                hint="Show the preset's parameters and simulate them (a saved gait exactly as it was saved).",
             )
             self.undo_buttons = gui.add_button_group(
                 "Change", (UNDO, REDO), hint="Undo or redo the last change of the parameters."
@@ -298,7 +306,7 @@ class TunerApp:
             self.history_folder = gui.add_folder("History")
         self._history_buttons: list[viser.GuiButtonHandle] = []
         self.accept_button.on_click(self._accept_clicked)
-        self.load_button.on_click(lambda _e: self.load(self.saved.value))
+        self.load_button.on_click(lambda _e: self.load_preset(self.saved.value))
         self.undo_buttons.on_click(lambda e: self.undo() if e.target.value == UNDO else self.redo())
         self.export_buttons.on_click(self._export_clicked)
 
@@ -343,7 +351,7 @@ class TunerApp:
     def load_params(self, params) -> None:
         """Show ``params`` on the sliders and evaluate them like any trial (Auto-tune, Stability map)."""
         self.controls.show(params)
-        self.undo_stack.changed(params, time.monotonic())
+        self.undo_stack.changed(params)
         self.submit(Request(params))
 
     def _reset(self) -> None:
@@ -557,7 +565,7 @@ class TunerApp:
             self._trials_message(f"Trial #{index} is not in this session's history.")
             return
         self.controls.show(trial.params)
-        self.undo_stack.changed(trial.params, time.monotonic())
+        self.undo_stack.changed(trial.params)
         if trial.complete:
             self.worker.cancel()
             self.robust_worker.cancel()
@@ -606,11 +614,18 @@ class TunerApp:
         names = trials.list_saved(self.gaits_dir)
         if not names:
             return
-        self.saved.options = tuple(names)
+        self.saved.options = (*PRESETS, *names)
         self.saved.value = select if select in names else names[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
-        self.saved.disabled = False
-        self.load_button.disabled = False
         self.deploy.refresh_gaits(select)
+
+    def load_preset(self, name: str) -> None:
+        """Trials → Preset: a built-in preset's parameters, or the saved gait ``name`` (:meth:`load`)."""
+        preset = PRESETS.get(name)
+        if preset is None:
+            self.load(name)
+            return
+        self._trials_message(f"Loaded the {name}; simulating…")
+        self.load_params(preset())
 
     def load(self, name: str) -> None:
         """Load a saved gait, show its parameters and simulate it exactly as saved."""
@@ -621,7 +636,7 @@ class TunerApp:
             self._trials_message(f"**Not loaded:** {exc}")
             return
         self.controls.show(gait.params)
-        self.undo_stack.changed(gait.params, time.monotonic())
+        self.undo_stack.changed(gait.params)
         self._trials_message(f"Loaded `{path.name}`; simulating it as saved…")
         self.submit(Request(gait.params, gait=gait, source=f"loaded {path.name}"))
 

@@ -215,17 +215,24 @@ class ParamsUndo:
         self._last: tuple[frozenset[str], float] | None = None
         self._lock = threading.Lock()
 
-    def changed(self, params: GaitParams, now: float) -> None:
+    def changed(self, params: GaitParams, now: float | None = None) -> None:
+        """``params`` are now on the panel; ``now`` (monotonic s) for a control's change, which may
+        merge with the previous one; None for a whole new set (a preset, a load, a restore)."""
         with self._lock:
             if params == self.current:
                 return
             fields = frozenset(k for k, v in params.to_dict().items() if self.current.to_dict().get(k) != v)
-            merge = self._last is not None and fields <= self._last[0] and now - self._last[1] < UNDO_MERGE
+            merge = (
+                now is not None
+                and self._last is not None
+                and fields <= self._last[0]
+                and now - self._last[1] < UNDO_MERGE
+            )
             if not merge:
                 self._undo.append(self.current)
                 del self._undo[:-UNDO_DEPTH]
             self._redo.clear()
-            self._last = (self._last[0] if merge and self._last else fields, now)
+            self._last = None if now is None else (self._last[0] if merge and self._last else fields, now)
             self.current = params
 
     def undo(self) -> GaitParams | None:
