@@ -1161,3 +1161,37 @@ def test_presets_load_the_thesis_trial_and_the_defaults(server, tmp_path):
         assert "Not loaded" in app.trials_message.content
     finally:
         app.close()
+
+
+def test_a_pinned_reference_is_overlaid_on_every_chart_until_unpinned(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        first = app.current
+        app.pin(first)
+        assert app.pin_button.label == "Unpin reference (trial #1)"
+        app.controls.handles["stride_length"].value = 60.0
+        assert wait_for(lambda: app.current.index == 2)
+        assert wait_for(lambda: app.plots._trial[0].params == app.current.params) and app.wait_idle(10)
+        time.sleep(0.2)  # the presenter sent the new trial's charts
+        t = app.plots.zmp["x"].data[0]
+        result = first.result
+        cop_x = np.where(result.cop_valid, result.cop[:, 0], np.nan)
+        expected = np.interp(t, result.t, cop_x) * 1000
+        inside = t <= result.t[-1]
+        np.testing.assert_allclose(app.plots.zmp["x"].data[6][inside], expected[inside], atol=1e-6)
+        com_y = np.interp(t, result.t, result.com[:, 1]) * 1000
+        np.testing.assert_allclose(app.plots.com.data[4][inside], com_y[inside], atol=1e-6)
+        assert np.isfinite(app.plots.joint.data[3][inside]).all()
+        assert "reference ZMP x [mm]" in app.plots.to_csv().splitlines()[0]
+        app.pin(None)
+        for chart, k in (
+            (app.plots.zmp["x"], 6),
+            (app.plots.zmp["y"], 6),
+            (app.plots.com, 4),
+            (app.plots.joint, 3),
+        ):
+            assert np.isnan(chart.data[k]).all(), "unpinned: no reference curve"
+        assert app.pin_button.label == ui_app.PIN
+    finally:
+        app.close()

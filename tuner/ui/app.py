@@ -71,6 +71,7 @@ STEP_BACK, STEP_FORWARD = "◀ step", "step ▶"
 """The Step buttons' labels (web_assets/page.js clicks them for the arrow keys)."""
 SCRUBBER_PERIOD = 0.2
 UNDO, REDO = "↶ undo", "redo ↷"
+PIN = "Pin as reference"
 PRESETS: dict[str, Callable[[], GaitParams]] = {
     "default parameters": GaitParams,
     "thesis' best trial (Table 4.2, test 15)": GaitParams.thesis_best_trial,
@@ -145,6 +146,8 @@ class TunerApp:
         self._recording_on = recording is not None and recording.enabled
         self.current: Trial | None = None
         self.undo_stack = trials.ParamsUndo(self.defaults)
+        self.reference: Trial | None = None
+        """The trial pinned as the plots' reference (Trials → Pin), or None."""
         self._lock = threading.Lock()
         self._help = panels.load_help()
         self._configure_theme()
@@ -290,6 +293,12 @@ class TunerApp:
                 icon=viser.Icon.FOLDER_OPEN,
                 hint="Show the preset's parameters and simulate them (a saved gait exactly as it was saved).",
             )
+            self.pin_button = gui.add_button(
+                PIN,
+                icon=viser.Icon.PIN,
+                hint="Overlay the trial on screen (dashed orange) on every plot, to compare the next "
+                "trials with it.",
+            )
             self.undo_buttons = gui.add_button_group(
                 "Change", (UNDO, REDO), hint="Undo or redo the last change of the parameters."
             )
@@ -307,6 +316,7 @@ class TunerApp:
         self._history_buttons: list[viser.GuiButtonHandle] = []
         self.accept_button.on_click(self._accept_clicked)
         self.load_button.on_click(lambda _e: self.load_preset(self.saved.value))
+        self.pin_button.on_click(lambda _e: self.pin(None if self.reference is not None else self.current))
         self.undo_buttons.on_click(lambda e: self.undo() if e.target.value == UNDO else self.redo())
         self.export_buttons.on_click(self._export_clicked)
 
@@ -356,6 +366,20 @@ class TunerApp:
 
     def _reset(self) -> None:
         self.load_params(self.defaults)
+
+    def pin(self, trial: Trial | None) -> None:
+        """Overlay ``trial``'s curves on every plot as the reference (None: unpin)."""
+        if trial is not None and trial.gait is None:
+            self._trials_message(f"Trial #{trial.index} has no walk to compare with (it was not planned).")
+            return
+        self.reference = trial
+        if trial is None:
+            self.pin_button.label, self.pin_button.icon = PIN, viser.Icon.PIN
+            self.plots.set_reference(None, None)
+        else:
+            self.pin_button.label = f"Unpin reference (trial #{trial.index})"
+            self.pin_button.icon = viser.Icon.PINNED_OFF
+            self.plots.set_reference(trial.gait, trial.result)
 
     def undo(self) -> None:
         """Show and evaluate the parameters before the last change (Trials → Change)."""

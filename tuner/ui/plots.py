@@ -7,6 +7,9 @@ footsteps define (Eq. 3.9), the cart-table ZMP the preview controller plans (Eq.
 of pressure measured from the simulated contact forces (Eq. 1.1) — inside the band of the support
 polygon's bounds, so a CoP leaving the band is a fall in the making. Double support is shaded.
 
+A trial pinned as the reference (Trials → Pin) is overlaid dashed orange on every chart: its measured
+CoP on the ZMP charts, its CoM y, its joint angle, sampled at the charted trial's times.
+
 viser exposes no uPlot cursor API, so the playback time is drawn as a "now" series: a spike on a
 hidden 0..1 scale at the sample nearest the replay time, re-sent a few times a second while playing.
 """
@@ -39,6 +42,8 @@ DEFAULT_JOINT = "r_hip_roll"
 _PHASE = "phase"
 _HIDDEN_SCALE: uplot.Scale = {"auto": False, "range": (0.0, 1.0)}
 _X_SCALE: uplot.Scale = {"time": False, "auto": True}
+REFERENCE_COLOUR, REFERENCE_DASH = "#e08a00", (3.0, 3.0)
+"""The pinned reference trial's curves: dashed orange on every chart."""
 VALUE_AXIS_SIZE = 64.0
 """Width of a value axis (tick labels + gap + ticks); CSS px. uPlot's default (50) clips the left of
 labels like "-1,000" (the minus sign vanished on the ZMP x chart of a long backward walk); 64 holds
@@ -48,6 +53,14 @@ labels like "-1,000" (the minus sign vanished on the ZMP x chart of a long backw
 def _value_axis(scale: str = "y", side: Literal[1, 3] = 3) -> uplot.Axis:
     """A value (vertical) axis wide enough for signed thousands (``VALUE_AXIS_SIZE``)."""
     return uplot.Axis(scale=scale, side=side, size=VALUE_AXIS_SIZE)
+
+
+def _reference_series(label: str) -> uplot.Series:
+    """The pinned trial's curve: dashed orange, and left out of the axis range (while nothing is
+    pinned it is all NaN, which would blank uPlot's auto range for every curve on the chart)."""
+    s = _series(label, REFERENCE_COLOUR, 1.5, REFERENCE_DASH)
+    s["auto"] = False  # type: ignore[typeddict-unknown-key]
+    return s
 
 
 def _series(
@@ -105,6 +118,7 @@ class Plots:
                 _series("ZMP ref", "#6e6e6e", 1.5, (6, 4)),
                 _series("ZMP planned", "#28aa5a", 2.0),
                 _series("CoP measured", "#dc283c", 1.5),
+                _reference_series(f"reference ZMP {axis}"),
                 ds,
                 fell,
                 now,
@@ -121,6 +135,7 @@ class Plots:
             _series("CoM y planned", "#9b3cc8", 2.0),
             _series("CoM y simulated", "#dc283c", 1.5),
             _series("CoM height simulated", "#444", 1.0, (4, 3), scale="z"),
+            _reference_series("reference CoM y"),
             ds,
             fell,
             now,
@@ -144,6 +159,7 @@ class Plots:
             uplot.Series(label="t [s]"),
             _series("commanded", "#28aa5a", 2.0),
             _series("simulated", "#dc283c", 1.5),
+            _reference_series("reference"),
             ds,
             fell,
             now,
@@ -160,6 +176,7 @@ class Plots:
         self._t = np.zeros(0)
         self._base: dict[str, tuple[np.ndarray, ...]] = {}
         self._trial: tuple[Gait, SimResult | None, int, int] | None = None
+        self._reference: tuple[Gait, SimResult | None] | None = None
         self.fall_time: float | None = None
         """When the charted trial fell (its marker is drawn on every chart); None if it did not; s."""
         self._last_cursor = 0.0
@@ -170,6 +187,38 @@ class Plots:
         """Replace every chart's data with one trial (``result`` may be None: plan only)."""
         with self._lock:
             self._set_trial(gait, result)
+
+    def set_reference(self, gait, result) -> None:
+        """Overlay one trial's curves (dashed) on every chart, or none (``gait`` None): the measured
+        CoP (the planned ZMP without a simulation), the CoM y and the joint angle, each simulated where
+        there is a simulation."""
+        with self._lock:
+            self._reference = None if gait is None else (gait, result)
+            if self._trial is not None:
+                self._set_trial(*self._trial[:2])
+
+    def _reference_curves(self, t: np.ndarray) -> dict[str, np.ndarray]:
+        """The reference's curves on the charted trial's samples ``t`` (NaN where it has none)."""
+        none = np.full(len(t), np.nan)
+        if self._reference is None:
+            return {"zmp_x": none, "zmp_y": none, "com": none, "joint": none}
+        gait, result = self._reference
+        j = darwin.JOINT_INDEX[self.joint_dropdown.value]
+        if result is not None:
+            t_src = np.asarray(result.t, float)
+            cop = np.where(np.asarray(result.cop_valid, bool)[:, None], np.asarray(result.cop, float), np.nan)
+            zmp, com_y, q = cop, np.asarray(result.com, float)[:, 1], np.asarray(result.q, float)[:, j]
+        else:
+            t_src = np.asarray(gait.t, float)
+            zmp, com_y = np.asarray(gait.zmp_plan, float), np.asarray(gait.com, float)[:, 1]
+            q = np.asarray(gait.q, float)[:, j]
+        mm = 1000.0
+        return {
+            "zmp_x": _resample(t_src, zmp[:, 0], t) * mm,
+            "zmp_y": _resample(t_src, zmp[:, 1], t) * mm,
+            "com": _resample(t_src, com_y, t) * mm,
+            "joint": np.degrees(_resample(t_src, q, t)),
+        }
 
     def _set_trial(self, gait, result) -> None:
         t_gait = np.asarray(gait.t, float)
@@ -207,6 +256,7 @@ class Plots:
         if verdict is not None and verdict.fell and verdict.fall_time is not None:
             fell[min(int(np.searchsorted(t, verdict.fall_time)), len(t) - 1)] = 2.0  # a vertical line
             self.fall_time = float(verdict.fall_time)
+        reference = self._reference_curves(t)
         for k, axis in enumerate(("x", "y")):
             lo, hi = bounds[:, 2 * k], bounds[:, 2 * k + 1]
             self._base[f"zmp_{axis}"] = (
@@ -216,11 +266,20 @@ class Plots:
                 zmp_ref[:, k] * mm,
                 zmp_plan[:, k] * mm,
                 cop_xy[k] * mm,
+                reference[f"zmp_{axis}"],
                 ds,
                 fell,
             )
         com_plan = np.asarray(gait.com, float)[:n:stride]
-        self._base["com"] = (t, com_plan[:, 1] * mm, com_y_sim * mm, com_z_sim * mm, ds, fell)
+        self._base["com"] = (
+            t,
+            com_plan[:, 1] * mm,
+            com_y_sim * mm,
+            com_z_sim * mm,
+            reference["com"],
+            ds,
+            fell,
+        )
         self._t = t
         self._trial = (gait, result, n, stride)
         self._cursor_index = -1
@@ -241,7 +300,7 @@ class Plots:
         else:
             simulated = np.full(len(t), np.nan)
         ds, fell = self._base["com"][-2:]
-        self._base["joint"] = (t, commanded, simulated, ds, fell)
+        self._base["joint"] = (t, commanded, simulated, self._reference_curves(t)["joint"], ds, fell)
 
     def _refresh_joint(self) -> None:
         with self._lock:
@@ -263,16 +322,19 @@ class Plots:
                 return ""
             columns: dict[str, np.ndarray] = {"t [s]": self._t}
             for axis in ("x", "y"):
-                _t, lo, hi, ref, planned, cop, _ds, _fell = self._base[f"zmp_{axis}"]
+                _t, lo, hi, ref, planned, cop, pinned, _ds, _fell = self._base[f"zmp_{axis}"]
                 columns[f"support {axis} min [mm]"], columns[f"support {axis} max [mm]"] = lo, hi
                 columns[f"ZMP ref {axis} [mm]"], columns[f"ZMP planned {axis} [mm]"] = ref, planned
                 columns[f"CoP measured {axis} [mm]"] = cop
-            _t, com_y, com_y_sim, com_z_sim, ds, _fell = self._base["com"]
+                columns[f"reference ZMP {axis} [mm]"] = pinned
+            _t, com_y, com_y_sim, com_z_sim, com_pinned, ds, _fell = self._base["com"]
             columns["CoM y planned [mm]"], columns["CoM y simulated [mm]"] = com_y, com_y_sim
             columns["CoM height simulated [mm]"] = com_z_sim
-            _t, commanded, simulated, _ds, _fell = self._base["joint"]
+            columns["reference CoM y [mm]"] = com_pinned
+            _t, commanded, simulated, joint_pinned, _ds, _fell = self._base["joint"]
             joint = self.joint_dropdown.value
             columns[f"{joint} commanded [deg]"], columns[f"{joint} simulated [deg]"] = commanded, simulated
+            columns[f"reference {joint} [deg]"] = joint_pinned
             columns["double support"] = ds
         out = io.StringIO()
         writer = csv.writer(out, lineterminator="\n")
