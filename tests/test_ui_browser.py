@@ -347,6 +347,36 @@ def test_download_the_parameters_as_toml(page, tuner, tmp_path):
     assert GaitParams.from_toml(path.read_bytes()) == tuner.current.params
 
 
+def test_a_pinned_reference_is_drawn_dashed_orange_on_the_charts(page, tuner):
+    """Pin the trial on screen, run another: the ZMP x chart shows the reference's curve in orange."""
+    from PIL import Image
+
+    from tuner.ui import plots
+
+    orange = np.array([int(plots.REFERENCE_COLOUR[i : i + 2], 16) for i in (1, 3, 5)])
+
+    def orange_pixels() -> int:
+        chart = page.locator(".uplot", has_text="ZMP x [mm]").locator("canvas").first
+        image = np.asarray(Image.open(io.BytesIO(chart.screenshot())).convert("RGB")).astype(int)
+        return int((np.abs(image - orange).sum(axis=2) < 60).sum())
+
+    assert tuner.wait_idle(60)
+    before = tuner.current.params
+    assert orange_pixels() < 20, "nothing pinned: no reference curve"
+    page.get_by_role("button", name=ui_app.PIN).click()
+    assert _wait(lambda: tuner.reference is not None, 10)
+    changed = dataclasses.replace(before, stride_length=0.06)
+    tuner.submit(ui_app.Request(changed))
+    try:
+        assert _wait(lambda: tuner.plots._trial is not None and tuner.plots._trial[0].params == changed, 60)
+        assert _wait(lambda: orange_pixels() > 200, 10), "the pinned trial's curve is not drawn"
+    finally:
+        tuner.pin(None)
+        tuner.controls.show(before)
+        tuner.submit(ui_app.Request(before))
+        assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
+
+
 def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
     assert tuner.wait_idle(60)
     close = page.locator("button.mantine-Notification-closeButton, .mantine-Notification-root button")
