@@ -1,4 +1,4 @@
-"""gait-tuner serve | plan | simulate | optimize | map | deploy | emulate | review: the DARwIn-OP gait tuner.
+"""gait-tuner serve | plan | simulate | optimize | map | deploy | emulate | identify | review: DARwIn-OP.
 
 Heavy modules are imported inside each command so that ``deploy`` and ``emulate`` run with only
 numpy and pyserial (the robot's onboard PC, the core install) and ``--help`` is instant. A
@@ -268,6 +268,7 @@ def _robot(args: argparse.Namespace):
 def _cmd_simulate(args: argparse.Namespace) -> int:
     from tuner.evaluation import evaluate
     from tuner.sim import ModelVariant, perturbation_set
+    from tuner.sim.run import controller_arrays
 
     report_text = _reporter(args)
     gait = _gait_from_args(args)
@@ -286,7 +287,12 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     if args.output is not None:
         _write_output(
             args.output,
-            lambda p: gait.save(p, verdict=verdict.to_dict(), robustness=report.get("robustness")),
+            lambda p: gait.save(
+                p,
+                verdict=verdict.to_dict(),
+                robustness=report.get("robustness"),
+                controller_arrays=controller_arrays(gait, profile),
+            ),
             binary=True,
         )
     if args.record is not None:
@@ -320,6 +326,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     )
     from tuner.recording import session_path
     from tuner.sim import ModelVariant
+    from tuner.sim.robustness import PERTURBATION_RUNS
 
     if args.space is not None and args.free is not None:
         raise TunerError("give either --space FILE or --free NAMES, not both")
@@ -340,6 +347,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         sampler=args.sampler,
         seed=args.seed,
         variant=ModelVariant(profile=_robot(args)),
+        runs=PERTURBATION_RUNS if args.runs is None else args.runs,
     )
     record = None if args.no_record else args.record or session_path(args.sessions)
     study = optimize(
@@ -426,6 +434,9 @@ def _add_search_commands(command_parser: Callable[..., argparse.ArgumentParser],
     p.add_argument("--no-record", action="store_true", help="do not record the trials")
     p.add_argument("-o", "--output", type=Path, help="save the best gait here (default gaits/<study>.npz)")
     p.add_argument("--robot", type=Path, help="robot profile (.toml) to search on; default: the shipped one")
+    p.add_argument(
+        "--runs", type=int, help="perturbation runs every candidate must walk (default: the whole set, 18)"
+    )
     p.set_defaults(func=_cmd_optimize)
 
     p = command_parser("map", help="stability map: walked k of N over a grid of two parameters (PNG)")
@@ -512,28 +523,42 @@ stream ended). docs/robot.md, "Exit codes"."""
 
 def _cmd_deploy(args: argparse.Namespace) -> int:
     """Check, connect, ask, stream; the log is journaled as it streams and kept as .npz at the end."""
+    from tuner import gaitfile
+    from tuner.control import controller_from_file
     from tuner.robot import checks, stream
     from tuner.robot.calibration import load_offsets
     from tuner.robot.checks import DeployRefused, GaitFrames, check_gait
     from tuner.robot.connect import connect
     from tuner.robot.log import default_log_path, open_journal
 
+    say = log.info if args.json else print  # --json: stdout carries only the summary
     config = checks.DEFAULT_CONFIG
+    if args.robot is not None:  # the profile whose gains deploy writes (default: the shipped one)
+        config = dataclasses.replace(config, profile=_robot(args))
     log_path = None if args.no_log else args.log or default_log_path(args.gait)
-    frames = GaitFrames.read(args.gait)
+    saved = gaitfile.read(args.gait)
+    frames = GaitFrames.of(saved, args.gait.stem)
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
     checked = check_gait(frames, offsets, force=args.force, config=config)  # refuses before connecting
+    controller = controller_from_file(saved, config.profile)  # feed-forward from the deployed profile
+    uses_controller = controller.feedback or controller.settings.feedforward
     rows = len(checked.goals)
-    print(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
+    say(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
     journal = open_journal(log_path, args.port, frames.name) if log_path is not None else None
     started = False
     try:
         robot = connect(args.port, config)
         try:
-            print(robot.describe())
-            deployment = stream.Deployment(robot, checked, config=config, journal=journal)
+            say(robot.describe())
+            deployment = stream.Deployment(
+                robot,
+                checked,
+                config=config,
+                journal=journal,
+                controller=controller if uses_controller else None,
+            )
             if deployment.warning:
-                print(f"WARNING: {deployment.warning}")
+                log.warning("%s", deployment.warning)
             if not args.yes:
                 if not sys.stdin or not sys.stdin.isatty():
                     raise DeployRefused(
@@ -543,7 +568,7 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
                     print("not moved")
                     return DEPLOY_NOT_MOVED
             started = True
-            return _stream(deployment, log_path)
+            return _stream(deployment, log_path, as_json=args.json)
         finally:
             robot.close()
     finally:
@@ -551,11 +576,35 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
             journal.remove()  # nothing was streamed: no log, no journal
 
 
-def _stream(deployment: Deployment, log_path: Path | None) -> int:
-    """Run a checked deployment to its end (Ctrl-C stops it); keep its log; the exit code."""
+def _stream(deployment: Deployment, log_path: Path | None, as_json: bool = False) -> int:
+    """Run a checked deployment to its end (Ctrl-C stops it); keep its log; the exit code.
+
+    ``as_json``: the summary is one JSON object on stdout (outcome, reason, moved, rows, log, exit
+    code) and the progress lines go to the log (stderr)."""
+
+    code, where = _run_stream(deployment, log_path, quiet=as_json)
+    if as_json:
+        result = deployment.log
+        summary = {
+            "outcome": result.outcome,
+            "reason": result.reason,
+            "moved": deployment.moved,
+            "rows_sent": len(result.goal_ticks),
+            "gait_rows_sent": max(0, len(result.goal_ticks) - result.gait_start),
+            "log": where,
+            "exit_code": code,
+        }
+        json.dump(summary, sys.stdout)
+        print()
+    return code
+
+
+def _run_stream(deployment: Deployment, log_path: Path | None, quiet: bool) -> tuple[int, str | None]:
+    """The stream itself (see :func:`_stream`); the exit code and where the log was kept."""
     from tuner.robot.log import keep_log
 
-    terminal = sys.stdout.isatty()
+    say = log.info if quiet else print
+    terminal = sys.stdout.isatty() and not quiet
     deployment.start()
     try:
         while not deployment.wait(0.5):
@@ -567,21 +616,81 @@ def _stream(deployment: Deployment, log_path: Path | None) -> int:
         deployment.stop()
         deployment.wait()
     result = deployment.log
-    print(("\r" if terminal else "") + deployment.status)
-    print(next((text for _, text in result.events if text.startswith("streaming thread")), ""))
+    if terminal:
+        print("\r", end="")
+    say(deployment.status)
+    say(next((text for _, text in result.events if text.startswith("streaming thread")), ""))
     if not deployment.moved:
         code = DEPLOY_NOT_MOVED
     else:
         code = DEPLOY_COMPLETED if result.outcome == "completed" else DEPLOY_MOVED
     if log_path is None:
-        return code
+        return code, None
     try:
         where = keep_log(result, log_path, deployment.journal)
     except OSError as exc:
         print(f"error: cannot keep the whole deployment log {log_path}: {exc}", file=sys.stderr)
-        return DEPLOY_LOG_LOST if deployment.moved else code
-    print(f"deployment log: {where}")
+        return (DEPLOY_LOG_LOST if deployment.moved else code), None
+    say(f"deployment log: {where}")
+    return code, where
+
+
+def _cmd_identify_excite(args: argparse.Namespace) -> int:
+    """Connect, ask, stream the identification excitation to the hung robot, keep its log."""
+    from tuner.identify import describe_run, excitation_deployment
+    from tuner.robot import checks
+    from tuner.robot.calibration import load_offsets
+    from tuner.robot.checks import DeployRefused
+    from tuner.robot.connect import connect
+    from tuner.robot.log import DeployLog, default_log_path, open_journal
+
+    config = dataclasses.replace(checks.DEFAULT_CONFIG, profile=_robot(args))
+    log_path = args.output or default_log_path(Path("identify"))
+    offsets = load_offsets(args.offsets) if args.offsets is not None else None
+    journal = open_journal(log_path, args.port, "identify")
+    started = False
+    try:
+        robot = connect(args.port, config)
+        try:
+            print(robot.describe())
+            deployment = excitation_deployment(robot, config, offsets, journal)
+            rows = len(deployment.goals)
+            print(f"identification excitation: {rows} rows, {rows * config.period:.1f} s after the ramp")
+            print(f"WARNING: {deployment.warning}")
+            if not args.yes:
+                if not sys.stdin or not sys.stdin.isatty():
+                    raise DeployRefused(
+                        "cannot ask before moving: stdin is not a terminal (pass --yes to skip asking)"
+                    )
+                answer = input("Is the robot hanging by its handle, feet free? Move it? [y/N] ")
+                if answer.strip().lower() not in ("y", "yes"):
+                    print("not moved")
+                    return DEPLOY_NOT_MOVED
+            started = True
+            code = _stream(deployment, log_path)
+        finally:
+            robot.close()
+    finally:
+        if not started:
+            journal.remove()
+    if code in (DEPLOY_COMPLETED, DEPLOY_MOVED):
+        print(describe_run(DeployLog.load(log_path)))
+        print(f"fit it with: gait-tuner identify fit {log_path} -o my_robot.toml")
     return code
+
+
+def _cmd_identify_fit(args: argparse.Namespace) -> int:
+    """Fit the base profile's servo figures to a recorded run; write the identified profile."""
+    from tuner.robot.log import DeployLog
+    from tuner.sim.identify import fit
+
+    base = _robot(args)
+    result = fit(DeployLog.load(args.run), base, source=f"identified from {args.run.name}")
+    print(result.table())
+    profile = dataclasses.replace(result.profile, name=f"{base.name}, identified from {args.run.name}")
+    profile.save(args.output)
+    print(f"saved {args.output}: use it with --robot {args.output} (simulate, serve, deploy, emulate)")
+    return 0
 
 
 def _cmd_emulate(args: argparse.Namespace) -> int:
@@ -593,6 +702,7 @@ def _cmd_emulate(args: argparse.Namespace) -> int:
         physics=args.physics,
         hang=args.hang,
         lockstep=args.lockstep,
+        robot=args.robot,
     )
 
 
@@ -676,6 +786,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
     p.add_argument("--force", action="store_true", help="deploy even if the simulated verdict is a fall")
+    p.add_argument(
+        "--robot", type=Path, help="robot profile (.toml) whose gains are written; default: the shipped one"
+    )
     keep = p.add_mutually_exclusive_group()
     keep.add_argument(
         "--log",
@@ -684,6 +797,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         "deploy-logs/<gait>-<YYYYmmdd-HHMMSS>.npz next to the gait), also after a fault or Ctrl-C",
     )
     keep.add_argument("--no-log", action="store_true", help="keep no deployment log")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON object on stdout")
     p.set_defaults(func=_cmd_deploy)
 
     p = command_parser(
@@ -705,7 +819,31 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         action="store_true",
         help="with --physics: the physics clock follows the bus (8 ms per goal SYNC_WRITE), deterministic",
     )
+    p.add_argument(
+        "--robot", type=Path, help="with --physics: the robot profile (.toml) the MuJoCo robot is built from"
+    )
     p.set_defaults(func=_cmd_emulate)
+
+    p = command_parser("identify", help="measure a robot's servo figures: excite the hung robot, then fit")
+    steps = p.add_subparsers(dest="step", required=True)
+    q = steps.add_parser("excite", help="stream the excitation to the robot hung by its handle; log the run")
+    q.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
+    q.add_argument(
+        "-o", "--output", type=Path, help="the run's log (.npz; default deploy-logs/identify-<time>.npz)"
+    )
+    q.add_argument(
+        "--robot", type=Path, help="robot profile (.toml) whose gains are streamed; default: shipped"
+    )
+    q.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
+    q.add_argument("--yes", action="store_true", help="do not ask before moving")
+    q.set_defaults(func=_cmd_identify_excite)
+    q = steps.add_parser("fit", help="fit the profile's servo figures to a run; write the identified profile")
+    q.add_argument("run", type=Path, help="the run's log from `identify excite`")
+    q.add_argument("-o", "--output", type=Path, required=True, help="the identified profile (.toml)")
+    q.add_argument(
+        "--robot", type=Path, help="the profile the run was streamed with; default: the shipped one"
+    )
+    q.set_defaults(func=_cmd_identify_fit)
 
     p = command_parser("review", help="open a session recording in the rerun viewer")
     p.add_argument("file", type=Path, nargs="?", help="a .rrd file (default: the newest session)")

@@ -11,15 +11,16 @@ The sequence (DESIGN.md §8), once :mod:`~tuner.robot.checks` and :mod:`~tuner.r
    are checked against the limits and the per-period step (:func:`~tuner.robot.checks.check_rows`)
    before the first byte goes out.
 3. **Move**: send the present pose as the first goal (with the gains) so torque-on cannot jump;
-   moving speed 0 (no servo-side limit, as the framework); torque on. Gains follow the
-   framework's Walking module: P 32 on the legs, P 8 on the arms (soft arms), P 32 on the head,
-   I = D = 0.
+   moving speed 0 (no servo-side limit, as the framework); torque on. The gains are the robot
+   profile's (:meth:`~tuner.robot.checks.DeployConfig.gains`; the shipped one follows the
+   framework's Walking module: P 32 on the legs, P 8 on the arms, P 32 on the head, I = D = 0).
 4. **Stream**: one SYNC_WRITE per 8 ms at address 26 (D, I, P, 0, goal — what MotionManager
    sends), on absolute deadlines ``start + k × 8 ms`` (sleep, then spin the last 0.2 ms) from a
    thread under SCHED_RR with the process's memory locked when permitted (as the framework's
    motion timer; one event line says which), and a BULK_READ of the CM-730's gyro / accelerometer
    / voltage plus one servo's state (the 20 in turn, so each servo's error bits are seen every
-   160 ms) after each write.
+   160 ms) after each write, and the servos ``watch`` names for that row (identification reads
+   the joints it excites every row).
 5. **Stop** at the end, on :meth:`Deployment.stop`, or on a fault: the port vanishing, a device
    reporting error bits, no valid CM-730 reading for ``sensor_timeout`` or a servo failing
    ``max_servo_read_failures`` of its reads in a row (timeouts, bad checksums: isolated losses
@@ -28,7 +29,14 @@ The sequence (DESIGN.md §8), once :mod:`~tuner.robot.checks` and :mod:`~tuner.r
    ``sensor_window``). After a stop **nothing more is sent**: torque stays on and every servo
    holds the last goal it was given, which was at most one checked step away from the one
    before — never a jump, never a limp robot.
-6. **Keep the record**: every row sent and every reading is in :attr:`Deployment.log`
+6. **Closed loop** (a :class:`~tuner.control.Controller` with balance feedback): each gait row is
+   the controller's goal for that tick from the CM-730 reading of the previous cycle (the gyro and
+   accelerometer of the BULK_READ above), computed before the deadline and sent on it. Its
+   open-loop rows (the plan with any feed-forward) are checked with the ramp before the first byte;
+   each corrected goal is checked again as it is made: a NaN stops the stream (hold), a goal outside
+   the limits or more than ``max_step_ticks`` from the row before is clipped to them (an event
+   counts the clipped rows), so no row leaves the checked envelope.
+7. **Keep the record**: every row sent and every reading is in :attr:`Deployment.log`
    (:class:`~tuner.robot.log.DeployLog`) and, when a :class:`~tuner.robot.log.Journal` is given,
    appended to it as it streams.
 """
@@ -44,7 +52,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tuner.darwin import NUM_JOINTS
+from tuner.control import Controller, ImuReading
+from tuner.darwin import NUM_JOINTS, TICK_MAX, angle_to_ticks
 from tuner.robot.bus import (
     BusTimeout,
     PortGone,
@@ -63,6 +72,7 @@ from tuner.robot.checks import (
     check_present,
     check_rows,
     goal_limits,
+    joint_name,
     ramp,
 )
 from tuner.robot.connect import Robot, check_robot
@@ -90,7 +100,8 @@ class _Recorder:
     t: list[float] = field(default_factory=list)
     goals: list[np.ndarray] = field(default_factory=list)
     sensors: list[tuple[float, ...]] = field(default_factory=list)
-    present: list[tuple[int, int]] = field(default_factory=list)
+    present: list[tuple[tuple[int, int, float], ...]] = field(default_factory=list)
+    """Per row, (column, position ticks, load fraction) of each servo read after it."""
     events: list[tuple[float, str]] = field(default_factory=list)
 
 
@@ -124,11 +135,17 @@ class Deployment:
         force: bool = False,
         config: DeployConfig = DEFAULT_CONFIG,
         journal: Journal | None = None,
+        watch: np.ndarray | None = None,
+        controller: Controller | None = None,
     ) -> None:
         """``gait``: frames, checked here (:func:`check_gait` with ``offsets`` and ``force``), or a
         :class:`CheckedGait` the caller already checked with the same ``config`` (the CLI checks
         before connecting; the checks run once per deploy). :func:`check_robot` runs here.
-        ``journal`` receives every row as it streams (:class:`Journal`; closed, not removed, at the end)."""
+        ``journal`` receives every row as it streams (:class:`Journal`; closed, not removed, at the end).
+        ``watch``: (len(goals), m) columns (0..19, -1 none) read after each gait row besides the one
+        read in turn (m <= 2 keeps a BULK_READ well inside the 8 ms cycle).
+        ``controller`` (built from the same gait) streams its goals instead of the frames': with
+        feedback, each from the previous cycle's IMU reading (module docstring, step 6)."""
         if isinstance(gait, CheckedGait):
             if offsets is not None or force:
                 raise ValueError("a CheckedGait carries its offsets and verdict check already")
@@ -139,8 +156,13 @@ class Deployment:
         self.frames = checked.frames
         self.config = config
         self.goals = checked.goals
+        self.controller = controller
+        if controller is not None:
+            self.goals = _controller_rows(controller, checked, config)
+        self.offsets = checked.offsets
         self.warning = checked.warning
         check_robot(robot, self.goals, config)
+        self.watch = None if watch is None else np.asarray(watch, dtype=np.int64).reshape(len(self.goals), -1)
         self.limits = goal_limits(checked.offsets, robot.servo_limits())
         """Per servo, the lowest and highest goal any row may carry (:func:`goal_limits`); ticks."""
         self.journal = journal
@@ -160,6 +182,8 @@ class Deployment:
         self._thread: threading.Thread | None = None
         self._t0 = 0.0
         self._switch_interval = sys.getswitchinterval()
+        self._imu = ImuReading.upright()
+        self._clipped = 0
 
     # -- the UI side -----------------------------------------------------------------------------
 
@@ -216,9 +240,10 @@ class Deployment:
             k = len(rec.t)
             sensors = np.array(rec.sensors, dtype=float).reshape(k, 7)
             present = np.full((k, NUM_JOINTS), -1, dtype=np.int64)
-            for row, (col, ticks) in enumerate(rec.present):
-                if col >= 0:
-                    present[row, col] = ticks
+            load = np.full((k, NUM_JOINTS), np.nan)
+            for row, reads in enumerate(rec.present):
+                for col, ticks, fraction in reads:
+                    present[row, col], load[row, col] = ticks, fraction
             return DeployLog(
                 t=np.array(rec.t, dtype=float),
                 goal_ticks=np.array(rec.goals, dtype=np.int64).reshape(k, NUM_JOINTS),
@@ -226,6 +251,7 @@ class Deployment:
                 gyro=sensors[:, 3:6],
                 voltage=sensors[:, 6],
                 present_ticks=present,
+                present_load=load,
                 gait_start=self._gait_start,
                 events=tuple(rec.events),
                 outcome=self._outcome,
@@ -321,7 +347,7 @@ class Deployment:
             f"present pose read; ramp {self._gait_start * cfg.period:.2f} s to the first frame, "
             f"then {len(self.goals) * cfg.period:.2f} s of gait"
         )
-        gains = [(0, 0, cfg.p_gain(i)) for i in SERVO_IDS]
+        gains = [cfg.gains(i) for i in SERVO_IDS]
         watch = _ReadWatch(time.perf_counter(), dict.fromkeys(SERVO_IDS, 0))
         window = max(1, round(cfg.sensor_window / cfg.period))
         if self._stop.is_set():
@@ -332,13 +358,20 @@ class Deployment:
         self._moved = True  # from the first torque-on write: a servo may hold against a load now
         for i in SERVO_IDS:
             bus.write(i, MX28.TORQUE_ENABLE, b"\x01")
-        self._event(
-            f"gains set (P legs/arms/head {cfg.leg_p_gain}/{cfg.arm_p_gain}/{cfg.head_p_gain}); torque on"
-        )
+        self._event(f"gains set ({cfg.describe_gains()}; profile {cfg.profile.name!r}); torque on")
         start = time.perf_counter()
+        controller = self.controller if self.controller is not None and self.controller.feedback else None
+        if controller is not None:
+            self._event("closed loop: each gait row from the previous cycle's gyro and accelerometer")
+            controller.reset()
         for k in range(1, len(rows)):
             if self._stop.is_set():
                 return "stopped", f"stop requested at row {k} of {len(rows)}"
+            if controller is not None and k >= self._gait_start:
+                row = self._corrected_row(controller, k - self._gait_start, self._rec.goals[-1])
+                if row is None:
+                    return "fault", f"the controller's goal for row {k} is not finite; holding the last goal"
+                rows[k] = row
             deadline = start + (k - 1) * cfg.period
             late = sleep_until(deadline)
             if late > cfg.period:
@@ -356,7 +389,25 @@ class Deployment:
                 self._write_journal()
             phase = "ramp" if k < self._gait_start else "walking"
             self._set_status(f"{phase}: {self._now():.1f} s, row {k + 1} of {len(rows)}", (k + 1) / len(rows))
+        if self._clipped:
+            self._event(
+                f"closed loop: {self._clipped} rows had a corrected goal clipped to the limits or the step"
+            )
         return "completed", f"streamed all {len(rows)} rows ({len(rows) * cfg.period:.2f} s)"
+
+    def _corrected_row(self, controller: Controller, tick: int, previous: np.ndarray) -> np.ndarray | None:
+        """The controller's goal ticks for gait tick ``tick`` from the latest reading, clipped into
+        the goal limits and within ``max_step_ticks`` of ``previous``; None if it is not finite."""
+        q = controller.step(tick, self._imu)
+        if not np.all(np.isfinite(q)):
+            return None
+        wanted = angle_to_ticks(q) + self.offsets
+        lo, hi = self.limits
+        step = self.config.max_step_ticks
+        row = np.clip(np.clip(wanted, previous - step, previous + step), lo, hi)
+        if np.any(row != wanted):
+            self._clipped += 1
+        return row
 
     def _send(self, goal: np.ndarray, gains: Sequence[tuple[int, int, int]]) -> None:
         entries = [
@@ -369,7 +420,7 @@ class Deployment:
             self._rec.t.append(sent)
             self._rec.goals.append(goal)
             self._rec.sensors.append(_NAN_SENSORS)
-            self._rec.present.append((-1, -1))
+            self._rec.present.append(())
 
     def _read_sensors(self, row: int, watch: _ReadWatch, budget: float) -> str | None:
         """BULK_READ the CM-730 and servo ``row % 20`` within ``budget`` s; a fault text when one
@@ -377,28 +428,41 @@ class Deployment:
         ``max_servo_read_failures`` of its reads)."""
         col = row % NUM_JOINTS
         servo = SERVO_IDS[col]
-        entries = [
-            (CM730_ID, CM730.SENSOR_START, CM730.SENSOR_LENGTH),
-            (servo, MX28.STATE_START, MX28.STATE_LENGTH),
-        ]
-        cm = state = None
+        gait_row = row - self._gait_start
+        extra = () if self.watch is None or gait_row < 0 else self.watch[gait_row]
+        cols = [col, *(int(c) for c in extra if c >= 0 and c != col)]
+        entries = [(CM730_ID, CM730.SENSOR_START, CM730.SENSOR_LENGTH)]
+        entries += [(SERVO_IDS[c], MX28.STATE_START, MX28.STATE_LENGTH) for c in cols]
+        received: Sequence[bytes] = ()
         try:
-            cm, state = self.robot.bus.bulk_read(entries, budget=budget)
+            received = self.robot.bus.bulk_read(entries, budget=budget)
         except BusTimeout as exc:
-            cm = exc.received[0] if exc.received else None
+            received = exc.received
             error: BusTimeout | ChecksumError = exc
         except ChecksumError as exc:
             error = exc
         now = time.perf_counter()
+        cm = received[0] if received else None
+        state = received[1] if len(received) > 1 else None
         if cm is not None:
             watch.cm730_seen = now
             reading = SensorReading.from_bytes(cm)
+            self._imu = ImuReading(np.radians(reading.gyro), np.asarray(reading.accel))
             with self._lock:
                 self._rec.sensors[-1] = (*reading.accel, *reading.gyro, reading.voltage)
-        if state is not None:
-            watch.servo_failures[servo] = 0
+        else:
+            self._imu = _LOST_READING
+        if received[1:]:
+            states = [ServoState.from_bytes(data) for data in received[1:]]
             with self._lock:
-                self._rec.present[-1] = (col, ServoState.from_bytes(state).position)
+                self._rec.present[-1] = tuple(
+                    (c, s.position, s.load / 1000) for c, s in zip(cols, states, strict=False)
+                )
+        if state is not None and len(received) == len(entries):
+            watch.servo_failures[servo] = 0
+            return None
+        if state is not None:  # the servo in turn answered; a watched one after it did not
+            self._event(f"read failed, tolerated: {error}")
             return None
         if cm is not None or error.device_id == servo:
             watch.servo_failures[servo] += 1
@@ -436,9 +500,28 @@ class Deployment:
         return None
 
 
+_LOST_READING = ImuReading(np.full(3, math.nan), np.full(3, math.nan))
+"""What the controller is given when the CM-730's reading was lost (it then corrects nothing)."""
+
+
+def _controller_rows(controller: Controller, checked: CheckedGait, config: DeployConfig) -> np.ndarray:
+    """The controller's open-loop goals as goal ticks (offsets included), or DeployRefused."""
+    if controller.n != len(checked.goals):
+        raise DeployRefused(
+            f"the controller has {controller.n} ticks but the gait streams {len(checked.goals)} rows: "
+            f"a controller needs the gait sampled every {config.period * 1e3:.0f} ms"
+        )
+    if not np.all(np.isfinite(controller.goals)):
+        raise DeployRefused("the controller's goals are not all finite; nothing was moved")
+    goals = angle_to_ticks(controller.goals) + checked.offsets
+    outside = (goals < 0) | (goals > TICK_MAX)
+    if outside.any():
+        k, i = np.argwhere(outside)[0]
+        raise DeployRefused(f"{joint_name(i)} row {k} needs goal {goals[k, i]} ticks; allowed 0..{TICK_MAX}")
+    return goals
+
+
 def sync_write_packet(goal: np.ndarray, config: DeployConfig = DEFAULT_CONFIG) -> bytes:
     """The bytes of one streamed row (for benchmarks and tests): SYNC_WRITE at 26, 6 bytes per servo."""
-    entries = [
-        (i, stream_entry(0, 0, config.p_gain(i), int(g))) for i, g in zip(SERVO_IDS, goal, strict=True)
-    ]
+    entries = [(i, stream_entry(*config.gains(i), int(g))) for i, g in zip(SERVO_IDS, goal, strict=True)]
     return encode_sync_write(MX28.STREAM_START, MX28.STREAM_LENGTH, entries)

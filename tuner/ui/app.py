@@ -46,6 +46,7 @@ from tuner.evaluation import EvaluationCancelled, Evaluator
 from tuner.gait import Gait, GaitParams
 from tuner.profile import RobotProfile
 from tuner.recording import Recording
+from tuner.robot.checks import DeployConfig
 from tuner.sim import BodyPoses, RobustnessReport
 from tuner.sim.model import BodyGeometry
 from tuner.ui import panels, scene, trials
@@ -156,7 +157,13 @@ class TunerApp:
         self.controls.show(self.defaults)
         self._build_playback()
         self._build_trials()
-        self.deploy = DeployPanel(server, self.gaits_dir, recording, on_robot=self._robot_changed)
+        self.deploy = DeployPanel(  # deploy writes the gains of the profile the simulations use
+            server,
+            self.gaits_dir,
+            recording,
+            config=DeployConfig(lock_memory=False, profile=self.pipeline.evaluator.variant.profile),
+            on_robot=self._robot_changed,
+        )
         sliders = lambda: self.params_cls.from_dict(self.controls.values())  # noqa: E731
         self.autotune = AutoTunePanel(server, sliders, self.load_params)  # issue 11
         self.stability = StabilityPanel(server, sliders, self.load_params)
@@ -612,7 +619,9 @@ class TunerApp:
             self._trials_message("Nothing to accept yet: wait for the first trial.")
             return None
         try:
-            path = trials.save_gait(self.gaits_dir, name, trial)
+            path = trials.save_gait(
+                self.gaits_dir, name, trial, profile=self.pipeline.evaluator.variant.profile
+            )
         except Exception as exc:  # the panel shows every failure to save; the session goes on
             kind = "" if isinstance(exc, TunerError) else f"{type(exc).__name__}: "
             self._trials_message(f"**Not saved:** {kind}{exc}")
