@@ -464,7 +464,7 @@ def test_deploy_panel_connect_confirm_and_stop(page, tuner):
             assert _wait(strip_stop.is_enabled, 10)
             assert _in_viewport(page, "#tuner-strip-stop"), f"the strip's STOP is off screen at {size}"
             assert _in_viewport(page, "#tuner-strip"), size
-            page.screenshot(path=f"/work/wt/ux/shots/deploy_{size[0]}.png")
+            page.screenshot(path=str(Path(__file__).resolve().parents[1] / "shots" / f"deploy_{size[0]}.png"))
             page.get_by_text(re.compile("STREAMING")).first.wait_for(timeout=10000)
             assert not deployment.done, f"the stream ended before STOP: {deployment.status}"
             if how == "Esc":
