@@ -12,6 +12,7 @@ import io
 import os
 import re
 import shutil
+import tempfile
 import time
 from pathlib import Path
 
@@ -296,10 +297,82 @@ def test_the_camera_keeps_the_robot_on_screen_at_the_end_of_a_long_walk(page, tu
                 f"camera at {cam.position} looking at {cam.look_at}, following {tuner.camera.enabled}"
             )
         time.sleep(1.0)
-        page.screenshot(path=str(Path(__file__).resolve().parents[1] / "shots" / "camera_end.png"))
+        page.screenshot(path=str(_artifact("camera_end.png")))
     finally:
         tuner.source.value = "simulated (physics)"
         tuner.set_playing(True)
+        tuner.controls.show(before)
+        tuner.submit(ui_app.Request(before))
+        assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
+
+
+def test_negative_ticks_keep_their_minus_sign(page, tuner):
+    """ZMP x data down to -1,500 mm (a long backward walk) puts the chart's ticks at -1,000 and below:
+    the value axis is wide enough that no label is clipped at the chart's left edge (the minus sign
+    used to vanish)."""
+    from PIL import Image
+
+    from tuner.ui import plots
+
+    tuner.set_playing(False)
+    time.sleep(0.3)  # the presenter's last cursor update is out; paused, it sends nothing more
+    chart_x = tuner.plots.zmp["x"]
+    t = np.linspace(0.0, 10.0, 50)
+    chart_x.data = tuple([t] + [np.linspace(0.0, -1500.0, 50)] * (len(chart_x.data) - 1))  # type: ignore[misc]
+    try:
+        chart = page.locator(".uplot", has_text="ZMP x [mm]").locator("canvas").first
+        time.sleep(1.0)
+        shot = chart.screenshot(path=str(_artifact("zmp_x_ticks.png")))
+        image = np.asarray(Image.open(io.BytesIO(shot)).convert("L"))
+        scale = image.shape[1] / (chart.bounding_box() or {"width": image.shape[1]})["width"]
+        plot_top = image[: int(image.shape[0] * 0.75)]  # above the time axis' labels
+        edge = plot_top[:, : max(1, int(8 * scale))]
+        assert edge.min() > 160, "a tick label reaches the chart's left edge (clipped)"
+        labels = plot_top[:, int(10 * scale) : int((plots.VALUE_AXIS_SIZE - 16) * scale)]
+        assert labels.min() < 120, "the value axis shows no tick labels at all"
+    finally:
+        tuner.plots.set_trial(tuner.current.gait, tuner.current.result)
+        tuner.set_playing(True)
+
+
+def test_download_the_parameters_as_toml(page, tuner, tmp_path):
+    """Trials → Download → parameters (TOML) saves a file in the browser that reads back to the
+    parameters of the trial on screen."""
+    assert tuner.wait_idle(60)
+    with page.expect_download(timeout=15000) as info:
+        page.get_by_role("button", name=ui_app.EXPORT_TOML).click()
+    download = info.value
+    assert download.suggested_filename == f"my-gait-trial{tuner.current.index}.toml"
+    path = tmp_path / download.suggested_filename
+    download.save_as(path)
+    assert GaitParams.from_toml(path.read_bytes()) == tuner.current.params
+
+
+def test_a_pinned_reference_is_drawn_dashed_orange_on_the_charts(page, tuner):
+    """Pin the trial on screen, run another: the ZMP x chart shows the reference's curve in orange."""
+    from PIL import Image
+
+    from tuner.ui import plots
+
+    orange = np.array([int(plots.REFERENCE_COLOUR[i : i + 2], 16) for i in (1, 3, 5)])
+
+    def orange_pixels() -> int:
+        chart = page.locator(".uplot", has_text="ZMP x [mm]").locator("canvas").first
+        image = np.asarray(Image.open(io.BytesIO(chart.screenshot())).convert("RGB")).astype(int)
+        return int((np.abs(image - orange).sum(axis=2) < 60).sum())
+
+    assert tuner.wait_idle(60)
+    before = tuner.current.params
+    assert orange_pixels() < 20, "nothing pinned: no reference curve"
+    page.get_by_role("button", name=ui_app.PIN).click()
+    assert _wait(lambda: tuner.reference is not None, 10)
+    changed = dataclasses.replace(before, stride_length=0.06)
+    tuner.submit(ui_app.Request(changed))
+    try:
+        assert _wait(lambda: tuner.plots._trial is not None and tuner.plots._trial[0].params == changed, 60)
+        assert _wait(lambda: orange_pixels() > 200, 10), "the pinned trial's curve is not drawn"
+    finally:
+        tuner.pin(None)
         tuner.controls.show(before)
         tuner.submit(ui_app.Request(before))
         assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
@@ -318,6 +391,13 @@ def test_screenshot_for_the_readme(page, tuner, tmp_path_factory):
     page.screenshot(path=str(shot))
     assert shot.stat().st_size > 50_000
     shutil.copyfile(shot, Path(__file__).resolve().parents[1] / "docs" / "screenshot.png")
+
+
+def _artifact(name: str) -> Path:
+    """Where a test's screenshot goes: $TUNER_TEST_ARTIFACTS (to look at them), else a temp folder."""
+    folder = Path(os.environ.get("TUNER_TEST_ARTIFACTS") or tempfile.gettempdir()) / "tuner-shots"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / name
 
 
 def _wait(predicate, timeout: float = 10.0) -> bool:

@@ -807,10 +807,10 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
     counting = Counting()
     app = make_app(server, tmp_path, counting)
     try:
-        assert app.saved.disabled and app.load_button.disabled
+        assert app.saved.options == tuple(ui_app.PRESETS), "nothing saved yet: only the presets"
         path = app.accept("first-gait")
         assert path is not None and path.exists()
-        assert not app.load_button.disabled and app.saved.value == "first-gait"
+        assert app.saved.options == (*ui_app.PRESETS, "first-gait") and app.saved.value == "first-gait"
         assert app.deploy.gait.value == "first-gait", "the Deploy panel offers the gait just accepted"
         assert app.deploy.deploy_button.disabled, "not connected: nothing to deploy to"
         assert app.accept("bad/name") is None and "Not saved" in app.trials_message.content
@@ -1070,3 +1070,128 @@ def test_history_labels_say_what_changed_in_display_units():
     assert panels.change_label(specs, DEFAULT, DEFAULT) == ""
     many = dataclasses.replace(after, step_period=1.0, zmp_offset=0.02)
     assert panels.change_label(specs, DEFAULT, many).endswith("+1 more")
+
+
+# -- undo / redo, downloads -------------------------------------------------------------------------
+def test_undo_and_redo_step_through_parameter_changes_a_drag_being_one(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    stride = app.controls.handles["stride_length"]
+    try:
+        for value in (60.0, 61.0, 62.0):  # one drag: one change
+            stride.value = value
+        assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.062)) and app.wait_idle(
+            10
+        )
+        time.sleep(trials.UNDO_MERGE)
+        app.controls.handles["step_period"].value = 1.0
+        assert wait_for(lambda: app.current.params.step_period == pytest.approx(1.0)) and app.wait_idle(10)
+        app.undo()
+        assert stride.value == 62.0 and app.controls.handles["step_period"].value == pytest.approx(
+            DEFAULT.step_period
+        )
+        assert wait_for(lambda: app.current.params.step_period == pytest.approx(DEFAULT.step_period))
+        app.undo()
+        assert stride.value == pytest.approx(DEFAULT.stride_length * 1000)
+        assert wait_for(lambda: app.current.params == DEFAULT) and app.wait_idle(10)
+        app.undo()
+        assert "Nothing to undo" in app.trials_message.content and app.current.params == DEFAULT
+        app.redo()
+        assert stride.value == 62.0
+        assert wait_for(lambda: app.current.params.stride_length == pytest.approx(0.062)) and app.wait_idle(
+            10
+        )
+        stride.value = 70.0  # a new change drops what could be redone
+        app.redo()
+        assert "Nothing to redo" in app.trials_message.content and stride.value == 70.0
+    finally:
+        app.close()
+
+
+def test_downloads_are_the_trial_on_screen_as_toml_and_csv(server, tmp_path):
+    import csv
+    import io
+
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        app.controls.handles["stride_length"].value = 60.0
+        assert wait_for(lambda: app.current.index == 2) and app.wait_idle(10)
+        assert wait_for(
+            lambda: app.plots._trial is not None and app.plots._trial[0].params == app.current.params
+        )
+        name, content = app.export(ui_app.EXPORT_TOML)
+        assert name == "my-gait-trial2.toml"
+        assert GaitParams.from_toml(content) == app.current.params
+        name, content = app.export(ui_app.EXPORT_CSV)
+        assert name == "my-gait-trial2.csv"
+        rows = list(csv.reader(io.StringIO(content.decode())))
+        header, body = rows[0], rows[1:]
+        assert (
+            header[0] == "t [s]" and "ZMP planned x [mm]" in header and "r_hip_roll commanded [deg]" in header
+        )
+        t = app.plots.zmp["x"].data[0]
+        assert len(body) == len(t) and all(len(r) == len(header) for r in body)
+        col = header.index("ZMP planned x [mm]")
+        planned = np.array([float(r[col]) for r in body])
+        np.testing.assert_allclose(planned, app.plots.zmp["x"].data[4], rtol=1e-5, atol=1e-3)
+        with pytest.raises(TunerError, match="allowed"):
+            app.export("pdf")
+    finally:
+        app.close()
+
+
+def test_presets_load_the_thesis_trial_and_the_defaults(server, tmp_path):
+    counting = Counting()
+    app = make_app(
+        server, tmp_path, counting, initial_params=dataclasses.replace(DEFAULT, stride_length=0.05)
+    )
+    try:
+        default, thesis = list(ui_app.PRESETS)
+        app.load_preset(thesis)
+        assert wait_for(lambda: app.current.params == GaitParams.thesis_best_trial()) and app.wait_idle(10)
+        assert app.controls.handles["stride_length"].value == pytest.approx(
+            GaitParams.thesis_best_trial().stride_length * 1000
+        )
+        app.load_preset(default)
+        assert wait_for(lambda: app.current.params == GaitParams()) and app.wait_idle(10)
+        app.undo()
+        assert wait_for(lambda: app.current.params == GaitParams.thesis_best_trial())
+        app.load_preset("no-such-gait")
+        assert "Not loaded" in app.trials_message.content
+    finally:
+        app.close()
+
+
+def test_a_pinned_reference_is_overlaid_on_every_chart_until_unpinned(server, tmp_path):
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    try:
+        first = app.current
+        app.pin(first)
+        assert app.pin_button.label == "Unpin reference (trial #1)"
+        app.controls.handles["stride_length"].value = 60.0
+        assert wait_for(lambda: app.current.index == 2)
+        assert wait_for(lambda: app.plots._trial[0].params == app.current.params) and app.wait_idle(10)
+        time.sleep(0.2)  # the presenter sent the new trial's charts
+        t = app.plots.zmp["x"].data[0]
+        result = first.result
+        cop_x = np.where(result.cop_valid, result.cop[:, 0], np.nan)
+        expected = np.interp(t, result.t, cop_x) * 1000
+        inside = t <= result.t[-1]
+        np.testing.assert_allclose(app.plots.zmp["x"].data[6][inside], expected[inside], atol=1e-6)
+        com_y = np.interp(t, result.t, result.com[:, 1]) * 1000
+        np.testing.assert_allclose(app.plots.com.data[4][inside], com_y[inside], atol=1e-6)
+        assert np.isfinite(app.plots.joint.data[3][inside]).all()
+        assert "reference ZMP x [mm]" in app.plots.to_csv().splitlines()[0]
+        app.pin(None)
+        for chart, k in (
+            (app.plots.zmp["x"], 6),
+            (app.plots.zmp["y"], 6),
+            (app.plots.com, 4),
+            (app.plots.joint, 3),
+        ):
+            assert np.isnan(chart.data[k]).all(), "unpinned: no reference curve"
+        assert app.pin_button.label == ui_app.PIN
+    finally:
+        app.close()

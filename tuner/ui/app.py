@@ -71,6 +71,14 @@ STEP_SECONDS = 0.04
 STEP_BACK, STEP_FORWARD = "◀ step", "step ▶"
 """The Step buttons' labels (web_assets/page.js clicks them for the arrow keys)."""
 SCRUBBER_PERIOD = 0.2
+UNDO, REDO = "↶ undo", "redo ↷"
+PIN = "Pin as reference"
+PRESETS: dict[str, Callable[[], GaitParams]] = {
+    "default parameters": GaitParams,
+    "thesis' best trial (Table 4.2, test 15)": GaitParams.thesis_best_trial,
+}
+"""The presets listed before the saved gaits in Trials → Preset."""
+EXPORT_TOML, EXPORT_CSV = "parameters (TOML)", "plot data (CSV)"
 """Minimum wall time between two updates of the time scrubber while playing; s."""
 
 
@@ -138,6 +146,9 @@ class TunerApp:
         self.history = TrialHistory()
         self._recording_on = recording is not None and recording.enabled
         self.current: Trial | None = None
+        self.undo_stack = trials.ParamsUndo(self.defaults)
+        self.reference: Trial | None = None
+        """The trial pinned as the plots' reference (Trials → Pin), or None."""
         self._lock = threading.Lock()
         self._help = panels.load_help()
         self._configure_theme()
@@ -278,13 +289,31 @@ class TunerApp:
             )
             saved = trials.list_saved(self.gaits_dir)
             self.saved = gui.add_dropdown(
-                "Saved gaits", tuple(saved) or ("(none saved)",), disabled=not saved
+                "Preset",
+                (*PRESETS, *saved),
+                initial_value=saved[0] if saved else next(iter(PRESETS)),
+                hint="The default parameters, the thesis' best trial, or a gait saved in the gaits folder "
+                "(newest first).",
             )
             self.load_button = gui.add_button(
-                "Load saved gait",
+                "Load preset",
                 icon=viser.Icon.FOLDER_OPEN,
-                disabled=not saved,
-                hint="Simulate the saved gait exactly as it was saved.",
+                hint="Show the preset's parameters and simulate them (a saved gait exactly as it was saved).",
+            )
+            self.pin_button = gui.add_button(
+                PIN,
+                icon=viser.Icon.PIN,
+                hint="Overlay the trial on screen (dashed orange) on every plot, to compare the next "
+                "trials with it.",
+            )
+            self.undo_buttons = gui.add_button_group(
+                "Change", (UNDO, REDO), hint="Undo or redo the last change of the parameters."
+            )
+            self.export_buttons = gui.add_button_group(
+                "Download",
+                (EXPORT_TOML, EXPORT_CSV),
+                hint="The trial on screen: its parameters as TOML (gait-tuner plan --params FILE), "
+                "or the plots' data as CSV.",
             )
             self.trials_message = gui.add_markdown("", visible=False)
             self.gaits_info = gui.add_markdown(f"Gaits folder: `{self.gaits_dir}`")
@@ -293,7 +322,10 @@ class TunerApp:
             self.history_folder = gui.add_folder("History")
         self._history_buttons: list[viser.GuiButtonHandle] = []
         self.accept_button.on_click(self._accept_clicked)
-        self.load_button.on_click(lambda _e: self.load(self.saved.value))
+        self.load_button.on_click(lambda _e: self.load_preset(self.saved.value))
+        self.pin_button.on_click(lambda _e: self.pin(None if self.reference is not None else self.current))
+        self.undo_buttons.on_click(lambda e: self.undo() if e.target.value == UNDO else self.redo())
+        self.export_buttons.on_click(self._export_clicked)
 
     def _build_help(self) -> None:
         rows = []
@@ -325,6 +357,7 @@ class TunerApp:
                 self._message(f"**Not evaluated:** {exc}")
             return
         self._message(None)
+        self.undo_stack.changed(params, time.monotonic())
         self.submit(Request(params))
 
     def submit(self, request: Request) -> int:
@@ -335,11 +368,68 @@ class TunerApp:
     def load_params(self, params) -> None:
         """Show ``params`` on the sliders and evaluate them like any trial (Auto-tune, Stability map)."""
         self.controls.show(params)
+        self.undo_stack.changed(params)
         self.submit(Request(params))
 
     def _reset(self) -> None:
-        self.controls.show(self.defaults)
-        self.submit(Request(self.defaults))
+        self.load_params(self.defaults)
+
+    def pin(self, trial: Trial | None) -> None:
+        """Overlay ``trial``'s curves on every plot as the reference (None: unpin)."""
+        if trial is not None and trial.gait is None:
+            self._trials_message(f"Trial #{trial.index} has no walk to compare with (it was not planned).")
+            return
+        self.reference = trial
+        if trial is None:
+            self.pin_button.label, self.pin_button.icon = PIN, viser.Icon.PIN
+            self.plots.set_reference(None, None)
+        else:
+            self.pin_button.label = f"Unpin reference (trial #{trial.index})"
+            self.pin_button.icon = viser.Icon.PINNED_OFF
+            self.plots.set_reference(trial.gait, trial.result)
+
+    def undo(self) -> None:
+        """Show and evaluate the parameters before the last change (Trials → Change)."""
+        self._show_undone(self.undo_stack.undo(), "nothing to undo")
+
+    def redo(self) -> None:
+        self._show_undone(self.undo_stack.redo(), "nothing to redo")
+
+    def _show_undone(self, params: GaitParams | None, nothing: str) -> None:
+        if params is None:
+            self._trials_message(nothing.capitalize() + ".")
+            return
+        self._trials_message(None)
+        self.controls.show(params)
+        self.submit(Request(params))
+
+    def export(self, what: str) -> tuple[str, bytes]:
+        """(file name, content) of the trial on screen: its parameters as TOML or the plots' data as
+        CSV (``what``: EXPORT_TOML or EXPORT_CSV)."""
+        with self._lock:
+            trial = self.current
+        if trial is None:
+            raise TunerError("no trial on screen yet: wait for the first verdict, then download")
+        try:
+            name = trials.check_name(self.gait_name.value)
+        except TunerError:
+            name = "gait"
+        if what == EXPORT_TOML:
+            return f"{name}-trial{trial.index}.toml", trial.params.to_toml().encode()
+        if what == EXPORT_CSV:
+            return f"{name}-trial{trial.index}.csv", self.plots.to_csv().encode()
+        raise TunerError(f"export {what!r}; allowed: {EXPORT_TOML!r}, {EXPORT_CSV!r}")
+
+    def _export_clicked(self, event: viser.GuiEvent) -> None:
+        if event.client is None:
+            return
+        try:
+            filename, content = self.export(event.target.value)
+        except TunerError as exc:
+            self._trials_message(f"**Not downloaded:** {exc}")
+            return
+        self._trials_message(f"Downloaded `{filename}`.")
+        event.client.send_file_download(filename, content, save_immediately=True)
 
     def _evaluate(self, request: Request, token: CancelToken) -> Trial:
         evaluation = self.pipeline.evaluator.nominal(request.candidate, token.stale)
@@ -506,6 +596,7 @@ class TunerApp:
             self._trials_message(f"Trial #{index} is not in this session's history.")
             return
         self.controls.show(trial.params)
+        self.undo_stack.changed(trial.params)
         if trial.complete:
             self.worker.cancel()
             self.robust_worker.cancel()
@@ -556,11 +647,18 @@ class TunerApp:
         names = trials.list_saved(self.gaits_dir)
         if not names:
             return
-        self.saved.options = tuple(names)
+        self.saved.options = (*PRESETS, *names)
         self.saved.value = select if select in names else names[0]  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
-        self.saved.disabled = False
-        self.load_button.disabled = False
         self.deploy.refresh_gaits(select)
+
+    def load_preset(self, name: str) -> None:
+        """Trials → Preset: a built-in preset's parameters, or the saved gait ``name`` (:meth:`load`)."""
+        preset = PRESETS.get(name)
+        if preset is None:
+            self.load(name)
+            return
+        self._trials_message(f"Loaded the {name}; simulating…")
+        self.load_params(preset())
 
     def load(self, name: str) -> None:
         """Load a saved gait, show its parameters and simulate it exactly as saved."""
@@ -571,6 +669,7 @@ class TunerApp:
             self._trials_message(f"**Not loaded:** {exc}")
             return
         self.controls.show(gait.params)
+        self.undo_stack.changed(gait.params)
         self._trials_message(f"Loaded `{path.name}`; simulating it as saved…")
         self.submit(Request(gait.params, gait=gait, source=f"loaded {path.name}"))
 
