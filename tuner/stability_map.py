@@ -119,7 +119,7 @@ def axis_values(
     f = _field(name)
     lo_m, hi_m = f.metadata["range"]
     if not 2 <= n <= 25:
-        raise ParameterError(f"n{name}", n, "2..25 cells per axis")
+        raise ParameterError(f"cells along {name}", n, "2..25 cells per axis (--nx, --ny)")
     if limits is None:
         v = float(getattr(base, name))
         half = abs(v) * DEFAULT_SPAN or 0.1 * (hi_m - lo_m)
