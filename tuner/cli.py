@@ -38,6 +38,9 @@ STDIO = Path("-")
 """The path that names stdin (where a file is read) or stdout (where one is written)."""
 
 if TYPE_CHECKING:  # deploy's modules are imported by the deploy command only
+    from tuner.robot.checks import DeployConfig
+    from tuner.robot.connect import Robot
+    from tuner.robot.log import Journal
     from tuner.robot.stream import Deployment
 
 # Short flags for the parameters people type most (the rest use the field name).
@@ -527,8 +530,7 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     from tuner.control import controller_from_file
     from tuner.robot import checks, stream
     from tuner.robot.calibration import load_offsets
-    from tuner.robot.checks import DeployRefused, GaitFrames, check_gait
-    from tuner.robot.connect import connect
+    from tuner.robot.checks import GaitFrames, check_gait
     from tuner.robot.log import default_log_path, open_journal
 
     say = log.info if args.json else print  # --json: stdout carries only the summary
@@ -545,35 +547,60 @@ def _cmd_deploy(args: argparse.Namespace) -> int:
     rows = len(checked.goals)
     say(f"{args.gait}: {rows} frames, {rows * config.period:.2f} s, checks passed")
     journal = open_journal(log_path, args.port, frames.name) if log_path is not None else None
+
+    def deployment_for(robot: Robot) -> Deployment:
+        say(robot.describe())
+        deployment = stream.Deployment(
+            robot,
+            checked,
+            config=config,
+            journal=journal,
+            controller=controller if uses_controller else None,
+        )
+        if deployment.warning:
+            log.warning("%s", deployment.warning)
+        return deployment
+
+    return _connect_ask_stream(
+        args, config, journal, log_path, deployment_for, "Move the robot? [y/N] ", as_json=args.json
+    )
+
+
+def _connect_ask_stream(
+    args: argparse.Namespace,
+    config: DeployConfig,
+    journal: Journal | None,
+    log_path: Path | None,
+    deployment_for: Callable[[Robot], Deployment],
+    question: str,
+    as_json: bool = False,
+) -> int:
+    """Connect to ``args.port``, build the deployment, ask ``question`` (unless ``--yes``), stream it;
+    the exit code. Shared by ``deploy`` and ``identify excite``: the same safe path for every motion.
+    When nothing was streamed the journal is removed (no log of a motion that did not happen)."""
+    from tuner.robot.checks import DeployRefused
+    from tuner.robot.connect import connect
+
     started = False
     try:
         robot = connect(args.port, config)
         try:
-            say(robot.describe())
-            deployment = stream.Deployment(
-                robot,
-                checked,
-                config=config,
-                journal=journal,
-                controller=controller if uses_controller else None,
-            )
-            if deployment.warning:
-                log.warning("%s", deployment.warning)
+            deployment = deployment_for(robot)
             if not args.yes:
                 if not sys.stdin or not sys.stdin.isatty():
                     raise DeployRefused(
                         "cannot ask before moving: stdin is not a terminal (pass --yes to skip asking)"
                     )
-                if input("Move the robot? [y/N] ").strip().lower() not in ("y", "yes"):
+                if input(question).strip().lower() not in ("y", "yes"):
                     print("not moved")
                     return DEPLOY_NOT_MOVED
             started = True
-            return _stream(deployment, log_path, as_json=args.json)
+            return _stream(deployment, log_path, as_json=as_json)
         finally:
             robot.close()
     finally:
         if journal is not None and not started:
-            journal.remove()  # nothing was streamed: no log, no journal
+            journal.remove()
 
 
 def _stream(deployment: Deployment, log_path: Path | None, as_json: bool = False) -> int:
@@ -640,39 +667,23 @@ def _cmd_identify_excite(args: argparse.Namespace) -> int:
     from tuner.identify import describe_run, excitation_deployment
     from tuner.robot import checks
     from tuner.robot.calibration import load_offsets
-    from tuner.robot.checks import DeployRefused
-    from tuner.robot.connect import connect
     from tuner.robot.log import DeployLog, default_log_path, open_journal
 
     config = dataclasses.replace(checks.DEFAULT_CONFIG, profile=_robot(args))
     log_path = args.output or default_log_path(Path("identify"))
     offsets = load_offsets(args.offsets) if args.offsets is not None else None
     journal = open_journal(log_path, args.port, "identify")
-    started = False
-    try:
-        robot = connect(args.port, config)
-        try:
-            print(robot.describe())
-            deployment = excitation_deployment(robot, config, offsets, journal)
-            rows = len(deployment.goals)
-            print(f"identification excitation: {rows} rows, {rows * config.period:.1f} s after the ramp")
-            print(f"WARNING: {deployment.warning}")
-            if not args.yes:
-                if not sys.stdin or not sys.stdin.isatty():
-                    raise DeployRefused(
-                        "cannot ask before moving: stdin is not a terminal (pass --yes to skip asking)"
-                    )
-                answer = input("Is the robot hanging by its handle, feet free? Move it? [y/N] ")
-                if answer.strip().lower() not in ("y", "yes"):
-                    print("not moved")
-                    return DEPLOY_NOT_MOVED
-            started = True
-            code = _stream(deployment, log_path)
-        finally:
-            robot.close()
-    finally:
-        if not started:
-            journal.remove()
+
+    def deployment_for(robot: Robot) -> Deployment:
+        print(robot.describe())
+        deployment = excitation_deployment(robot, config, offsets, journal)
+        rows = len(deployment.goals)
+        print(f"identification excitation: {rows} rows, {rows * config.period:.1f} s after the ramp")
+        print(f"WARNING: {deployment.warning}")
+        return deployment
+
+    question = "Is the robot hanging by its handle, feet free? Move it? [y/N] "
+    code = _connect_ask_stream(args, config, journal, log_path, deployment_for, question)
     if code in (DEPLOY_COMPLETED, DEPLOY_MOVED):
         print(describe_run(DeployLog.load(log_path)))
         print(f"fit it with: gait-tuner identify fit {log_path} -o my_robot.toml")
