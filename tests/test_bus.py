@@ -65,7 +65,10 @@ def test_timeout_is_sized_to_the_packet(emulator: Emulator) -> None:
             b.ping(99)
         elapsed = time.perf_counter() - start
         assert info.value.device_id == 99
-        assert ping * 0.9 < elapsed < 0.034  # below the SDK's fixed 34 ms even on a loaded machine
+        # It waited the sized timeout (not the SDK's fixed 34 ms): the error names the wait it used,
+        # and at least that long passed (an upper wall-clock bound would fail on a loaded machine).
+        assert info.value.timeout == pytest.approx(ping) and ping < 0.034
+        assert elapsed >= ping * 0.9
 
 
 def test_checksum_error(emulator: Emulator, bus: Bus, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -85,12 +88,14 @@ def test_servo_error_bits(bus: Bus) -> None:
     assert info.value.bits & ERROR_ANGLE_LIMIT
 
 
-def test_status_return_level_one_gets_no_write_reply(bus: Bus) -> None:
+def test_status_return_level_one_gets_no_write_reply(bus: Bus, monkeypatch: pytest.MonkeyPatch) -> None:
     bus.sync_write(MX28.STATUS_RETURN_LEVEL, 1, [(6, b"\x01")])
     bus.status_return_level[6] = 1
-    start = time.perf_counter()
+    waits: list[float] = []
+    collect = bus._collect
+    monkeypatch.setattr(bus, "_collect", lambda *a: waits.append(a[1]) or collect(*a))
     bus.write(6, MX28.LED, b"\x01")  # returns at once: no status to wait for
-    assert time.perf_counter() - start < 0.005
+    assert waits == []
     assert bus.read(6, MX28.LED, 1) == b"\x01"
 
 
