@@ -5,7 +5,9 @@ per-tick measurement and the verdict, beside the bare ``mj_step`` rate of the sa
 the same targets (no measurements) — both on one core; the median CPU time of ``simulate`` against
 the browser tuner's budget (:data:`SIMULATE_BUDGET`), with the part of it spent inside ``mj_step``
 (interleaved runs); then the wall time of the 18-run perturbation set (``evaluate_robustness``) using
-both cores; and the cost of the MX-28 servo model (issue 9) as a ratio to a bare position servo.
+both cores, and of its 17 perturbed runs with the nominal already simulated (the UI's case) through
+each runner: threads, a forked pool, the web server's low-priority child process; and the cost of
+the MX-28 servo model (issue 9) as a ratio to a bare position servo.
 The machine is shared: the one-core figures use this process's CPU time
 (``time.process_time``), so other processes distort the ratio less; the two-core figure is wall time
 (printed with the load average). Each is the best of a few repeats, except the budget line (median).
@@ -27,7 +29,8 @@ import numpy as np
 from tuner.gait import GaitParams, plan
 from tuner.sim import run
 from tuner.sim.model import ModelVariant
-from tuner.sim.robustness import evaluate_robustness, perturbation_set
+from tuner.sim.robustness import PoolRunner, ThreadRunner, evaluate_robustness, perturbation_set, run_variants
+from tuner.sim.variant_runner import ChildProcessRunner
 
 REPEATS = 3
 MEDIAN_RUNS = 5
@@ -147,14 +150,26 @@ def main() -> None:
     nominal = run.simulate(gait)
     report = evaluate_robustness(gait, nominal=nominal, variants=variants)
     wall_set = _best(lambda: evaluate_robustness(gait, variants=variants), clock=time.perf_counter)
-    wall_rest = _best(
-        lambda: evaluate_robustness(gait, nominal=nominal, variants=variants), clock=time.perf_counter
-    )
     print(
         f"perturbation set of {len(variants)} runs (walked {report.walked} of {report.total}), both cores: "
-        f"{wall_set:.2f} s wall (with the nominal already simulated, as the UI does: {wall_rest:.2f} s); "
-        f"load average {os.getloadavg()[0]:.1f}"
+        f"{wall_set:.2f} s wall with the nominal run; load average {os.getloadavg()[0]:.1f}"
     )
+    rest, peak = variants[1:], nominal.verdict.peak_torque_frac_planned
+    child = ChildProcessRunner()
+    child.start()
+    run_variants(child, gait, rest[:1], planned_torque_peak=peak)  # imports and model compile
+    print(f"  the {len(rest)} other runs with the nominal already simulated (the UI's case), wall:")
+    for name, runner in (
+        ("threads (ThreadRunner, the default)", ThreadRunner()),
+        ("forked pool (PoolRunner)", PoolRunner()),
+        ("the UI's child process, nice 19, threads", child),
+    ):
+        wall = _best(
+            lambda runner=runner: run_variants(runner, gait, rest, planned_torque_peak=peak),
+            clock=time.perf_counter,
+        )
+        print(f"    {name:<42} {wall:.2f} s (target <= 2 s); load average {os.getloadavg()[0]:.1f}")
+    child.close()
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from tuner.sim.model import ModelVariant, Push
 from tuner.sim.robustness import (
     PERTURBATION_RUNS,
     PoolRunner,
+    ThreadRunner,
     evaluate_robustness,
     perturbation_set,
     run_variants,
@@ -97,6 +98,41 @@ def test_a_pushed_run_is_pushed() -> None:
     assert shift > 0.002
 
 
+def test_threaded_and_forked_runs_equal_serial_runs_bit_for_bit() -> None:
+    """Each runner runs ``simulate`` itself, so its verdicts are a serial loop's, in the set's order,
+    for pushed and drawn robots alike (every figure of the verdict compared, no tolerance)."""
+    gait = plan(dataclasses.replace(GaitParams(), num_steps=3))
+    variants = perturbation_set()[1:6]  # both pushes, three draws
+    serial = run_variants(PoolRunner(1), gait, variants)
+    assert serial is not None and len({json.dumps(v.to_dict()) for v in serial}) == len(variants)
+    assert run_variants(ThreadRunner(2), gait, variants) == serial
+    assert run_variants(PoolRunner(2), gait, variants) == serial
+
+
+def test_a_cancelled_thread_runner_starts_no_more_runs(monkeypatch) -> None:
+    """Cancelled after its first verdict, the runner returns at once: the queued runs never start
+    (the ones in flight, one per thread, finish unseen)."""
+    from tuner.sim import robustness
+
+    started: list[str] = []
+
+    def counted(gait, variant, planned_torque_peak=None):
+        started.append(variant.name)
+        return simulate(gait, variant, planned_torque_peak=planned_torque_peak)
+
+    monkeypatch.setattr(robustness, "simulate", counted)
+    gait = sim_gaits.standing(0.5)
+    variants = perturbation_set()[1:]
+    seen: list[int] = []
+    verdicts = run_variants(
+        ThreadRunner(2), gait, variants, cancelled=lambda: bool(seen), on_progress=lambda k, n: seen.append(k)
+    )
+    assert verdicts is None and seen == [1]
+    assert len(started) <= 3 < len(variants)  # the first, and at most one more per thread
+    with pytest.raises(ParameterError):
+        ThreadRunner(0)
+
+
 def test_nominal_comes_first_and_forked_runs_equal_serial_runs() -> None:
     gait = sim_gaits.standing(0.6)
     variants = perturbation_set(runs=3)
@@ -164,6 +200,26 @@ def test_child_process_runner_matches_in_process_simulation_and_stops_when_cance
     finally:
         runner.close()
     assert runner._proc is None
+
+
+def test_child_process_runner_answers_a_whole_set_in_order_and_is_killed_when_read_early() -> None:
+    """The child runs a set on its threads and answers in the set's order, each verdict the in-process
+    one; a reader that stops early (the first failure) kills it, and the next set gets a fresh child."""
+    from tuner.sim.variant_runner import ChildProcessRunner
+
+    gait = sim_gaits.topple(lean_start=0.3, duration=1.5, lean=0.45)
+    variants = perturbation_set()[1:5]
+    expected = run_variants(PoolRunner(1), gait, variants)
+    runner = ChildProcessRunner()
+    try:
+        assert run_variants(runner, gait, variants) == expected
+        assert runner.restarts == 0
+        first = run_variants(runner, gait, variants, stop_at_first_failure=True)
+        assert first == expected[:1] and not first[0].walked
+        assert runner.restarts == 1 and runner._proc is not None and runner._proc.poll() is not None
+        assert run_variants(runner, gait, variants[2:]) == expected[2:]
+    finally:
+        runner.close()
 
 
 def test_pool_runner_stops_at_the_first_failure_and_reports_progress() -> None:

@@ -7,9 +7,9 @@ the second runs:
 
 1. :meth:`Evaluator.nominal` plans the gait (unless a saved one is given) and simulates it on the
    nominal model (well under a second);
-2. :meth:`Evaluator.robustness` runs it over the rest of the perturbation set (8 more runs, several
-   seconds) with a :class:`~tuner.sim.robustness.VariantRunner`: forked workers in the CLI and tools,
-   a low-priority child process in the web server.
+2. :meth:`Evaluator.robustness` runs it over the rest of the perturbation set (17 more runs, a few
+   seconds) with a :class:`~tuner.sim.robustness.VariantRunner`: threads on every core in the CLI and
+   tools, a low-priority child process (with its own threads) in the web server.
 
 :func:`evaluate` runs both. Failures a person caused are part of the result, not exceptions: a
 ``ParameterError`` or a gait that cannot be planned becomes an :class:`Evaluation` whose ``error``
@@ -31,9 +31,9 @@ from tuner.sim.metrics import Verdict
 from tuner.sim.model import ModelVariant
 from tuner.sim.robustness import (
     Cancelled,
-    PoolRunner,
     Progress,
     RobustnessReport,
+    ThreadRunner,
     VariantRunner,
     perturbation_set,
     run_variants,
@@ -105,7 +105,7 @@ class Evaluator:
         base=base
     )
     """base -> the set, ``base`` first (tuner.sim.perturbation_set)."""
-    runner: VariantRunner = field(default_factory=PoolRunner)
+    runner: VariantRunner = field(default_factory=ThreadRunner)
     """Runs the perturbed variants."""
 
     def start(self) -> None:
@@ -216,10 +216,10 @@ def evaluate(
 ) -> Evaluation:
     """Evaluate ``candidate`` on ``variant`` (the nominal model by default) with the real stages.
 
-    ``robust`` also runs the perturbation set in ``workers`` forked processes (every core by default;
-    not for a process that runs threads of its own, see :class:`~tuner.sim.robustness.PoolRunner`).
+    ``robust`` also runs the perturbation set in ``workers`` threads (every core by default,
+    :class:`~tuner.sim.robustness.ThreadRunner`).
     """
-    evaluator = Evaluator(variant=ModelVariant() if variant is None else variant, runner=PoolRunner(workers))
+    evaluator = Evaluator(variant=ModelVariant() if variant is None else variant, runner=ThreadRunner(workers))
     return evaluator.evaluate(
         candidate,
         robust=robust,

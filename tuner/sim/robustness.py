@@ -4,9 +4,11 @@ Near the edge of stability a verdict is chaotic: a servo 10 % softer, a slipperi
 CoM 5 mm off turns a walk into a fall. The servo figures and torso CoM are estimates (each with its range
 in the robot profile), so a
 gait is only trusted when it walks on every variant of :func:`perturbation_set`. The nominal run
-comes first; the perturbed runs are run by a :class:`VariantRunner`: :class:`PoolRunner` spreads them
-over every core with forked worker processes (the CLI, tools), :mod:`tuner.sim.variant_runner` runs
-them in one low-priority child process (the web server). :mod:`tuner.evaluation` stages the two.
+comes first; the perturbed runs are run by a :class:`VariantRunner`: :class:`ThreadRunner` spreads them
+over every core with threads of this process (the default: the CLI, tools), :class:`PoolRunner` with
+forked worker processes (or serially, ``PoolRunner(1)``: the optimiser's study workers), and
+:mod:`tuner.sim.variant_runner` in one low-priority child process (the web server), which runs a
+:class:`ThreadRunner` itself. :mod:`tuner.evaluation` stages the two.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import math
 import multiprocessing
 import os
 from collections.abc import Callable, Generator, Sequence
+from concurrent.futures import ThreadPoolExecutor, wait
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any, Protocol
 
@@ -215,7 +218,8 @@ POLL = 0.05
 class VariantRunner(Protocol):
     """Runs one gait on model variants, one verdict at a time (:func:`run_variants` drives it).
 
-    Two implementations: :class:`PoolRunner` (this process and forked workers: the CLI, tools) and
+    Three implementations: :class:`ThreadRunner` (threads of this process: the CLI, tools),
+    :class:`PoolRunner` (this process or forked workers) and
     :class:`tuner.sim.variant_runner.ChildProcessRunner` (a low-priority child: the web server).
     """
 
@@ -277,6 +281,75 @@ def _verdict(job: tuple[Gait, ModelVariant, float | None]) -> Verdict:
     return simulate(gait, variant, planned_torque_peak=planned_torque_peak).verdict
 
 
+def _worker_count(requested: int | None, jobs: int) -> int:
+    """Workers for ``jobs`` runs: ``requested`` (None: every core), never more than the runs."""
+    return min(requested or os.cpu_count() or 1, jobs)
+
+
+def _check_workers(name: str, value: int | None) -> None:
+    if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+        raise ParameterError(name, value, "an int >= 1, or None for every core")
+
+
+@dataclass
+class ThreadRunner:
+    """Runs the variants in threads of this process, every core by default (the fast path).
+
+    Why threads: ``mujoco.mj_step`` releases the interpreter lock and a run spends ~80 % of its time
+    in it, so two threads keep two cores busy without forking, pickling or loading models again, and
+    it is safe in a process that runs other threads (the web server's child, the optimiser). Each
+    thread runs :func:`~tuner.sim.run.simulate` itself, so the verdicts are those of a serial loop, bit
+    for bit. A cancelled or closed stream hands out no more runs; the runs in flight (at most one per
+    thread, ~0.2 s) finish in their threads and are dropped.
+    """
+
+    threads: int | None = None
+    """Threads; None for every core, 1 to run in the calling thread."""
+
+    def __post_init__(self) -> None:
+        _check_workers("threads", self.threads)
+
+    def start(self) -> None:
+        """Nothing to start: threads are made per call (~0.1 ms each)."""
+
+    def close(self) -> None:
+        """Nothing to release."""
+
+    def verdicts(
+        self,
+        gait: Gait,
+        variants: Sequence[ModelVariant],
+        planned_torque_peak: float | None,
+        cancelled: Cancelled,
+    ) -> Generator[Verdict, None, None]:
+        jobs = [(gait, v, planned_torque_peak) for v in variants]
+        n_threads = _worker_count(self.threads, len(jobs))
+        if n_threads <= 1 or not gait.buildable:
+            yield from _serial(jobs, cancelled)
+            return
+        pool = ThreadPoolExecutor(n_threads, thread_name_prefix="variant-run")
+        try:
+            pending = [pool.submit(_verdict, job) for job in jobs]
+            for future in pending:
+                while not cancelled():
+                    if wait((future,), POLL).done:
+                        break
+                else:
+                    return
+                yield future.result()
+        finally:
+            pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _serial(
+    jobs: list[tuple[Gait, ModelVariant, float | None]], cancelled: Cancelled
+) -> Generator[Verdict, None, None]:
+    for job in jobs:
+        if cancelled():
+            return
+        yield _verdict(job)
+
+
 @dataclass
 class PoolRunner:
     """Runs the variants here (one worker) or in forked worker processes, every core by default.
@@ -292,8 +365,7 @@ class PoolRunner:
     """Worker processes; None for every core, 1 for none (runs in this process)."""
 
     def __post_init__(self) -> None:
-        if self.workers is not None and (isinstance(self.workers, bool) or self.workers < 1):
-            raise ParameterError("workers", self.workers, "an int >= 1, or None for every core")
+        _check_workers("workers", self.workers)
 
     def start(self) -> None:
         """Nothing to start: workers are forked per call."""
@@ -309,12 +381,9 @@ class PoolRunner:
         cancelled: Cancelled,
     ) -> Generator[Verdict, None, None]:
         jobs = [(gait, v, planned_torque_peak) for v in variants]
-        n_workers = min(self.workers or os.cpu_count() or 1, len(jobs))
+        n_workers = _worker_count(self.workers, len(jobs))
         if n_workers <= 1 or not gait.buildable:
-            for job in jobs:
-                if cancelled():
-                    return
-                yield _verdict(job)
+            yield from _serial(jobs, cancelled)
             return
         for variant in variants:
             robot_for(variant)
@@ -343,8 +412,8 @@ def evaluate_robustness(
     nominal (``variants[0]``) first.
 
     ``nominal`` reuses an already simulated nominal run; ``on_nominal`` is called with it before the
-    perturbed runs start. ``workers`` (default: every core) forked processes run the rest
-    (:class:`PoolRunner`). With cancellation, progress and early stopping this is
+    perturbed runs start. ``workers`` (default: every core) threads run the rest
+    (:class:`ThreadRunner`). With cancellation, progress and early stopping this is
     :func:`tuner.evaluation.evaluate`'s robustness stage.
     """
     if variants is None:
@@ -352,7 +421,7 @@ def evaluate_robustness(
     variants = tuple(variants)
     if not variants:
         raise ParameterError("variants", variants, "at least one model variant (the nominal first)")
-    runner = PoolRunner(workers)
+    runner = ThreadRunner(workers)
     if nominal is not None and nominal.variant != variants[0]:
         raise ParameterError(
             "nominal", nominal.variant.name, f"a run of the first variant, {variants[0].name!r}"

@@ -88,6 +88,9 @@ IMU_NOISE_COUNTS = 1.0
 still robot only when the counts' standard deviation is below 2 (bus facts, MotionManager); counts."""
 IMU_NOISE_SEED = 0
 """Seed of the IMU noise: every run of a gait on a variant is the same run."""
+PHYSICS_STEP = 0.002
+"""Longest physics step of a simulated walk (:func:`physics_step` picks the longest that divides the
+control tick); s."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -276,7 +279,7 @@ def simulate(
     if not gait.buildable:
         return _unbuildable_result(gait, variant, robot)
     ts = float(gait.params.sample_time)
-    step = physics_step(ts, robot.model.opt.timestep)
+    step = physics_step(ts, PHYSICS_STEP)
     if step != robot.model.opt.timestep:
         robot = robot_for(variant, step)
     model, fcm = robot.model, robot.fcm

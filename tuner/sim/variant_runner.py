@@ -1,16 +1,17 @@
 """The perturbation set of a trial, simulated in one low-priority child process.
 
 Why a child process: the nominal trial must come back within half a second of a slider release,
-while the perturbation set (8 more simulations of the same walk, DESIGN.md §5) takes several seconds.
+while the perturbation set (17 more simulations of the same walk, DESIGN.md §5) takes a few seconds.
 In a thread of the server process the two would share one interpreter lock and one core; in a child
 process niced to the lowest priority the robustness runs only on CPU time nothing else wants.
 
 The child is a fresh ``python -m tuner.sim.variant_runner`` (not a fork: forking a process that runs
 a web server's threads can deadlock; not multiprocessing's spawn either, which re-imports the
 parent's ``__main__`` script). It is kept for the session so its imports and model compile are paid
-once. Variants are sent one at a time as pickled ``(gait, variant, planned torque peak)`` frames and
-answered with the verdict; when a newer trial supersedes the set, the child is killed at once —
-freeing the CPU for the new nominal trial — and a new one is started with the next set.
+once. A set is sent as one pickled ``(gait, variants, planned torque peak)`` frame; the child runs it
+on every core (:class:`~tuner.sim.robustness.ThreadRunner`) and answers each variant, in order, as
+its run ends. When a newer trial supersedes the set (or its reader stops early), the child is killed
+at once — freeing the CPU for the new nominal trial — and a new one is started with the next set.
 """
 
 from __future__ import annotations
@@ -94,27 +95,31 @@ class ChildProcessRunner:
         planned_torque_peak: float | None,
         cancelled: Cancelled,
     ) -> Generator[Verdict, None, None]:
-        for variant in variants:
-            if cancelled():
-                return
-            self.start()
-            proc = self._proc
-            assert proc is not None and proc.stdin is not None and proc.stdout is not None
-            try:
-                _write(proc.stdin, (gait, variant, planned_torque_peak))
+        if not variants or cancelled():
+            return
+        self.start()
+        proc = self._proc
+        assert proc is not None and proc.stdin is not None and proc.stdout is not None
+        answered = 0  # the set is finished when every variant is answered or the child reported an error
+        try:
+            _write(proc.stdin, (gait, tuple(variants), planned_torque_peak))
+            while answered < len(variants):
                 while not select.select([proc.stdout], [], [], POLL)[0]:
                     if cancelled():
-                        self._kill(proc)
                         return
                     if proc.poll() is not None:
                         break
                 status, value = _read(proc.stdout)
-            except (OSError, EOFError, pickle.UnpicklingError) as exc:
+                if status != "ok":
+                    answered = len(variants)  # the child stops a set at its first error
+                    raise RobustnessChildError(value)
+                answered += 1
+                yield value
+        except (OSError, EOFError, pickle.UnpicklingError) as exc:
+            raise RobustnessChildError(f"the robustness process died ({exc})") from exc
+        finally:
+            if answered < len(variants):  # cancelled, closed early or dead: its replies are unwanted
                 self._kill(proc)
-                raise RobustnessChildError(f"the robustness process died ({exc})") from exc
-            if status != "ok":
-                raise RobustnessChildError(value)
-            yield value
 
     def _kill(self, proc: subprocess.Popen[bytes]) -> None:
         """Kill a child whose work was superseded; the next run starts a fresh one (not now: the new
@@ -150,35 +155,46 @@ def _exit_when_orphaned(fd: int) -> None:
 
 
 def _child() -> None:
-    """The child: read (gait, variant, planned torque peak) frames, answer ("ok", verdict) or ("error", text).
+    """The child: read (gait, variants, planned torque peak) frames; answer each variant, in order, with
+    ("ok", verdict), or ("error", text) and no more for that set.
 
-    It ignores Ctrl-C (the terminal sends it to the whole process group) and exits when the parent
-    closes the pipe — or dies, which closes it too: at once, even in the middle of a simulation
-    (:func:`_exit_when_orphaned`), so a ``kill -9`` of the server leaves no child behind.
+    The runs go to a :class:`~tuner.sim.robustness.ThreadRunner` (one thread per core: ``mj_step``
+    releases the interpreter lock). It ignores Ctrl-C (the terminal sends it to the whole process
+    group) and exits when the parent closes the pipe — or dies, which closes it too: at once, even in
+    the middle of a simulation (:func:`_exit_when_orphaned`), so a ``kill -9`` of the server leaves no
+    child behind.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    os.nice(19)
+    os.nice(19)  # before any thread starts: on Linux each thread inherits its creator's nice value
     threading.Thread(target=_exit_when_orphaned, args=(0,), name="orphan-watch", daemon=True).start()
-    from tuner.sim import load_model, simulate
+    from tuner.sim import load_model
     from tuner.sim.model import ModelVariant
+    from tuner.sim.robustness import ThreadRunner
 
     stdin = sys.stdin.buffer
     stdout = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # anything printed in here goes to stderr, never into the reply pipe
     load_model(ModelVariant())
+    runner = ThreadRunner()
     while True:
         try:
-            gait, variant, planned_torque_peak = _read(stdin)
+            gait, variants, planned_torque_peak = _read(stdin)
         except EOFError:
             return
+        stream = runner.verdicts(gait, variants, planned_torque_peak, _never)
+        done = 0
         try:
-            reply: tuple[str, Verdict | str] = (
-                "ok",
-                simulate(gait, variant, planned_torque_peak=planned_torque_peak).verdict,
-            )
+            for verdict in stream:
+                _write(stdout, ("ok", verdict))
+                done += 1
         except Exception as exc:  # reported to the panel by the parent
-            reply = ("error", f"{variant.name}: {type(exc).__name__}: {exc}")
-        _write(stdout, reply)
+            _write(stdout, ("error", f"{variants[done].name}: {type(exc).__name__}: {exc}"))
+        finally:
+            stream.close()
+
+
+def _never() -> bool:
+    return False
 
 
 if __name__ == "__main__":

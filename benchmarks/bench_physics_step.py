@@ -1,0 +1,117 @@
+"""Does the physics step change verdicts? Gaits × the 18-run perturbation set at 1, 2 and 4 ms.
+
+Why: a 4 ms step (two physics steps per 8 ms control tick instead of four) halves the cost of every
+run (issue 9 "Speed", issue 11 item 4), but a verdict near the edge of stability is chaotic, so the
+question is not "is every verdict the same" but "does 4 ms flip more runs than the integration
+noise already does": the 1 ms runs are the reference for that noise (2 ms vs 1 ms is what the
+previous default step already disagreed with a finer integration).
+
+For each gait (a grid of stride × period around the default, the default and the thesis' best trial)
+and each variant of :func:`~tuner.sim.robustness.perturbation_set` it runs ``simulate`` at each step
+and prints, per gait, walked k of N at each step and the runs whose walked/fell differ from 2 ms; then
+over all runs: the walked/fell agreement and the distance differences (median and largest, of the
+runs that walked at both steps) of 4 ms and of 1 ms against 2 ms, and the CPU cost ratio.
+
+Run: ``PYTHONPATH=. nice -n 10 python benchmarks/bench_physics_step.py [--quick]`` (``--quick``: 4 gaits).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import resource
+import sys
+
+import numpy as np
+
+from tuner.gait import GaitParams, plan
+from tuner.sim import run
+from tuner.sim.robustness import PoolRunner, perturbation_set, run_variants
+
+STEPS = (0.002, 0.004, 0.001, "chaos")
+"""Physics steps compared (s), the reference (the previous default) first; "chaos" is the reference
+step on every variant with its torso CoM 0.1 mm further forward (1 % of the profile's ±10 mm range):
+how many verdicts a change far below any model uncertainty flips (the verdict's own noise)."""
+CHAOS_SHIFT = 1e-4
+"""Torso CoM shift of the "chaos" runs; m."""
+GRID = [
+    {"stride_length": stride, "step_period": period}
+    for stride in (0.07, 0.09, 0.11, 0.13)
+    for period in (0.6, 0.75, 0.9)
+]
+"""Gaits around the default (0.09 m × 0.9 s), towards faster walks, where verdicts start to fail."""
+
+
+def _cpu() -> float:
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
+def _runs(params: GaitParams, step: float | str) -> tuple[list[tuple[bool, bool, float]], float]:
+    """((walked, fell, distance) per variant of the set, CPU seconds) with the physics step ``step``."""
+    variants = perturbation_set()
+    if step == "chaos":
+        step = STEPS[0]
+        variants = tuple(
+            dataclasses.replace(
+                v, torso_com_offset=(v.torso_com_offset[0] + CHAOS_SHIFT, *v.torso_com_offset[1:])
+            )
+            for v in variants
+        )
+    assert isinstance(step, float)
+    run.PHYSICS_STEP = step  # read by simulate() at call time; the forked workers inherit it
+    gait = plan(params)
+    start = _cpu()
+    verdicts = run_variants(PoolRunner(), gait, variants)
+    assert verdicts is not None
+    return [(v.walked, v.fell, v.distance) for v in verdicts], _cpu() - start
+
+
+def _label(step: float | str) -> str:
+    return f"2 ms, CoM +{1e3 * CHAOS_SHIFT:g} mm" if step == "chaos" else f"{1000 * step:g} ms"
+
+
+def main() -> None:
+    gaits = [("default", GaitParams()), ("thesis best", GaitParams.thesis_best_trial())]
+    gaits += [(f"{g['stride_length']:.2f} m × {g['step_period']:.2f} s", GaitParams(**g)) for g in GRID]
+    gaits = [(name, dataclasses.replace(p)) for name, p in gaits]
+    if "--quick" in sys.argv[1:]:
+        gaits = gaits[:4]
+    outcomes: dict[float, list[tuple[bool, bool, float]]] = {s: [] for s in STEPS}
+    cpu = dict.fromkeys(STEPS, 0.0)
+    for name, params in gaits:
+        line = [f"{name:>16}:"]
+        per_step = {}
+        for step in STEPS:
+            runs, seconds = _runs(params, step)
+            per_step[step] = runs
+            outcomes[step] += runs
+            cpu[step] += seconds
+        ref = per_step[STEPS[0]]
+        for step in STEPS:
+            runs = per_step[step]
+            flips = sum(a[:2] != b[:2] for a, b in zip(ref, runs, strict=True))
+            walked = sum(r[0] for r in runs)
+            line.append(
+                f"{_label(step)} walked {walked:2d}/{len(runs)}" + (f" ({flips} differ)" if flips else "")
+            )
+        print("  ".join(line), flush=True)
+    ref = outcomes[STEPS[0]]
+    n = len(ref)
+    print(f"over {len(gaits)} gaits × {n // len(gaits)} variants = {n} runs, against {1000 * STEPS[0]:g} ms:")
+    for step in STEPS[1:]:
+        runs = outcomes[step]
+        walked_same = sum(a[0] == b[0] for a, b in zip(ref, runs, strict=True))
+        fell_same = sum(a[1] == b[1] for a, b in zip(ref, runs, strict=True))
+        both = [(a[2], b[2]) for a, b in zip(ref, runs, strict=True) if a[0] and b[0]]
+        diff = np.abs(np.array([b - a for a, b in both])) if both else np.zeros(1)
+        rel = diff / np.maximum(np.abs(np.array([a for a, _ in both])), 1e-9) if both else np.zeros(1)
+        print(
+            f"  {_label(step)}: walked same on {walked_same}/{n}, fell same on {fell_same}/{n}; "
+            f"distance of the {len(both)} runs walked at both: median |Δ| {1000 * np.median(diff):.1f} mm "
+            f"({100 * np.median(rel):.1f} %), largest {1000 * diff.max():.1f} mm ({100 * rel.max():.1f} %); "
+            f"CPU {cpu[STEPS[0]] / cpu[step]:.2f}× of {1000 * STEPS[0]:g} ms"
+        )
+
+
+if __name__ == "__main__":
+    main()
