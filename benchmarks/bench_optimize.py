@@ -14,14 +14,16 @@ ways are measured in one run on the same walking candidates:
   many study worker processes as there are cores, which is how ``optimize --workers N`` runs.
 
 It prints the rate of each, their ratio (target ≥ 3×), where one evaluation's time goes, and
-whether the verdicts of both ways are identical. ``--dt4`` also replays the candidates with a 4 ms
-physics step (two steps per 8 ms tick instead of four) and reports whether every verdict's
-walked/fell stays the same. The machine is shared: wall times, with the load average printed.
+whether the verdicts of both ways are identical. The old way runs as the tool ran: on the physics step
+of its day (:data:`OLD_PHYSICS_STEP`, 2 ms) through a forked pool; when ``simulate``'s step
+(:data:`tuner.sim.run.PHYSICS_STEP`) differs, the verdicts of the two ways are not compared bit for
+bit (``benchmarks/bench_physics_step.py`` compares the steps' verdicts over gaits × the set). The
+machine is shared: wall times, with the load average printed.
 
 ``--mix N`` also compares both ways on N seeded candidates of ``docs/space.toml`` (what a search
 meets: most fail at the plan checks or in the first runs).
 
-Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--dt4] [--mix 8]``
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--mix 8]``
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import resource
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +47,7 @@ from tuner.optimize import CandidateJudge, SearchSpace
 from tuner.sim import run
 from tuner.sim.robustness import PoolRunner, perturbation_set
 
-CANDIDATES = (
+CANDIDATES: tuple[dict[str, Any], ...] = (
     {},
     {"stride_length": 0.11, "step_period": 0.85},
     {"stride_length": 0.12, "step_period": 0.9},
@@ -54,12 +57,24 @@ CANDIDATES = (
 set), the last walks the nominal run and fails the first perturbed one (each way stops as it did)."""
 
 
+OLD_PHYSICS_STEP = 0.002
+"""The physics step the old search tool's runs had (the model's 2 ms, before issue 11 item 4); s."""
+
 Verdicts = dict[str, str]
 """The runs a way judged: variant name -> the verdict as JSON (compared between the ways)."""
 
 
 def old_score(params: GaitParams) -> Verdicts:
-    """The old search's ``score()`` (tools/search_default_gait.py before optimize replaced it)."""
+    """The old search's ``score()`` (tools/search_default_gait.py before optimize replaced it), on the
+    physics of its day (:data:`OLD_PHYSICS_STEP`) with its forked pool."""
+    step, run.PHYSICS_STEP = run.PHYSICS_STEP, OLD_PHYSICS_STEP  # forked workers inherit it
+    try:
+        return _old_score(params)
+    finally:
+        run.PHYSICS_STEP = step
+
+
+def _old_score(params: GaitParams) -> Verdicts:
     variants = perturbation_set()
     screen = (variants[0], variants[1], variants[-1])
     gait = plan(params)
@@ -68,11 +83,13 @@ def old_score(params: GaitParams) -> Verdicts:
     speeds = np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
     if speeds.max() > 0.9 * NO_LOAD_SPEED:
         return {}
-    screened = Evaluator(perturbation_set=lambda _base: screen).evaluate(gait, robust=True)
+    screened = Evaluator(perturbation_set=lambda _base: screen, runner=PoolRunner()).evaluate(
+        gait, robust=True
+    )
     assert screened.robustness is not None and screened.verdict is not None
     report = screened.robustness
     if report.walked == len(screen):
-        report = Evaluator().robustness(gait, screened.verdict)
+        report = Evaluator(runner=PoolRunner()).robustness(gait, screened.verdict)
     return {
         var.name: json.dumps(ver.to_dict(), sort_keys=True)
         for var, ver in zip(report.variants, report.verdicts, strict=True)
@@ -96,12 +113,10 @@ def mix(n: int) -> list[GaitParams]:
     """``n`` seeded candidates drawn uniformly from docs/space.toml: what a search evaluates."""
     space = SearchSpace.load(Path(__file__).resolve().parents[1] / "docs" / "space.toml")
     rng = np.random.default_rng(0)
-    return [
-        dataclasses.replace(
-            GaitParams(), **{name: float(rng.uniform(lo, hi)) for name, lo, hi in space.ranges}
-        )
-        for _ in range(n)
+    draws: list[dict[str, Any]] = [
+        {name: float(rng.uniform(lo, hi)) for name, lo, hi in space.ranges} for _ in range(n)
     ]
+    return [dataclasses.replace(GaitParams(), **d) for d in draws]
 
 
 def _cpu() -> float:
@@ -143,49 +158,20 @@ def breakdown(params: GaitParams) -> str:
     )
 
 
-def dt4_check(jobs: list[GaitParams]) -> None:
-    """Every candidate's walked/fell on each run of the whole set at the 2 ms and at a 4 ms step."""
-    loaded = run.robot_for
-
-    def coarse(variant):
-        robot = loaded(variant)
-        model = robot.model.__copy__()
-        model.opt.timestep = 0.004
-        return dataclasses.replace(robot, model=model)
-
-    evaluator = Evaluator(runner=PoolRunner(1))
-    same, seconds = 0, [0.0, 0.0]
-    for params in jobs:
-        walked = []
-        for k, robot_for in enumerate((loaded, coarse)):
-            run.robot_for = robot_for  # simulate() looks robot_for up at call time
-            try:
-                start = time.perf_counter()
-                report = evaluator.evaluate(params, robust=True).robustness
-                seconds[k] += time.perf_counter() - start
-            finally:
-                run.robot_for = loaded
-            assert report is not None
-            walked.append([v.walked for v in report.verdicts])
-        same += walked[0] == walked[1]
-        print(
-            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: 2 ms walked {sum(walked[0])}/9, "
-            f"4 ms walked {sum(walked[1])}/9, {'same' if walked[0] == walked[1] else 'DIFFERENT'} runs"
-        )
-    print(
-        f"4 ms step: every run's verdict the same on {same} of {len(jobs)} gaits; "
-        f"{seconds[0] / seconds[1]:.2f}× faster"
-    )
-
-
 def _compare(jobs: list[GaitParams], old: list[Verdicts], new: list[Verdicts]) -> None:
-    """Per candidate: how many runs each way judged, and whether the runs both made agree bit for bit."""
+    """Per candidate: how many runs each way judged, and whether the runs both made agree bit for bit
+    (on the same physics step) or in walked/fell (on another step)."""
+    same_step = run.PHYSICS_STEP == OLD_PHYSICS_STEP
     for params, a, b in zip(jobs, old, new, strict=True):
         both = sorted(a.keys() & b.keys())
-        same = all(a[k] == b[k] for k in both)
+        if same_step:
+            agree = "bit-identical" if all(a[k] == b[k] for k in both) else "DIFFERENT"
+        else:
+            outcome = [[(json.loads(v[k])["walked"], json.loads(v[k])["fell"]) for k in both] for v in (a, b)]
+            agree = f"the same walked/fell on {sum(x == y for x, y in zip(*outcome, strict=True))}"
         print(
             f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: old judged {len(a)} runs, new "
-            f"{len(b)}; the {len(both)} both ran are {'bit-identical' if same else 'DIFFERENT'}"
+            f"{len(b)}; of the {len(both)} both ran: {agree}"
         )
 
 
@@ -215,8 +201,6 @@ def main() -> None:
         _line(f"optimiser, {cores} worker processes", new_rate, new_cpu)
         print(f"ratio {new_rate / old_rate:.2f}× wall, {old_cpu / new_cpu:.2f}× CPU per evaluation")
         _compare(searched, old_verdicts, new_verdicts)
-    if "--dt4" in sys.argv[1:]:
-        dt4_check(jobs)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,8 @@ For each gait (a grid of stride × period around the default, the default and th
 and each variant of :func:`~tuner.sim.robustness.perturbation_set` it runs ``simulate`` at each step
 and prints, per gait, walked k of N at each step and the runs whose walked/fell differ from 2 ms; then
 over all runs: the walked/fell agreement and the distance differences (median and largest, of the
-runs that walked at both steps) of 4 ms and of 1 ms against 2 ms, and the CPU cost ratio.
+runs that walked at both steps) and of the largest sideways deviation from the planned path (what the
+corridor rule judges; of the runs upright at both) of each against 2 ms, and the CPU cost ratio.
 
 Run: ``PYTHONPATH=. nice -n 10 python benchmarks/bench_physics_step.py [--quick]`` (``--quick``: 4 gaits).
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import resource
 import sys
+from typing import Any
 
 import numpy as np
 
@@ -33,7 +35,7 @@ step on every variant with its torso CoM 0.1 mm further forward (1 % of the prof
 how many verdicts a change far below any model uncertainty flips (the verdict's own noise)."""
 CHAOS_SHIFT = 1e-4
 """Torso CoM shift of the "chaos" runs; m."""
-GRID = [
+GRID: list[dict[str, Any]] = [
     {"stride_length": stride, "step_period": period}
     for stride in (0.07, 0.09, 0.11, 0.13)
     for period in (0.6, 0.75, 0.9)
@@ -46,8 +48,8 @@ def _cpu() -> float:
     return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
 
 
-def _runs(params: GaitParams, step: float | str) -> tuple[list[tuple[bool, bool, float]], float]:
-    """((walked, fell, distance) per variant of the set, CPU seconds) with the physics step ``step``."""
+def _runs(params: GaitParams, step: float | str) -> tuple[list[tuple[bool, bool, float, float]], float]:
+    """((walked, fell, distance, corridor deviation) per variant of the set, CPU seconds) at ``step``."""
     variants = perturbation_set()
     if step == "chaos":
         step = STEPS[0]
@@ -63,7 +65,7 @@ def _runs(params: GaitParams, step: float | str) -> tuple[list[tuple[bool, bool,
     start = _cpu()
     verdicts = run_variants(PoolRunner(), gait, variants)
     assert verdicts is not None
-    return [(v.walked, v.fell, v.distance) for v in verdicts], _cpu() - start
+    return [(v.walked, v.fell, v.distance, v.corridor_deviation_max) for v in verdicts], _cpu() - start
 
 
 def _label(step: float | str) -> str:
@@ -76,8 +78,8 @@ def main() -> None:
     gaits = [(name, dataclasses.replace(p)) for name, p in gaits]
     if "--quick" in sys.argv[1:]:
         gaits = gaits[:4]
-    outcomes: dict[float, list[tuple[bool, bool, float]]] = {s: [] for s in STEPS}
-    cpu = dict.fromkeys(STEPS, 0.0)
+    outcomes: dict[float | str, list[tuple[bool, bool, float, float]]] = {s: [] for s in STEPS}
+    cpu: dict[float | str, float] = dict.fromkeys(STEPS, 0.0)
     for name, params in gaits:
         line = [f"{name:>16}:"]
         per_step = {}
@@ -102,14 +104,21 @@ def main() -> None:
         runs = outcomes[step]
         walked_same = sum(a[0] == b[0] for a, b in zip(ref, runs, strict=True))
         fell_same = sum(a[1] == b[1] for a, b in zip(ref, runs, strict=True))
-        both = [(a[2], b[2]) for a, b in zip(ref, runs, strict=True) if a[0] and b[0]]
-        diff = np.abs(np.array([b - a for a, b in both])) if both else np.zeros(1)
-        rel = diff / np.maximum(np.abs(np.array([a for a, _ in both])), 1e-9) if both else np.zeros(1)
+        both = [(a, b) for a, b in zip(ref, runs, strict=True) if a[0] and b[0]]
+        distance = np.array([(a[2], b[2]) for a, b in both]).reshape(-1, 2)
+        diff = np.abs(distance[:, 1] - distance[:, 0])
+        rel = diff / np.maximum(np.abs(distance[:, 0]), 1e-9)
+        upright = np.array([(a[3], b[3]) for a, b in zip(ref, runs, strict=True) if not (a[1] or b[1])])
+        sideways = upright[:, 1] - upright[:, 0]
         print(
             f"  {_label(step)}: walked same on {walked_same}/{n}, fell same on {fell_same}/{n}; "
             f"distance of the {len(both)} runs walked at both: median |Δ| {1000 * np.median(diff):.1f} mm "
-            f"({100 * np.median(rel):.1f} %), largest {1000 * diff.max():.1f} mm ({100 * rel.max():.1f} %); "
-            f"CPU {cpu[STEPS[0]] / cpu[step]:.2f}× of {1000 * STEPS[0]:g} ms"
+            f"({100 * np.median(rel):.2f} %), largest {1000 * diff.max():.1f} mm ({100 * rel.max():.1f} %); "
+            f"corridor deviation of the {len(upright)} runs upright at both: "
+            f"Δ mean {1000 * sideways.mean():+.1f} mm, "
+            f"median |Δ| {1000 * np.median(np.abs(sideways)):.1f} mm, "
+            f"largest {1000 * np.abs(sideways).max():.1f} mm; "
+            f"CPU {cpu[STEPS[0]] / cpu[step]:.2f}× of {_label(STEPS[0])}"
         )
 
 

@@ -6,6 +6,7 @@ import dataclasses
 import json
 import math
 
+import mujoco
 import numpy as np
 import pytest
 import sim_gaits
@@ -229,3 +230,32 @@ def test_what_is_not_a_gait_is_refused_not_judged(name) -> None:
     """Issue 14: these were judged WALKED (rc 0) or raised deep in numpy."""
     with pytest.raises(NotAGaitError, match=r"^not a gait: "):
         simulate(_not_gaits()[name])
+
+
+def test_an_open_loop_run_skips_the_sensors_and_is_the_same_run(monkeypatch) -> None:
+    """Without feedback nothing reads the IMU, so the run steps a sensorless copy of the model (the
+    accelerometer costs ~4 % of a step); every measurement must be what the full model gives, bit for
+    bit: a push and a draw of the set, on a walk with foot contacts changing."""
+    from tuner.gait import GaitParams, plan
+    from tuner.sim import run
+    from tuner.sim.robustness import perturbation_set
+
+    gait = plan(dataclasses.replace(GaitParams(), num_steps=2))
+    variants = perturbation_set()[1], perturbation_set()[5]
+    assert not run.controller_for(gait, variants[0]).feedback
+    sensorless = [simulate(gait, v) for v in variants]
+    assert run.robot_for(variants[0]).open_loop_model.opt.disableflags & int(
+        mujoco.mjtDisableBit.mjDSBL_SENSOR
+    )
+    loaded = run.robot_for
+
+    def with_sensors(variant, timestep=None):
+        robot = loaded(variant, timestep)
+        return dataclasses.replace(robot, open_loop_model=robot.model)
+
+    monkeypatch.setattr(run, "robot_for", with_sensors)
+    for variant, fast in zip(variants, sensorless, strict=True):
+        full = simulate(gait, variant)
+        assert fast.verdict == full.verdict
+        for name in ARRAYS:
+            np.testing.assert_array_equal(getattr(fast, name), getattr(full, name), err_msg=name)

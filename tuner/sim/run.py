@@ -163,6 +163,9 @@ class LoadedRobot:
 
     model: mujoco.MjModel
     """The compiled model with the variant applied (shared read-only; each run makes its MjData)."""
+    open_loop_model: mujoco.MjModel
+    """``model`` with its sensors disabled, for runs without feedback: nothing reads the IMU there,
+    and the accelerometer alone costs ~4 % of a physics step (callgrind); the run is the same."""
     inverse_model: mujoco.MjModel
     """``model`` with constraints and sensors disabled, for the planned motion's inverse dynamics."""
     fcm: contact.FootContactModel
@@ -201,6 +204,8 @@ def robot_for(variant: ModelVariant, timestep: float | None = None) -> LoadedRob
     if names != BODY_NAMES:
         raise contact.ContactModelError(f"model bodies {names} differ from tuner.sim.model.BODY_NAMES")
     fcm = contact.foot_contact_model(model)
+    open_loop_model = copy.copy(model)
+    open_loop_model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_SENSOR
     inverse_model = copy.copy(model)
     # No contacts (the feet's wrench is solved for separately) and no sensors (unused; they cost time).
     inverse_model.opt.disableflags |= (
@@ -208,6 +213,7 @@ def robot_for(variant: ModelVariant, timestep: float | None = None) -> LoadedRob
     )
     return LoadedRobot(
         model=model,
+        open_loop_model=open_loop_model,
         inverse_model=inverse_model,
         fcm=fcm,
         qpos_adr=joint_qpos_adr(model),
@@ -282,7 +288,6 @@ def simulate(
     step = physics_step(ts, PHYSICS_STEP)
     if step != robot.model.opt.timestep:
         robot = robot_for(variant, step)
-    model, fcm = robot.model, robot.fcm
     t_gait = np.asarray(gait.t, dtype=float)
     nstep = round(ts / step)
     n_gait = len(t_gait)
@@ -292,6 +297,7 @@ def simulate(
     # Without feedback the goals are known before the run: one vectorised quantise-and-delay.
     commands = servo_commands(controller.goals, k_max, variant.delay_ticks)
     closed_loop = controller.feedback
+    model, fcm = (robot.model if closed_loop else robot.open_loop_model), robot.fcm
     if closed_loop:
         imu = _ImuSensor(model, variant.delay_ticks)
 
