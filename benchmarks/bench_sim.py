@@ -100,10 +100,10 @@ def _servo_vs_bare(gait, robot) -> tuple[float, float, float]:
     n = len(gait.q) + round(run.HOLD_TIME / gait.params.sample_time)
     commands = run.servo_commands(gait.q, n, ModelVariant().delay_ticks)
     raw = np.asarray(gait.q)[np.minimum(np.arange(n), len(gait.q) - 1)]
-    bare = copy.copy(robot.model)
+    bare = copy.copy(robot.open_loop_model)
     bare.dof_frictionloss[:] = 0.0
-    simulated = _replay(gait, robot.model, robot, commands)
-    servo = _best(lambda: _replay(gait, robot.model, robot, commands))
+    simulated = _replay(gait, robot.open_loop_model, robot, commands)
+    servo = _best(lambda: _replay(gait, robot.open_loop_model, robot, commands))
     plain = _best(lambda: _replay(gait, bare, robot, raw))
     return simulated, servo, plain
 
@@ -112,6 +112,9 @@ def main() -> None:
     overrides = json.loads(sys.argv[1]) if len(sys.argv) > 1 else {}
     gait = plan(GaitParams.from_dict(overrides))
     robot = run.robot_for(ModelVariant())
+    step = run.physics_step(gait.params.sample_time, run.PHYSICS_STEP)
+    if step != robot.model.opt.timestep:  # what simulate() steps
+        robot = run.robot_for(ModelVariant(), step)
     result = run.simulate(gait)  # warm up (model load, caches)
     simulated = run.SETTLE_TIME + (result.t[-1] - result.t[0]) + gait.params.sample_time
     print(

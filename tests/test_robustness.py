@@ -110,25 +110,39 @@ def test_threaded_and_forked_runs_equal_serial_runs_bit_for_bit() -> None:
 
 
 def test_a_cancelled_thread_runner_starts_no_more_runs(monkeypatch) -> None:
-    """Cancelled after its first verdict, the runner returns at once: the queued runs never start
-    (the ones in flight, one per thread, finish unseen)."""
+    """Cancelled after its first verdict, the runner returns at once, without waiting for the runs in
+    flight (one per thread), and the queued runs never start."""
+    import threading
+
     from tuner.sim import robustness
 
     started: list[str] = []
+    finished: list[str] = []
+    release = threading.Event()
 
-    def counted(gait, variant, planned_torque_peak=None):
+    def held(gait, variant, planned_torque_peak=None):
         started.append(variant.name)
-        return simulate(gait, variant, planned_torque_peak=planned_torque_peak)
+        if variant != variants[0]:  # every other run waits until the test has its answer
+            release.wait(30)
+        verdict = simulate(gait, variant, planned_torque_peak=planned_torque_peak)
+        finished.append(variant.name)
+        return verdict
 
-    monkeypatch.setattr(robustness, "simulate", counted)
-    gait = sim_gaits.standing(0.5)
+    monkeypatch.setattr(robustness, "simulate", held)
+    gait = sim_gaits.standing(0.3)
     variants = perturbation_set()[1:]
     seen: list[int] = []
     verdicts = run_variants(
         ThreadRunner(2), gait, variants, cancelled=lambda: bool(seen), on_progress=lambda k, n: seen.append(k)
     )
     assert verdicts is None and seen == [1]
-    assert len(started) <= 3 < len(variants)  # the first, and at most one more per thread
+    assert finished == [variants[0].name]  # returned with the other thread's run still in flight
+    release.set()
+    deadline = time.monotonic() + 60
+    while len(finished) < len(started) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    time.sleep(0.2)
+    assert len(finished) == len(started) <= 3 < len(variants), "the queue was dropped"
     with pytest.raises(ParameterError):
         ThreadRunner(0)
 
