@@ -219,7 +219,9 @@ def evaluate(
     ``robust`` also runs the perturbation set in ``workers`` threads (every core by default,
     :class:`~tuner.sim.robustness.ThreadRunner`).
     """
-    evaluator = Evaluator(variant=ModelVariant() if variant is None else variant, runner=ThreadRunner(workers))
+    evaluator = Evaluator(
+        variant=ModelVariant() if variant is None else variant, runner=ThreadRunner(workers)
+    )
     return evaluator.evaluate(
         candidate,
         robust=robust,
