@@ -111,10 +111,7 @@ def _servo_vs_bare(gait, robot) -> tuple[float, float, float]:
 def main() -> None:
     overrides = json.loads(sys.argv[1]) if len(sys.argv) > 1 else {}
     gait = plan(GaitParams.from_dict(overrides))
-    robot = run.robot_for(ModelVariant())
-    step = run.physics_step(gait.params.sample_time, run.PHYSICS_STEP)
-    if step != robot.model.opt.timestep:  # what simulate() steps
-        robot = run.robot_for(ModelVariant(), step)
+    robot = run.stepped_robot(ModelVariant(), gait.params.sample_time)  # what simulate() steps
     result = run.simulate(gait)  # warm up (model load, caches)
     simulated = run.SETTLE_TIME + (result.t[-1] - result.t[0]) + gait.params.sample_time
     print(

@@ -27,7 +27,7 @@ from tuner.errors import ParameterError
 from tuner.profile import LATERAL_IDS, SAGITTAL_IDS, RobotProfile
 from tuner.sim.metrics import Verdict
 from tuner.sim.model import ModelVariant, Push
-from tuner.sim.run import SimResult, robot_for, simulate
+from tuner.sim.run import SimResult, simulate, stepped_robot
 
 if TYPE_CHECKING:
     from tuner.gait import Gait
@@ -386,7 +386,7 @@ class PoolRunner:
             yield from _serial(jobs, cancelled)
             return
         for variant in variants:
-            robot_for(variant)
+            stepped_robot(variant, float(gait.params.sample_time))
         pool = multiprocessing.get_context("fork").Pool(n_workers)
         try:
             pending = [pool.apply_async(_verdict, (job,)) for job in jobs]

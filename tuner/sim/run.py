@@ -4,7 +4,7 @@ The robot is placed on the floor in the gait's first pose (soles flat, torso tur
 forward kinematics so the soles touch z = 0, the ankles where the plan put them) and settles for
 :data:`SETTLE_TIME` holding that pose. Then, every control tick (the gait's sample time, 8 ms as on
 the CM-730): read the measurements, write the tick's joint targets to the position servos, and step
-the physics ``nstep`` times (the model's 2 ms step, or the longest shorter one that divides the
+the physics ``nstep`` times (:data:`PHYSICS_STEP`, 4 ms, or the longest shorter step that divides the
 sample time, :func:`physics_step`: the targets are a zero-order hold, DESIGN.md §5), so the simulated
 time is the planned time for every sample time. A gait :func:`~tuner.sim.metrics.check_gait` refuses
 is not simulated. After the
@@ -18,7 +18,7 @@ ZMP, the verdict) is computed afterwards over all ticks at once, so the measurem
 tenth of the physics and the planned motion's inverse dynamics as much again
 (``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM, contacts,
 torques) are those MuJoCo computed at the last physics step of the tick, i.e. one physics step
-(2 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
+(4 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
 """
 
 from __future__ import annotations
@@ -88,9 +88,13 @@ IMU_NOISE_COUNTS = 1.0
 still robot only when the counts' standard deviation is below 2 (bus facts, MotionManager); counts."""
 IMU_NOISE_SEED = 0
 """Seed of the IMU noise: every run of a gait on a variant is the same run."""
-PHYSICS_STEP = 0.002
+PHYSICS_STEP = 0.004
 """Longest physics step of a simulated walk (:func:`physics_step` picks the longest that divides the
-control tick); s."""
+control tick: two per 8 ms tick); s. Why not the model's 2 ms: it halves the physics of every run
+(the perturbation set in ≤ 2 s, issue 9), and over 14 gaits × the 18-run set (252 runs,
+``benchmarks/bench_physics_step.py``) it changed no fall and 3 walked verdicts, all at the corridor
+threshold, against 1 for a 0.1 mm torso-CoM shift at 2 ms and 0 for 1 ms; distances moved 0.19 %
+(median). The model card ("Speed") has the table."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -224,6 +228,14 @@ def robot_for(variant: ModelVariant, timestep: float | None = None) -> LoadedRob
     )
 
 
+def stepped_robot(variant: ModelVariant, sample_time: float) -> LoadedRobot:
+    """The loaded model :func:`simulate` steps for ``variant`` at the control tick ``sample_time`` (s):
+    its physics step :func:`physics_step` of :data:`PHYSICS_STEP` (cached like :func:`robot_for`)."""
+    robot = robot_for(variant)
+    step = physics_step(sample_time, PHYSICS_STEP)
+    return robot if step == robot.model.opt.timestep else robot_for(variant, step)
+
+
 def _initial_qpos(robot: LoadedRobot, gait: Gait) -> np.ndarray:
     """qpos of the first pose with both soles flat on z = 0 and the ankles' midpoint where planned."""
     qpos = standing_qpos(robot.model, gait.q[0])
@@ -285,9 +297,8 @@ def simulate(
     if not gait.buildable:
         return _unbuildable_result(gait, variant, robot)
     ts = float(gait.params.sample_time)
-    step = physics_step(ts, PHYSICS_STEP)
-    if step != robot.model.opt.timestep:
-        robot = robot_for(variant, step)
+    robot = stepped_robot(variant, ts)
+    step = robot.model.opt.timestep
     t_gait = np.asarray(gait.t, dtype=float)
     nstep = round(ts / step)
     n_gait = len(t_gait)
