@@ -10,7 +10,8 @@ each runner: threads, a forked pool, the web server's low-priority child process
 the MX-28 servo model (issue 9) as a ratio to a bare position servo.
 The machine is shared: the one-core figures use this process's CPU time
 (``time.process_time``), so other processes distort the ratio less; the two-core figure is wall time
-(printed with the load average). Each is the best of a few repeats, except the budget line (median).
+(printed with the load average, and with the CPU seconds of all processes involved, halved: the wall
+time on two free cores). Each is the best of a few repeats, except the budget line (median).
 Run: ``PYTHONPATH=. python benchmarks/bench_sim.py ['{"stride_length": 0.09, ...}']`` (an optional
 JSON dict of GaitParams overrides; a gait that falls early makes short, flattering runs).
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import resource
 import sys
 import time
 
@@ -46,6 +48,19 @@ def _best(fn, clock=time.process_time) -> float:
         fn()
         times.append(clock() - start)
     return min(times)
+
+
+def _cpu(child: ChildProcessRunner) -> float:
+    """CPU seconds of this process (all threads), of its waited-for children (pool workers) and of the
+    live robustness child: what the set costs, whichever runner ran it."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    total = own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+    proc = child._proc
+    if proc is not None and proc.poll() is None:
+        with open(f"/proc/{proc.pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def _median_with_physics(fn) -> tuple[float, float]:
@@ -158,17 +173,22 @@ def main() -> None:
     child = ChildProcessRunner()
     child.start()
     run_variants(child, gait, rest[:1], planned_torque_peak=peak)  # imports and model compile
-    print(f"  the {len(rest)} other runs with the nominal already simulated (the UI's case), wall:")
+    print(f"  the {len(rest)} other runs with the nominal already simulated (the UI's case):")
     for name, runner in (
         ("threads (ThreadRunner, the default)", ThreadRunner()),
         ("forked pool (PoolRunner)", PoolRunner()),
         ("the UI's child process, nice 19, threads", child),
     ):
-        wall = _best(
-            lambda runner=runner: run_variants(runner, gait, rest, planned_torque_peak=peak),
-            clock=time.perf_counter,
+        timings = []
+        for _ in range(REPEATS):
+            start, cpu = time.perf_counter(), _cpu(child)
+            run_variants(runner, gait, rest, planned_torque_peak=peak)
+            timings.append((time.perf_counter() - start, _cpu(child) - cpu))
+        wall, cpu = min(timings)
+        print(
+            f"    {name:<42} {wall:.2f} s wall (target <= 2 s), {cpu:.2f} s CPU: {cpu / 2:.2f} s on two "
+            f"free cores; load average {os.getloadavg()[0]:.1f}"
         )
-        print(f"    {name:<42} {wall:.2f} s (target <= 2 s); load average {os.getloadavg()[0]:.1f}")
     child.close()
 
 
