@@ -7,10 +7,10 @@ ways are measured in one run on the same walking candidates:
 * **old** — ``tools/search_default_gait.py``'s ``score()`` as it was before ``optimize`` replaced it
   (git history): plan, the joint-speed check, a 3-variant screen (nominal + two corners) through an
   ``Evaluator`` with the default forked :class:`~tuner.sim.robustness.PoolRunner` (every core), then
-  the 8 perturbed runs again through a second ``Evaluator`` — 11 runs per walking candidate, one
+  the 17 perturbed runs again through a second ``Evaluator`` — 20 runs per walking candidate, one
   candidate at a time;
 * **new** — :class:`tuner.optimize.CandidateJudge` (the optimiser's evaluation: the planned inverse
-  dynamics once, 9 runs serially in the process, hardest first, stopping at the first failure) in as
+  dynamics once, 18 runs serially in the process, hardest first, stopping at the first failure) in as
   many study worker processes as there are cores, which is how ``optimize --workers N`` runs.
 
 It prints the rate of each, their ratio (target ≥ 3×), where one evaluation's time goes, and
@@ -23,7 +23,11 @@ machine is shared: wall times, with the load average printed.
 ``--mix N`` also compares both ways on N seeded candidates of ``docs/space.toml`` (what a search
 meets: most fail at the plan checks or in the first runs).
 
-Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--mix 8]``
+By default both ways judge every run of the set whatever the verdicts — the cost of a candidate that
+walks them all, which no candidate on the 18-run set does yet (:data:`FULL_SET`); ``--early`` keeps
+each way's early stops (the old screen, the optimiser's first failure).
+
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--early] [--mix 8]``
 """
 
 from __future__ import annotations
@@ -57,6 +61,10 @@ CANDIDATES: tuple[dict[str, Any], ...] = (
 set), the last walks the nominal run and fails the first perturbed one (each way stops as it did)."""
 
 
+FULL_SET = True
+"""Both ways judge every run of the set, as for a candidate that walks them all (the case the ≥ 3×
+target is about; no candidate on the 18-run set walks every run yet); ``--early`` keeps each way's
+own early stops (the screen; the first failure)."""
 OLD_PHYSICS_STEP = 0.002
 """The physics step the old search tool's runs had (the model's 2 ms, before issue 11 item 4); s."""
 
@@ -69,12 +77,12 @@ def old_score(params: GaitParams) -> Verdicts:
     physics of its day (:data:`OLD_PHYSICS_STEP`) with its forked pool."""
     step, run.PHYSICS_STEP = run.PHYSICS_STEP, OLD_PHYSICS_STEP  # forked workers inherit it
     try:
-        return _old_score(params)
+        return _old_score(params, FULL_SET)
     finally:
         run.PHYSICS_STEP = step
 
 
-def _old_score(params: GaitParams) -> Verdicts:
+def _old_score(params: GaitParams, full_set: bool) -> Verdicts:
     variants = perturbation_set()
     screen = (variants[0], variants[1], variants[-1])
     gait = plan(params)
@@ -88,7 +96,7 @@ def _old_score(params: GaitParams) -> Verdicts:
     )
     assert screened.robustness is not None and screened.verdict is not None
     report = screened.robustness
-    if report.walked == len(screen):
+    if full_set or report.walked == len(screen):
         report = Evaluator(runner=PoolRunner()).robustness(gait, screened.verdict)
     return {
         var.name: json.dumps(ver.to_dict(), sort_keys=True)
@@ -96,9 +104,20 @@ def _old_score(params: GaitParams) -> Verdicts:
     }
 
 
+class _EveryRun(Evaluator):
+    """An :class:`Evaluator` that never stops at a failure: the optimiser's evaluation of a candidate
+    that walks every run (its cost), whatever the runs' verdicts."""
+
+    def evaluate(self, candidate, **kwargs):  # type: ignore[no-untyped-def]
+        return super().evaluate(candidate, **{**kwargs, "stop_at_first_failure": False})
+
+
 def new_score(params: GaitParams) -> Verdicts:
-    """The optimiser's evaluation of a candidate."""
-    e = CandidateJudge("speed")(params).evaluation
+    """The optimiser's evaluation of a candidate (:class:`tuner.optimize.CandidateJudge`)."""
+    judge = (
+        CandidateJudge("speed", evaluator=_EveryRun(runner=PoolRunner(1))) if FULL_SET else CandidateJudge()
+    )
+    e = judge(params).evaluation
     if e is None or e.verdict is None:
         return {}
     if e.robustness is None:
@@ -154,7 +173,7 @@ def breakdown(params: GaitParams) -> str:
     return (
         f"one evaluation {t3 - t2:.2f} s wall (+ plan {t1 - t0:.2f} s, inverse dynamics {t2 - t1:.2f} s"
         f" measured apart): plan {e.plan_seconds:.2f} s, nominal run {e.sim_seconds:.2f} s, "
-        f"8 perturbed runs {e.robust_seconds:.2f} s"
+        f"{len(perturbation_set()) - 1} perturbed runs {e.robust_seconds:.2f} s"
     )
 
 
@@ -176,12 +195,17 @@ def _compare(jobs: list[GaitParams], old: list[Verdicts], new: list[Verdicts]) -
 
 
 def main() -> None:
+    global FULL_SET
+    FULL_SET = "--early" not in sys.argv[1:]  # read by the forked workers too
+    print(
+        "every run of the set judged (a walking candidate's cost)" if FULL_SET else "each way's early stops"
+    )
     jobs = [dataclasses.replace(GaitParams(), **c) for c in CANDIDATES]
     cores = os.cpu_count() or 1
     print(f"{len(jobs)} candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
     print(breakdown(jobs[0]))
     old_rate, old_cpu, old_verdicts = _rate(old_score, jobs, 1)
-    _line("old search (screen 3 + set 8, forked pool)", old_rate, old_cpu)
+    _line("old search (screen 3 + set 17, forked pool)", old_rate, old_cpu)
     one_rate, one_cpu, _ = _rate(new_score, jobs, 1)
     _line("optimiser, 1 worker process", one_rate, one_cpu)
     new_rate, new_cpu, new_verdicts = _rate(new_score, jobs, cores)
