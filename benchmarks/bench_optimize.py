@@ -112,6 +112,12 @@ class _EveryRun(Evaluator):
         return super().evaluate(candidate, **{**kwargs, "stop_at_first_failure": False})
 
 
+def _judge() -> CandidateJudge:
+    return (
+        CandidateJudge("speed", evaluator=_EveryRun(runner=PoolRunner(1))) if FULL_SET else CandidateJudge()
+    )
+
+
 def new_score(params: GaitParams) -> Verdicts:
     """The optimiser's evaluation of a candidate (:class:`tuner.optimize.CandidateJudge`)."""
     judge = (
@@ -166,14 +172,15 @@ def breakdown(params: GaitParams) -> str:
     t1 = time.perf_counter()
     run.planned_torque(gait)
     t2 = time.perf_counter()
-    outcome = CandidateJudge("speed")(params)
+    outcome = _judge()(params)
     t3 = time.perf_counter()
     e = outcome.evaluation
     assert e is not None
+    runs = 0 if e.robustness is None else e.robustness.total - 1
     return (
         f"one evaluation {t3 - t2:.2f} s wall (+ plan {t1 - t0:.2f} s, inverse dynamics {t2 - t1:.2f} s"
         f" measured apart): plan {e.plan_seconds:.2f} s, nominal run {e.sim_seconds:.2f} s, "
-        f"{len(perturbation_set()) - 1} perturbed runs {e.robust_seconds:.2f} s"
+        f"{runs} perturbed runs {e.robust_seconds:.2f} s"
     )
 
 
