@@ -7,21 +7,27 @@ ways are measured in one run on the same walking candidates:
 * **old** — ``tools/search_default_gait.py``'s ``score()`` as it was before ``optimize`` replaced it
   (git history): plan, the joint-speed check, a 3-variant screen (nominal + two corners) through an
   ``Evaluator`` with the default forked :class:`~tuner.sim.robustness.PoolRunner` (every core), then
-  the 8 perturbed runs again through a second ``Evaluator`` — 11 runs per walking candidate, one
+  the 17 perturbed runs again through a second ``Evaluator`` — 20 runs per walking candidate, one
   candidate at a time;
 * **new** — :class:`tuner.optimize.CandidateJudge` (the optimiser's evaluation: the planned inverse
-  dynamics once, 9 runs serially in the process, hardest first, stopping at the first failure) in as
+  dynamics once, 18 runs serially in the process, hardest first, stopping at the first failure) in as
   many study worker processes as there are cores, which is how ``optimize --workers N`` runs.
 
 It prints the rate of each, their ratio (target ≥ 3×), where one evaluation's time goes, and
-whether the verdicts of both ways are identical. ``--dt4`` also replays the candidates with a 4 ms
-physics step (two steps per 8 ms tick instead of four) and reports whether every verdict's
-walked/fell stays the same. The machine is shared: wall times, with the load average printed.
+whether the verdicts of both ways are identical. The old way runs as the tool ran: on the physics step
+of its day (:data:`OLD_PHYSICS_STEP`, 2 ms) through a forked pool; when ``simulate``'s step
+(:data:`tuner.sim.run.PHYSICS_STEP`) differs, the verdicts of the two ways are not compared bit for
+bit (``benchmarks/bench_physics_step.py`` compares the steps' verdicts over gaits × the set). The
+machine is shared: wall times, with the load average printed.
 
 ``--mix N`` also compares both ways on N seeded candidates of ``docs/space.toml`` (what a search
 meets: most fail at the plan checks or in the first runs).
 
-Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--dt4] [--mix 8]``
+By default both ways judge every run of the set whatever the verdicts — the cost of a candidate that
+walks them all, which no candidate on the 18-run set does yet (:data:`FULL_SET`); ``--early`` keeps
+each way's early stops (the old screen, the optimiser's first failure).
+
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--early] [--mix 8]``
 """
 
 from __future__ import annotations
@@ -34,6 +40,7 @@ import resource
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -44,7 +51,7 @@ from tuner.optimize import CandidateJudge, SearchSpace
 from tuner.sim import run
 from tuner.sim.robustness import PoolRunner, perturbation_set
 
-CANDIDATES = (
+CANDIDATES: tuple[dict[str, Any], ...] = (
     {},
     {"stride_length": 0.11, "step_period": 0.85},
     {"stride_length": 0.12, "step_period": 0.9},
@@ -54,12 +61,28 @@ CANDIDATES = (
 set), the last walks the nominal run and fails the first perturbed one (each way stops as it did)."""
 
 
+FULL_SET = True
+"""Both ways judge every run of the set, as for a candidate that walks them all (the case the ≥ 3×
+target is about; no candidate on the 18-run set walks every run yet); ``--early`` keeps each way's
+own early stops (the screen; the first failure)."""
+OLD_PHYSICS_STEP = 0.002
+"""The physics step the old search tool's runs had (the model's 2 ms, before issue 11 item 4); s."""
+
 Verdicts = dict[str, str]
 """The runs a way judged: variant name -> the verdict as JSON (compared between the ways)."""
 
 
 def old_score(params: GaitParams) -> Verdicts:
-    """The old search's ``score()`` (tools/search_default_gait.py before optimize replaced it)."""
+    """The old search's ``score()`` (tools/search_default_gait.py before optimize replaced it), on the
+    physics of its day (:data:`OLD_PHYSICS_STEP`) with its forked pool."""
+    step, run.PHYSICS_STEP = run.PHYSICS_STEP, OLD_PHYSICS_STEP  # forked workers inherit it
+    try:
+        return _old_score(params, FULL_SET)
+    finally:
+        run.PHYSICS_STEP = step
+
+
+def _old_score(params: GaitParams, full_set: bool) -> Verdicts:
     variants = perturbation_set()
     screen = (variants[0], variants[1], variants[-1])
     gait = plan(params)
@@ -68,20 +91,39 @@ def old_score(params: GaitParams) -> Verdicts:
     speeds = np.abs(np.diff(gait.q, axis=0)).max(axis=0) / gait.params.sample_time
     if speeds.max() > 0.9 * NO_LOAD_SPEED:
         return {}
-    screened = Evaluator(perturbation_set=lambda _base: screen).evaluate(gait, robust=True)
+    screened = Evaluator(perturbation_set=lambda _base: screen, runner=PoolRunner()).evaluate(
+        gait, robust=True
+    )
     assert screened.robustness is not None and screened.verdict is not None
     report = screened.robustness
-    if report.walked == len(screen):
-        report = Evaluator().robustness(gait, screened.verdict)
+    if full_set or report.walked == len(screen):
+        report = Evaluator(runner=PoolRunner()).robustness(gait, screened.verdict)
     return {
         var.name: json.dumps(ver.to_dict(), sort_keys=True)
         for var, ver in zip(report.variants, report.verdicts, strict=True)
     }
 
 
+class _EveryRun(Evaluator):
+    """An :class:`Evaluator` that never stops at a failure: the optimiser's evaluation of a candidate
+    that walks every run (its cost), whatever the runs' verdicts."""
+
+    def evaluate(self, candidate, **kwargs):  # type: ignore[no-untyped-def]
+        return super().evaluate(candidate, **{**kwargs, "stop_at_first_failure": False})
+
+
+def _judge() -> CandidateJudge:
+    return (
+        CandidateJudge("speed", evaluator=_EveryRun(runner=PoolRunner(1))) if FULL_SET else CandidateJudge()
+    )
+
+
 def new_score(params: GaitParams) -> Verdicts:
-    """The optimiser's evaluation of a candidate."""
-    e = CandidateJudge("speed")(params).evaluation
+    """The optimiser's evaluation of a candidate (:class:`tuner.optimize.CandidateJudge`)."""
+    judge = (
+        CandidateJudge("speed", evaluator=_EveryRun(runner=PoolRunner(1))) if FULL_SET else CandidateJudge()
+    )
+    e = judge(params).evaluation
     if e is None or e.verdict is None:
         return {}
     if e.robustness is None:
@@ -96,12 +138,10 @@ def mix(n: int) -> list[GaitParams]:
     """``n`` seeded candidates drawn uniformly from docs/space.toml: what a search evaluates."""
     space = SearchSpace.load(Path(__file__).resolve().parents[1] / "docs" / "space.toml")
     rng = np.random.default_rng(0)
-    return [
-        dataclasses.replace(
-            GaitParams(), **{name: float(rng.uniform(lo, hi)) for name, lo, hi in space.ranges}
-        )
-        for _ in range(n)
+    draws: list[dict[str, Any]] = [
+        {name: float(rng.uniform(lo, hi)) for name, lo, hi in space.ranges} for _ in range(n)
     ]
+    return [dataclasses.replace(GaitParams(), **d) for d in draws]
 
 
 def _cpu() -> float:
@@ -132,70 +172,47 @@ def breakdown(params: GaitParams) -> str:
     t1 = time.perf_counter()
     run.planned_torque(gait)
     t2 = time.perf_counter()
-    outcome = CandidateJudge("speed")(params)
+    outcome = _judge()(params)
     t3 = time.perf_counter()
     e = outcome.evaluation
     assert e is not None
+    runs = 0 if e.robustness is None else e.robustness.total - 1
     return (
         f"one evaluation {t3 - t2:.2f} s wall (+ plan {t1 - t0:.2f} s, inverse dynamics {t2 - t1:.2f} s"
         f" measured apart): plan {e.plan_seconds:.2f} s, nominal run {e.sim_seconds:.2f} s, "
-        f"8 perturbed runs {e.robust_seconds:.2f} s"
-    )
-
-
-def dt4_check(jobs: list[GaitParams]) -> None:
-    """Every candidate's walked/fell on each run of the whole set at the 2 ms and at a 4 ms step."""
-    loaded = run.robot_for
-
-    def coarse(variant):
-        robot = loaded(variant)
-        model = robot.model.__copy__()
-        model.opt.timestep = 0.004
-        return dataclasses.replace(robot, model=model)
-
-    evaluator = Evaluator(runner=PoolRunner(1))
-    same, seconds = 0, [0.0, 0.0]
-    for params in jobs:
-        walked = []
-        for k, robot_for in enumerate((loaded, coarse)):
-            run.robot_for = robot_for  # simulate() looks robot_for up at call time
-            try:
-                start = time.perf_counter()
-                report = evaluator.evaluate(params, robust=True).robustness
-                seconds[k] += time.perf_counter() - start
-            finally:
-                run.robot_for = loaded
-            assert report is not None
-            walked.append([v.walked for v in report.verdicts])
-        same += walked[0] == walked[1]
-        print(
-            f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: 2 ms walked {sum(walked[0])}/9, "
-            f"4 ms walked {sum(walked[1])}/9, {'same' if walked[0] == walked[1] else 'DIFFERENT'} runs"
-        )
-    print(
-        f"4 ms step: every run's verdict the same on {same} of {len(jobs)} gaits; "
-        f"{seconds[0] / seconds[1]:.2f}× faster"
+        f"{runs} perturbed runs {e.robust_seconds:.2f} s"
     )
 
 
 def _compare(jobs: list[GaitParams], old: list[Verdicts], new: list[Verdicts]) -> None:
-    """Per candidate: how many runs each way judged, and whether the runs both made agree bit for bit."""
+    """Per candidate: how many runs each way judged, and whether the runs both made agree bit for bit
+    (on the same physics step) or in walked/fell (on another step)."""
+    same_step = run.PHYSICS_STEP == OLD_PHYSICS_STEP
     for params, a, b in zip(jobs, old, new, strict=True):
         both = sorted(a.keys() & b.keys())
-        same = all(a[k] == b[k] for k in both)
+        if same_step:
+            agree = "bit-identical" if all(a[k] == b[k] for k in both) else "DIFFERENT"
+        else:
+            outcome = [[(json.loads(v[k])["walked"], json.loads(v[k])["fell"]) for k in both] for v in (a, b)]
+            agree = f"the same walked/fell on {sum(x == y for x, y in zip(*outcome, strict=True))}"
         print(
             f"  {params.stride_length:.3f} m × {params.step_period:.2f} s: old judged {len(a)} runs, new "
-            f"{len(b)}; the {len(both)} both ran are {'bit-identical' if same else 'DIFFERENT'}"
+            f"{len(b)}; of the {len(both)} both ran: {agree}"
         )
 
 
 def main() -> None:
+    global FULL_SET
+    FULL_SET = "--early" not in sys.argv[1:]  # read by the forked workers too
+    print(
+        "every run of the set judged (a walking candidate's cost)" if FULL_SET else "each way's early stops"
+    )
     jobs = [dataclasses.replace(GaitParams(), **c) for c in CANDIDATES]
     cores = os.cpu_count() or 1
     print(f"{len(jobs)} candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
     print(breakdown(jobs[0]))
     old_rate, old_cpu, old_verdicts = _rate(old_score, jobs, 1)
-    _line("old search (screen 3 + set 8, forked pool)", old_rate, old_cpu)
+    _line("old search (screen 3 + set 17, forked pool)", old_rate, old_cpu)
     one_rate, one_cpu, _ = _rate(new_score, jobs, 1)
     _line("optimiser, 1 worker process", one_rate, one_cpu)
     new_rate, new_cpu, new_verdicts = _rate(new_score, jobs, cores)
@@ -215,8 +232,6 @@ def main() -> None:
         _line(f"optimiser, {cores} worker processes", new_rate, new_cpu)
         print(f"ratio {new_rate / old_rate:.2f}× wall, {old_cpu / new_cpu:.2f}× CPU per evaluation")
         _compare(searched, old_verdicts, new_verdicts)
-    if "--dt4" in sys.argv[1:]:
-        dt4_check(jobs)
 
 
 if __name__ == "__main__":

@@ -5,10 +5,13 @@ per-tick measurement and the verdict, beside the bare ``mj_step`` rate of the sa
 the same targets (no measurements) — both on one core; the median CPU time of ``simulate`` against
 the browser tuner's budget (:data:`SIMULATE_BUDGET`), with the part of it spent inside ``mj_step``
 (interleaved runs); then the wall time of the 18-run perturbation set (``evaluate_robustness``) using
-both cores; and the cost of the MX-28 servo model (issue 9) as a ratio to a bare position servo.
+both cores, and of its 17 perturbed runs with the nominal already simulated (the UI's case) through
+each runner: threads, a forked pool, the web server's low-priority child process; and the cost of
+the MX-28 servo model (issue 9) as a ratio to a bare position servo.
 The machine is shared: the one-core figures use this process's CPU time
 (``time.process_time``), so other processes distort the ratio less; the two-core figure is wall time
-(printed with the load average). Each is the best of a few repeats, except the budget line (median).
+(printed with the load average, and with the CPU seconds of all processes involved, halved: the wall
+time on two free cores). Each is the best of a few repeats, except the budget line (median).
 Run: ``PYTHONPATH=. python benchmarks/bench_sim.py ['{"stride_length": 0.09, ...}']`` (an optional
 JSON dict of GaitParams overrides; a gait that falls early makes short, flattering runs).
 """
@@ -18,6 +21,7 @@ from __future__ import annotations
 import copy
 import json
 import os
+import resource
 import sys
 import time
 
@@ -27,7 +31,8 @@ import numpy as np
 from tuner.gait import GaitParams, plan
 from tuner.sim import run
 from tuner.sim.model import ModelVariant
-from tuner.sim.robustness import evaluate_robustness, perturbation_set
+from tuner.sim.robustness import PoolRunner, ThreadRunner, evaluate_robustness, perturbation_set, run_variants
+from tuner.sim.variant_runner import ChildProcessRunner
 
 REPEATS = 3
 MEDIAN_RUNS = 5
@@ -43,6 +48,19 @@ def _best(fn, clock=time.process_time) -> float:
         fn()
         times.append(clock() - start)
     return min(times)
+
+
+def _cpu(child: ChildProcessRunner) -> float:
+    """CPU seconds of this process (all threads), of its waited-for children (pool workers) and of the
+    live robustness child: what the set costs, whichever runner ran it."""
+    own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    total = own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+    proc = child._proc
+    if proc is not None and proc.poll() is None:
+        with open(f"/proc/{proc.pid}/stat") as fh:
+            fields = fh.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 def _median_with_physics(fn) -> tuple[float, float]:
@@ -97,10 +115,10 @@ def _servo_vs_bare(gait, robot) -> tuple[float, float, float]:
     n = len(gait.q) + round(run.HOLD_TIME / gait.params.sample_time)
     commands = run.servo_commands(gait.q, n, ModelVariant().delay_ticks)
     raw = np.asarray(gait.q)[np.minimum(np.arange(n), len(gait.q) - 1)]
-    bare = copy.copy(robot.model)
+    bare = copy.copy(robot.open_loop_model)
     bare.dof_frictionloss[:] = 0.0
-    simulated = _replay(gait, robot.model, robot, commands)
-    servo = _best(lambda: _replay(gait, robot.model, robot, commands))
+    simulated = _replay(gait, robot.open_loop_model, robot, commands)
+    servo = _best(lambda: _replay(gait, robot.open_loop_model, robot, commands))
     plain = _best(lambda: _replay(gait, bare, robot, raw))
     return simulated, servo, plain
 
@@ -108,7 +126,7 @@ def _servo_vs_bare(gait, robot) -> tuple[float, float, float]:
 def main() -> None:
     overrides = json.loads(sys.argv[1]) if len(sys.argv) > 1 else {}
     gait = plan(GaitParams.from_dict(overrides))
-    robot = run.robot_for(ModelVariant())
+    robot = run.stepped_robot(ModelVariant(), gait.params.sample_time)  # what simulate() steps
     result = run.simulate(gait)  # warm up (model load, caches)
     simulated = run.SETTLE_TIME + (result.t[-1] - result.t[0]) + gait.params.sample_time
     print(
@@ -147,14 +165,31 @@ def main() -> None:
     nominal = run.simulate(gait)
     report = evaluate_robustness(gait, nominal=nominal, variants=variants)
     wall_set = _best(lambda: evaluate_robustness(gait, variants=variants), clock=time.perf_counter)
-    wall_rest = _best(
-        lambda: evaluate_robustness(gait, nominal=nominal, variants=variants), clock=time.perf_counter
-    )
     print(
         f"perturbation set of {len(variants)} runs (walked {report.walked} of {report.total}), both cores: "
-        f"{wall_set:.2f} s wall (with the nominal already simulated, as the UI does: {wall_rest:.2f} s); "
-        f"load average {os.getloadavg()[0]:.1f}"
+        f"{wall_set:.2f} s wall with the nominal run; load average {os.getloadavg()[0]:.1f}"
     )
+    rest, peak = variants[1:], nominal.verdict.peak_torque_frac_planned
+    child = ChildProcessRunner()
+    child.start()
+    run_variants(child, gait, rest[:1], planned_torque_peak=peak)  # imports and model compile
+    print(f"  the {len(rest)} other runs with the nominal already simulated (the UI's case):")
+    for name, runner in (
+        ("threads (ThreadRunner, the default)", ThreadRunner()),
+        ("forked pool (PoolRunner)", PoolRunner()),
+        ("the UI's child process, nice 19, threads", child),
+    ):
+        timings = []
+        for _ in range(REPEATS):
+            start, cpu = time.perf_counter(), _cpu(child)
+            run_variants(runner, gait, rest, planned_torque_peak=peak)
+            timings.append((time.perf_counter() - start, _cpu(child) - cpu))
+        wall, cpu = min(timings)
+        print(
+            f"    {name:<42} {wall:.2f} s wall (target <= 2 s), {cpu:.2f} s CPU: {cpu / 2:.2f} s on two "
+            f"free cores; load average {os.getloadavg()[0]:.1f}"
+        )
+    child.close()
 
 
 if __name__ == "__main__":
