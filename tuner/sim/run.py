@@ -4,7 +4,7 @@ The robot is placed on the floor in the gait's first pose (soles flat, torso tur
 forward kinematics so the soles touch z = 0, the ankles where the plan put them) and settles for
 :data:`SETTLE_TIME` holding that pose. Then, every control tick (the gait's sample time, 8 ms as on
 the CM-730): read the measurements, write the tick's joint targets to the position servos, and step
-the physics ``nstep`` times (:data:`PHYSICS_STEP`, 4 ms, or the longest shorter step that divides the
+the physics ``nstep`` times (:data:`PHYSICS_STEP`, 2 ms, or the longest shorter step that divides the
 sample time, :func:`physics_step`: the targets are a zero-order hold, DESIGN.md §5), so the simulated
 time is the planned time for every sample time. A gait :func:`~tuner.sim.metrics.check_gait` refuses
 is not simulated. After the
@@ -18,7 +18,7 @@ ZMP, the verdict) is computed afterwards over all ticks at once, so the measurem
 tenth of the physics and the planned motion's inverse dynamics as much again
 (``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM, contacts,
 torques) are those MuJoCo computed at the last physics step of the tick, i.e. one physics step
-(4 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
+(2 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
 """
 
 from __future__ import annotations
@@ -88,13 +88,14 @@ IMU_NOISE_COUNTS = 1.0
 still robot only when the counts' standard deviation is below 2 (bus facts, MotionManager); counts."""
 IMU_NOISE_SEED = 0
 """Seed of the IMU noise: every run of a gait on a variant is the same run."""
-PHYSICS_STEP = 0.004
+PHYSICS_STEP = 0.002
 """Longest physics step of a simulated walk (:func:`physics_step` picks the longest that divides the
-control tick: two per 8 ms tick); s. Why not the model's 2 ms: it halves the physics of every run
-(the perturbation set in ≤ 2 s, issue 9), and over 14 gaits × the 18-run set (252 runs,
-``benchmarks/bench_physics_step.py``) it changed no fall and 3 walked verdicts, all at the corridor
-threshold, against 1 for a 0.1 mm torso-CoM shift at 2 ms and 0 for 1 ms; distances moved 0.19 %
-(median). The model card ("Speed") has the table."""
+control tick: four per 8 ms tick); s. The model's own step. A 4 ms step would halve every run, but
+it is not verdict-neutral: over 14 gaits × the 18-run set it flipped 3 of 252 walked verdicts (all at
+the corridor threshold), and on the fast closed-loop default gait it turns a walk into a fall
+(draw 3 of the set falls left at 4 ms; it walks at 1 and 2 ms and under ±1 mm torso-CoM and ±0.01
+friction changes at 2 ms). ``benchmarks/bench_physics_step.py`` measures it; the model card
+("Speed") has the table."""
 
 
 @dataclass(frozen=True, eq=False)
