@@ -88,6 +88,16 @@ def _phase_series() -> tuple[uplot.Series, uplot.Series, uplot.Series]:
     return ds, fell, now
 
 
+def _range_of(values: list[np.ndarray]) -> uplot.Scale:
+    """A fixed scale spanning the finite ``values`` with 5 % room (auto if there are none)."""
+    finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.zeros(0)
+    if not len(finite):
+        return {"auto": True}
+    lo, hi = float(finite.min()), float(finite.max())
+    pad = max(0.05 * (hi - lo), 1e-3 * max(abs(lo), abs(hi)), 0.5)
+    return {"auto": False, "range": (lo - pad, hi + pad)}
+
+
 def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
     """Linear resampling onto ``t_dst``; NaN outside ``t_src`` (e.g. after a fall ended the sim)."""
     out = np.interp(t_dst, t_src, values)
@@ -98,8 +108,10 @@ def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.nd
 class Plots:
     """The charts in the plots panel; ``set_trial`` replaces their data, ``set_cursor`` moves 'now'."""
 
-    def __init__(self, server: viser.ViserServer) -> None:
-        self._server = server
+    def __init__(self, target: viser.ViserServer | viser.ClientHandle) -> None:
+        """Charts in ``target``'s GUI: one browser tab's (a client), or every tab's (the server)."""
+        self._target = target
+        server = target
         ds, fell, now = _phase_series()
         legend = uplot.Legend(live=False)
         common: dict[str, Any] = dict(
@@ -170,6 +182,8 @@ class Plots:
             title=f"{DEFAULT_JOINT} [deg]",
             **common,
         )
+        self._auto_scales = {id(c): c.scales for c in self._charts()}
+        """Each chart's scales as created (auto ranges), restored when a simulation is charted."""
         self.joint_dropdown.on_update(lambda _event: self._refresh_joint())
         self._lock = threading.RLock()
         """The presenter thread and the joint dropdown's callback both write the charts."""
@@ -181,6 +195,32 @@ class Plots:
         """When the charted trial fell (its marker is drawn on every chart); None if it did not; s."""
         self._last_cursor = 0.0
         self._cursor_index = -1
+
+    def _charts(self) -> tuple[viser.GuiUplotHandle, ...]:
+        return (self.zmp["x"], self.zmp["y"], self.com, self.joint)
+
+    def _set_ranges(self, planned_only: bool) -> None:
+        """Plan only, every measured curve is all NaN, which blanks uPlot's auto range (the whole
+        chart draws nothing): each value scale then gets the range of the planned curves on it. With
+        a simulation the charts range themselves."""
+        for chart in self._charts():
+            scales = dict(self._auto_scales[id(chart)] or {})
+            if planned_only:
+                series, data = chart.series, self._base[self._base_key(chart)]
+                for name in [k for k in scales if k not in ("x", _PHASE)]:
+                    values = [
+                        np.asarray(d, float)
+                        for s, d in zip(series[1:], data[1:], strict=False)
+                        if s.get("scale", "y") == name and s.get("auto", True) is not False
+                    ]
+                    scales[name] = _range_of(values)
+            if scales != chart.scales:
+                chart.scales = scales
+
+    def _base_key(self, chart: viser.GuiUplotHandle) -> str:
+        return {id(self.zmp["x"]): "zmp_x", id(self.zmp["y"]): "zmp_y", id(self.com): "com"}.get(
+            id(chart), "joint"
+        )
 
     # -- data --------------------------------------------------------------------------------------
     def set_trial(self, gait, result) -> None:
@@ -284,7 +324,9 @@ class Plots:
         self._trial = (gait, result, n, stride)
         self._cursor_index = -1
         self._joint_base()
-        self._send(force_index=0)
+        with self._target.atomic():
+            self._set_ranges(planned_only=result is None)
+            self._send(force_index=0)
 
     def _joint_base(self) -> None:
         if self._trial is None:
@@ -310,7 +352,9 @@ class Plots:
         self._joint_base()
         self.joint.title = f"{self.joint_dropdown.value} [deg]"
         if "joint" in self._base:
-            self.joint.data = (*self._base["joint"], self._cursor_series(self._cursor_index))
+            with self._target.atomic():
+                self._set_ranges(planned_only=self._trial is not None and self._trial[1] is None)
+                self.joint.data = (*self._base["joint"], self._cursor_series(self._cursor_index))
 
     # -- export ------------------------------------------------------------------------------------
     def to_csv(self) -> str:
@@ -371,7 +415,7 @@ class Plots:
     def _send(self, force_index: int) -> None:
         self._cursor_index = force_index
         now = self._cursor_series(force_index)
-        with self._server.atomic():
+        with self._target.atomic():
             self.zmp["x"].data = (*self._base["zmp_x"], now)
             self.zmp["y"].data = (*self._base["zmp_y"], now)
             self.com.data = (*self._base["com"], now)
