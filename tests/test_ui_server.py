@@ -7,6 +7,7 @@ asserted exactly; one test runs the real pipeline end to end on a short walk.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -33,6 +34,7 @@ from tuner.sim.metrics import Verdict
 from tuner.sim.model import ModelVariant
 from tuner.ui import app as ui_app
 from tuner.ui import panels, playback, scene, trials
+from tuner.ui import tab as tab_module
 from tuner.ui.worker import LatestWorker
 
 # -- a fake pipeline -------------------------------------------------------------------------------
@@ -217,6 +219,49 @@ def wait_for(predicate, timeout: float = 10.0) -> bool:
             return True
         time.sleep(0.01)
     return predicate()
+
+
+@pytest.fixture
+def open_tab(server):
+    """Open a browser tab without a browser: a websocket client that reports a camera (viser counts a
+    client from its first camera message) and reads what the server sends; returns the app's Tab."""
+    import msgspec
+    from viser._messages import ViewerCameraMessage
+    from websockets.sync.client import connect
+
+    sockets = []
+
+    def open_(app: ui_app.TunerApp) -> tab_module.Tab:
+        before = set(app.tabs)
+        ws = connect(f"ws://127.0.0.1:{server.get_port()}", subprotocols=[f"viser-v{viser.__version__}"])
+        sockets.append(ws)
+        camera = ViewerCameraMessage(
+            wxyz=(1.0, 0.0, 0.0, 0.0),
+            position=(0.5, -1.0, 0.5),
+            fov=1.0,
+            near=0.01,
+            far=100.0,
+            image_height=720,
+            image_width=1280,
+            look_at=(0.0, 0.0, 0.2),
+            up_direction=(0.0, 0.0, 1.0),
+        )
+        ws.send(msgspec.msgpack.encode(camera.as_serializable_dict()))
+
+        def drain() -> None:
+            with contextlib.suppress(Exception):
+                while True:
+                    ws.recv()
+
+        threading.Thread(target=drain, daemon=True).start()
+        assert wait_for(lambda: set(app.tabs) - before, 5), "the tab did not connect"
+        (tab,) = [app.tabs[k] for k in set(app.tabs) - before]
+        assert wait_for(lambda: tab in app.presenter.tabs, 5), "the tab was not installed"
+        return tab
+
+    yield open_
+    for ws in sockets:
+        ws.close()
 
 
 def make_app(server, tmp_path, counting: Counting, **kwargs) -> ui_app.TunerApp:
@@ -685,50 +730,106 @@ def falling_simulate(gait: Gait, _variant: object = None) -> FakeResult:
     return dataclasses.replace(result, **arrays, verdict=make_verdict(0.01, walked=False))
 
 
-def test_a_fall_is_marked_on_the_timeline_and_the_charts_which_end_with_the_simulation(server, tmp_path):
+def test_a_fall_is_marked_on_the_timeline_and_the_charts_which_end_with_the_simulation(
+    server, tmp_path, open_tab
+):
     counting = Counting()
     pipeline = counting.pipeline()
     pipeline.evaluator.simulate = falling_simulate
     app = ui_app.TunerApp(server, tmp_path / "gaits", None, pipeline=pipeline)
+    tab = open_tab(app)
     try:
         assert app.wait_idle(20)
-        assert wait_for(lambda: app.plots.fall_time == pytest.approx(0.5) and app.scrubber._marks)
-        marks = {m.label: m.value for m in app.scrubber._marks}
+        assert wait_for(lambda: tab.plots.fall_time == pytest.approx(0.5) and tab.scrubber._marks)
+        marks = {m.label: m.value for m in tab.scrubber._marks}
         assert marks["fell 0.5 s"] == pytest.approx(0.5), marks
-        t = app.plots.zmp["x"].data[0]
+        t = tab.plots.zmp["x"].data[0]
         assert t[-1] <= 0.55 < app.current.gait.t[-1], "the charts stop where the simulation stopped"
-        for chart in (app.plots.zmp["x"], app.plots.zmp["y"], app.plots.com, app.plots.joint):
+        for chart in (tab.plots.zmp["x"], tab.plots.zmp["y"], tab.plots.com, tab.plots.joint):
             fell = chart.data[-2]  # the 'fell' series: a spike at the fall
             assert t[int(np.argmax(fell))] == pytest.approx(0.5, abs=0.01) and fell.max() > 1
-        assert app.clock.end_hold == playback.FALL_HOLD
-        app.seek(0.52)
-        assert wait_for(lambda: app.scene.robot._tinted), "the robot is tinted after the fall"
-        app.seek(0.1)
-        assert wait_for(lambda: not app.scene.robot._tinted)
+        assert tab.clock.end_hold == playback.FALL_HOLD
+        tab.seek(0.52)
+        assert wait_for(lambda: tab.scene.robot._tinted), "the robot is tinted after the fall"
+        tab.seek(0.1)
+        assert wait_for(lambda: not tab.scene.robot._tinted)
         assert "FELL left at 0.50 s" in app.strip.content
     finally:
         app.close()
 
 
-def test_play_pause_and_the_presenter_cadence(server, tmp_path):
+def test_play_pause_and_the_presenter_cadence(server, tmp_path, open_tab):
     counting = Counting()
     app = make_app(server, tmp_path, counting)
+    tab = open_tab(app)
     try:
         time.sleep(0.6)
         sent = np.diff(np.array(app.presenter.sent)[-20:])
         assert np.median(sent) == pytest.approx(1 / playback.FRAME_RATE, rel=0.3)
-        app.set_playing(False)
-        assert app.play_button.label == "Play"
+        tab.set_playing(False)
+        assert tab.play_button.label == "Play"
         n = len(app.presenter.sent)
-        t = app.clock.t
+        t = tab.clock.t
         time.sleep(0.4)
-        assert len(app.presenter.sent) <= n + 1 and app.clock.t == t
-        app.seek(0.3)
-        assert wait_for(lambda: abs(app.scrubber.value - 0.3) < 0.01)
-        app.set_playing(True)
-        assert app.play_button.label == "Pause"
-        assert wait_for(lambda: app.clock.t != pytest.approx(0.3))
+        assert len(app.presenter.sent) <= n + 1 and tab.clock.t == t
+        tab.seek(0.3)
+        assert wait_for(lambda: abs(tab.scrubber.value - 0.3) < 0.01)
+        tab.set_playing(True)
+        assert tab.play_button.label == "Pause"
+        assert wait_for(lambda: tab.clock.t != pytest.approx(0.3))
         assert not app.presenter.errors
+    finally:
+        app.close()
+
+
+def test_two_tabs_keep_separate_playback_of_the_same_trial(server, tmp_path, open_tab):
+    """Pause and seek in one tab: the other keeps playing; both show the same trial (item 7)."""
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    one, two = open_tab(app), open_tab(app)
+    try:
+        assert one.client.client_id != two.client.client_id
+        assert wait_for(lambda: one.replay is not None and two.replay is not None)
+        one.set_playing(False)
+        one.seek(0.2)
+        assert one.play_button.label == "Play" and two.play_button.label == "Pause"
+        t_two = two.clock.t
+        time.sleep(0.3)
+        assert one.clock.t == pytest.approx(0.2) and not one.clock.playing
+        assert two.clock.playing and two.clock.t != t_two, "the other tab kept playing"
+        assert wait_for(lambda: abs(one.scrubber.value - 0.2) < 0.01)
+        app.controls.handles["stride_length"].value = 60.0
+        assert wait_for(lambda: app.current.index == 2) and app.wait_idle(10)
+        for tab in (one, two):  # the new trial reaches both tabs, each still at its own time
+            assert wait_for(lambda tab=tab: tab.plots._trial[0].params == app.current.params)
+        assert one.clock.t == pytest.approx(0.2) and not one.clock.playing and two.clock.playing
+    finally:
+        app.close()
+
+
+def test_the_plan_and_its_playback_are_shown_before_the_simulation_ends(server, tmp_path, open_tab):
+    """A slow simulation: while it runs, the tab replays the new plan kinematically and charts the
+    planned curves with a finite range (all-NaN measured curves must not blank them); the verdict
+    follows."""
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    tab = open_tab(app)
+    try:
+        counting.sim_delay = 1.5
+        app.controls.handles["stride_length"].value = 60.0
+        assert wait_for(
+            lambda: tab.plots._trial is not None and tab.plots._trial[0].params.stride_length == 0.06, 1.0
+        ), "the plan was not shown within 1 s"
+        assert app.worker.busy and app.current.index == 1, "shown before the simulation ended"
+        assert tab.replay.source == "planned" and tab.plots._trial[1] is None
+        for chart in (tab.plots.zmp["x"], tab.plots.zmp["y"], tab.plots.com, tab.plots.joint):
+            lo, hi = chart.scales["y"]["range"]
+            assert np.isfinite([lo, hi]).all() and lo < hi, chart.title
+        assert wait_for(lambda: "plan shown" in app.strip.content, 2)
+        counting.sim_delay = 0.0  # the perturbation set runs fast
+        assert wait_for(lambda: app.current.index == 2, 5) and app.wait_idle(10)
+        assert wait_for(lambda: tab.replay.source == "simulated")
+        assert tab.plots.zmp["x"].scales["y"] == {"auto": True}, "a simulation ranges itself"
     finally:
         app.close()
 
@@ -827,16 +928,17 @@ def test_accept_saves_and_load_brings_a_gait_back(server, tmp_path, monkeypatch)
         app.close()
 
 
-def test_real_pipeline_end_to_end_on_a_short_walk(server, tmp_path):
+def test_real_pipeline_end_to_end_on_a_short_walk(server, tmp_path, open_tab):
     params = dataclasses.replace(GaitParams(), num_steps=4)
     app = ui_app.TunerApp(server, tmp_path / "gaits", None, initial_params=params)
+    tab = open_tab(app)
     try:
         assert wait_for(lambda: app.current is not None, timeout=60)
         trial = app.current
         assert trial.error is None, trial.error
         assert trial.result is not None and trial.planned is not None
         assert "Trial #1" in app.verdict.content
-        assert wait_for(lambda: app.replay is not None and app.clock.duration > 1.0, timeout=10)
+        assert wait_for(lambda: tab.replay is not None and tab.clock.duration > 1.0, timeout=10)
         assert wait_for(lambda: app.current.robustness is not None, timeout=90), app.message.content
         assert app.current.robustness.total == 18 and " of 18" in app.verdict.content
         path = app.accept("short-walk")
@@ -972,23 +1074,24 @@ def test_serve_binds_localhost_prints_its_url_and_stops_on_ctrl_c_or_kill(tmp_pa
             proc.kill()
 
 
-def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):
+def test_replay_source_speed_reset_and_joint_chart(server, tmp_path, open_tab):
     counting = Counting()
     app = make_app(server, tmp_path, counting)
+    tab = open_tab(app)
     try:
-        assert wait_for(lambda: app.plots._trial is not None and app.replay.source == "simulated")
-        app.source.value = "planned (kinematic)"
-        assert wait_for(lambda: app.replay.source == "planned")
-        app.speed.value = "2×"
-        assert app.clock.speed == 2.0
-        app.loop.value = False
-        assert app.clock.loop is False
-        app.plots.joint_dropdown.value = "l_knee"
+        assert wait_for(lambda: tab.plots._trial is not None and tab.replay.source == "simulated")
+        tab.source.value = "planned (kinematic)"
+        assert wait_for(lambda: tab.replay.source == "planned")
+        tab.speed.value = "2×"
+        assert tab.clock.speed == 2.0
+        tab.loop.value = False
+        assert tab.clock.loop is False
+        tab.plots.joint_dropdown.value = "l_knee"
         j = darwin.JOINT_INDEX["l_knee"]
-        commanded = app.plots.joint.data[1]
-        _gait, _result, n, stride = app.plots._trial
+        commanded = tab.plots.joint.data[1]
+        _gait, _result, n, stride = tab.plots._trial
         np.testing.assert_allclose(commanded, np.degrees(app.current.gait.q[:n:stride, j]))
-        assert app.plots.joint.title == "l_knee [deg]"
+        assert tab.plots.joint.title == "l_knee [deg]"
         app.controls.handles["step_period"].value = 0.6
         assert wait_for(lambda: app.current.params.step_period == pytest.approx(0.6)) and app.wait_idle(10)
         app._reset()
@@ -998,37 +1101,39 @@ def test_replay_source_speed_reset_and_joint_chart(server, tmp_path):
         app.close()
 
 
-def test_plot_cursor_marks_the_replay_time(server, tmp_path):
+def test_plot_cursor_marks_the_replay_time(server, tmp_path, open_tab):
     counting = Counting()
     app = make_app(server, tmp_path, counting)
+    tab = open_tab(app)
     try:
-        assert wait_for(lambda: app.clock.duration > 0.5)
-        app.set_playing(False)
-        app.seek(0.4)
-        t = app.plots.zmp["x"].data[0]
+        assert wait_for(lambda: tab.clock.duration > 0.5)
+        tab.set_playing(False)
+        tab.seek(0.4)
+        t = tab.plots.zmp["x"].data[0]
         assert wait_for(
-            lambda: int(np.argmax(app.plots.zmp["x"].data[-1])) == int(np.searchsorted(t, t[0] + 0.4))
+            lambda: int(np.argmax(tab.plots.zmp["x"].data[-1])) == int(np.searchsorted(t, t[0] + 0.4))
         )
-        now = app.plots.zmp["x"].data[-1]
+        now = tab.plots.zmp["x"].data[-1]
         assert (now > 1).sum() == 1 and (now < 0).sum() == len(now) - 1
     finally:
         app.close()
 
 
-def test_an_unbuildable_gait_is_a_clear_verdict_and_replays_without_errors(server, tmp_path):
+def test_an_unbuildable_gait_is_a_clear_verdict_and_replays_without_errors(server, tmp_path, open_tab):
     from tuner.gait import plan
 
     # a long stride on nearly straight knees is beyond the legs' reach
     params = dataclasses.replace(GaitParams(), stride_length=0.2, knee_flexion=np.radians(5.0), num_steps=4)
     assert not plan(params).buildable
     app = ui_app.TunerApp(server, tmp_path / "gaits", None, initial_params=params)
+    tab = open_tab(app)
     try:
         assert wait_for(lambda: app.current is not None, timeout=60)
         assert "NOT BUILDABLE" in app.verdict.content and "short by" in app.verdict.content
-        assert wait_for(lambda: app.replay is not None, timeout=10)
-        app.seek(0.5)
-        app.source.value = "planned (kinematic)"
-        assert wait_for(lambda: app.replay.source == "planned")
+        assert wait_for(lambda: tab.replay is not None, timeout=10)
+        tab.seek(0.5)
+        tab.source.value = "planned (kinematic)"
+        assert wait_for(lambda: tab.replay.source == "planned")
         time.sleep(0.3)
         assert not app.presenter.errors, list(app.presenter.errors)
         assert "Trial #1 failed" not in app.message.content
@@ -1108,33 +1213,34 @@ def test_undo_and_redo_step_through_parameter_changes_a_drag_being_one(server, t
         app.close()
 
 
-def test_downloads_are_the_trial_on_screen_as_toml_and_csv(server, tmp_path):
+def test_downloads_are_the_trial_on_screen_as_toml_and_csv(server, tmp_path, open_tab):
     import csv
     import io
 
     counting = Counting()
     app = make_app(server, tmp_path, counting)
+    tab = open_tab(app)
     try:
         app.controls.handles["stride_length"].value = 60.0
         assert wait_for(lambda: app.current.index == 2) and app.wait_idle(10)
         assert wait_for(
-            lambda: app.plots._trial is not None and app.plots._trial[0].params == app.current.params
+            lambda: tab.plots._trial is not None and tab.plots._trial[0].params == app.current.params
         )
         name, content = app.export(ui_app.EXPORT_TOML)
         assert name == "my-gait-trial2.toml"
         assert GaitParams.from_toml(content) == app.current.params
-        name, content = app.export(ui_app.EXPORT_CSV)
+        name, content = app.export(ui_app.EXPORT_CSV, tab)
         assert name == "my-gait-trial2.csv"
         rows = list(csv.reader(io.StringIO(content.decode())))
         header, body = rows[0], rows[1:]
         assert (
             header[0] == "t [s]" and "ZMP planned x [mm]" in header and "r_hip_roll commanded [deg]" in header
         )
-        t = app.plots.zmp["x"].data[0]
+        t = tab.plots.zmp["x"].data[0]
         assert len(body) == len(t) and all(len(r) == len(header) for r in body)
         col = header.index("ZMP planned x [mm]")
         planned = np.array([float(r[col]) for r in body])
-        np.testing.assert_allclose(planned, app.plots.zmp["x"].data[4], rtol=1e-5, atol=1e-3)
+        np.testing.assert_allclose(planned, tab.plots.zmp["x"].data[4], rtol=1e-5, atol=1e-3)
         with pytest.raises(TunerError, match="allowed"):
             app.export("pdf")
     finally:
@@ -1163,33 +1269,34 @@ def test_presets_load_the_thesis_trial_and_the_defaults(server, tmp_path):
         app.close()
 
 
-def test_a_pinned_reference_is_overlaid_on_every_chart_until_unpinned(server, tmp_path):
+def test_a_pinned_reference_is_overlaid_on_every_chart_until_unpinned(server, tmp_path, open_tab):
     counting = Counting()
     app = make_app(server, tmp_path, counting)
+    tab = open_tab(app)
     try:
         first = app.current
         app.pin(first)
         assert app.pin_button.label == "Unpin reference (trial #1)"
         app.controls.handles["stride_length"].value = 60.0
         assert wait_for(lambda: app.current.index == 2)
-        assert wait_for(lambda: app.plots._trial[0].params == app.current.params) and app.wait_idle(10)
+        assert wait_for(lambda: tab.plots._trial[0].params == app.current.params) and app.wait_idle(10)
         time.sleep(0.2)  # the presenter sent the new trial's charts
-        t = app.plots.zmp["x"].data[0]
+        t = tab.plots.zmp["x"].data[0]
         result = first.result
         cop_x = np.where(result.cop_valid, result.cop[:, 0], np.nan)
         expected = np.interp(t, result.t, cop_x) * 1000
         inside = t <= result.t[-1]
-        np.testing.assert_allclose(app.plots.zmp["x"].data[6][inside], expected[inside], atol=1e-6)
+        np.testing.assert_allclose(tab.plots.zmp["x"].data[6][inside], expected[inside], atol=1e-6)
         com_y = np.interp(t, result.t, result.com[:, 1]) * 1000
-        np.testing.assert_allclose(app.plots.com.data[4][inside], com_y[inside], atol=1e-6)
-        assert np.isfinite(app.plots.joint.data[3][inside]).all()
-        assert "reference ZMP x [mm]" in app.plots.to_csv().splitlines()[0]
+        np.testing.assert_allclose(tab.plots.com.data[4][inside], com_y[inside], atol=1e-6)
+        assert np.isfinite(tab.plots.joint.data[3][inside]).all()
+        assert "reference ZMP x [mm]" in tab.plots.to_csv().splitlines()[0]
         app.pin(None)
         for chart, k in (
-            (app.plots.zmp["x"], 6),
-            (app.plots.zmp["y"], 6),
-            (app.plots.com, 4),
-            (app.plots.joint, 3),
+            (tab.plots.zmp["x"], 6),
+            (tab.plots.zmp["y"], 6),
+            (tab.plots.com, 4),
+            (tab.plots.joint, 3),
         ):
             assert np.isnan(chart.data[k]).all(), "unpinned: no reference curve"
         assert app.pin_button.label == ui_app.PIN

@@ -115,8 +115,14 @@ class Evaluator:
     def close(self) -> None:
         self.runner.close()
 
-    def nominal(self, candidate: GaitParams | Gait, cancelled: Cancelled | None = None) -> Evaluation:
-        """Plan ``candidate`` (a saved Gait is taken as it is) and simulate it on the nominal model."""
+    def nominal(
+        self,
+        candidate: GaitParams | Gait,
+        cancelled: Cancelled | None = None,
+        on_planned: Callable[[Gait], None] | None = None,
+    ) -> Evaluation:
+        """Plan ``candidate`` (a saved Gait is taken as it is) and simulate it on the nominal model;
+        ``on_planned(gait)`` runs between the two (the browser shows the plan while it simulates)."""
         cancelled = cancelled or _never
         t0 = time.perf_counter()
         if not isinstance(candidate, GaitParams):
@@ -132,6 +138,10 @@ class Evaluator:
         t1 = time.perf_counter()
         if cancelled():
             raise EvaluationCancelled("cancelled after planning")
+        if on_planned is not None:
+            on_planned(gait)
+            if cancelled():
+                raise EvaluationCancelled("cancelled after planning")
         try:
             result = self.simulate(gait, self.variant)
         except TunerError as exc:

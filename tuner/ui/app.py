@@ -10,17 +10,21 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
   perturbation set (:meth:`~tuner.evaluation.Evaluator.robustness`) in a low-priority child process
   (:mod:`tuner.sim.variant_runner`; stopped when superseded) and adds the report to the trial's entry
   in the recording when the set finished — so every shown trial is recorded once, in order.
-* The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scene and
-  the charts, paced at 50 Hz while playing.
+* Between planning and simulating, the nominal worker computes the plan's kinematic playback and
+  publishes the plan alone (a trial numbered 0: no verdict yet), so the plan's pose and its ZMP/CoM
+  charts appear well before the physics verdict (issue 12, item 9).
+* The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scenes and
+  the charts, paced at 50 Hz while a tab plays.
 * The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
   deployment from another; the stream itself runs in the Deployment's thread.
 
 * The status strip (:mod:`tuner.ui.strip`) is written by whoever changes what it says (the workers,
   the deploy monitor); the camera follower (:mod:`tuner.ui.camera`) eases every tab's view in its own
-  thread towards the point the presenter last drew.
+  thread towards the point the presenter last drew in that tab.
 
-All state is server-global (``server.gui`` / ``server.scene``): every tab shows the same trial and the
-same playback; only the camera is per client.
+The trial, the verdict, the parameters and the Trials / Deploy folders are server-global (``server.gui``,
+every tab shows the same); the playback is per tab (:class:`~tuner.ui.tab.Tab`: its clock, Playback
+folder, robot, charts and camera), so pausing one tab leaves the others playing.
 """
 
 from __future__ import annotations
@@ -39,7 +43,6 @@ from pathlib import Path
 
 import numpy as np
 import viser
-from viser._messages import GuiSliderMark
 
 from tuner.errors import TunerError
 from tuner.evaluation import EvaluationCancelled, Evaluator
@@ -53,24 +56,17 @@ from tuner.ui import panels, scene, trials
 from tuner.ui.autotune import AutoTunePanel
 from tuner.ui.camera import CameraFollow
 from tuner.ui.deploy_panel import DeployPanel
-from tuner.ui.playback import FALL_HOLD, SPEEDS, PlaybackClock, Presenter, Replay
-from tuner.ui.plots import Plots
+from tuner.ui.playback import Presenter, Replay
 from tuner.ui.stability import StabilityPanel
 from tuner.ui.strip import RobotLine, StatusStrip
+from tuner.ui.tab import Tab
 from tuner.ui.trials import Request, Trial, TrialHistory
 from tuner.ui.worker import CancelToken, LatestWorker
 
-SOURCES = {"simulated (physics)": "simulated", "planned (kinematic)": "planned"}
-QUALITIES = {"fast": False, "full (shadows, reflections)": True}
 HISTORY_BUTTONS = 10
 """Newest trials listed with a restore button; count."""
 VERDICT_FIRST = 0.06
 """Delay between showing a trial's verdict and sending its replay and chart data; s."""
-STEP_SECONDS = 0.04
-"""One step of the Step buttons and the arrow keys (5 control ticks); s."""
-STEP_BACK, STEP_FORWARD = "◀ step", "step ▶"
-"""The Step buttons' labels (web_assets/page.js clicks them for the arrow keys)."""
-SCRUBBER_PERIOD = 0.2
 UNDO, REDO = "↶ undo", "redo ↷"
 PIN = "Pin as reference"
 PRESETS: dict[str, Callable[[], GaitParams]] = {
@@ -79,7 +75,6 @@ PRESETS: dict[str, Callable[[], GaitParams]] = {
 }
 """The presets listed before the saved gaits in Trials → Preset."""
 EXPORT_TOML, EXPORT_CSV = "parameters (TOML)", "plot data (CSV)"
-"""Minimum wall time between two updates of the time scrubber while playing; s."""
 
 
 def _theme() -> dict:
@@ -155,7 +150,6 @@ class TunerApp:
         self._build_status()
         self.controls = panels.Controls(server, GaitParams, self._help, self._on_controls, self._reset)
         self.controls.show(self.defaults)
-        self._build_playback()
         self._build_trials()
         self.deploy = DeployPanel(  # deploy writes the gains of the profile the simulations use
             server,
@@ -168,15 +162,16 @@ class TunerApp:
         self.autotune = AutoTunePanel(server, sliders, self.load_params)  # issue 11
         self.stability = StabilityPanel(server, sliders, self.load_params)
         self._build_help()
-        self.scene = scene.WalkScene(server, self.pipeline.geometry())
+        self.scene = scene.WalkScene(server)
+        self._bodies = self.pipeline.geometry()
         self.camera = CameraFollow(
             server, np.subtract(_theme()["camera_position"], _theme()["camera_look_at"])
         )
-        self._build_plots()
-        self.quality.on_update(lambda _e: self.scene.set_quality(QUALITIES[self.quality.value]))
-        self.clock = PlaybackClock()
         self._replays: dict[str, Replay] = {}
-        self._last_scrub = 0.0
+        self._shown: Trial | None = None
+        """The trial the presenter installed last (a plan-only trial while simulating)."""
+        self.tabs: dict[int, Tab] = {}
+        """Every open browser tab's playback, by viser client id."""
         self.worker: LatestWorker[Request, Trial] = LatestWorker(
             self._evaluate,
             self._show_trial,
@@ -193,7 +188,9 @@ class TunerApp:
             on_busy=self._busy_changed,
             name="robustness-worker",
         )
-        self.presenter = Presenter(self.clock, self._draw, self._apply, self._on_tick)
+        self.presenter: Presenter[Trial, Tab] = Presenter(self._apply, self._install)
+        server.on_client_connect(self._tab_opened)
+        server.on_client_disconnect(self._tab_closed)
         self.submit(Request(self.defaults))
         self.pipeline.evaluator.start()
 
@@ -226,57 +223,6 @@ class TunerApp:
                 gui.add_markdown(f"Robot profile: {self.pipeline.profile_name}")
             self.verdict = gui.add_html("<i>no trial yet</i>")
             self.message = gui.add_markdown("", visible=False)
-
-    def _build_playback(self) -> None:
-        gui = self.server.gui
-        with gui.add_folder("Playback", order=20):
-            self.play_button = gui.add_button(
-                "Pause", icon=viser.Icon.PLAYER_PAUSE, hint="Play or pause the replay of the current trial."
-            )
-            self.source = gui.add_dropdown(
-                "Replay",
-                tuple(SOURCES),
-                initial_value=next(iter(SOURCES)),
-                hint="Simulated = MuJoCo physics with servo models; planned = the "
-                "joint targets played kinematically, stance foot pinned.",
-            )
-            self.speed = gui.add_dropdown("Speed", tuple(f"{s:g}×" for s in SPEEDS), initial_value="1×")
-            self.scrubber = gui.add_slider(
-                "Time [s]",
-                min=0.0,
-                max=1.0,
-                step=0.008,
-                initial_value=0.0,
-                hint="Drag to scrub through the walk.",
-            )
-            self.step_buttons = gui.add_button_group(
-                "Step", (STEP_BACK, STEP_FORWARD), hint=f"Pause and step {STEP_SECONDS:g} s (keys ← →)."
-            )
-            self.loop = gui.add_checkbox("Loop", initial_value=True)
-            self.follow = gui.add_checkbox(
-                "Camera follows the robot",
-                initial_value=True,
-                hint="Keep the robot in the middle of the free part of the view; off: the view stays put.",
-            )
-            self.frame_button = gui.add_button(
-                "Frame the whole walk",
-                icon=viser.Icon.ZOOM_OUT_AREA,
-                hint="Show the whole walk at once (turns following off).",
-            )
-            self.quality = gui.add_dropdown(
-                "Rendering",
-                tuple(QUALITIES),
-                initial_value=next(iter(QUALITIES)),
-                hint="Full lighting and shadows need a GPU; fast keeps software WebGL responsive.",
-            )
-        self.play_button.on_click(lambda _e: self.set_playing(not self.clock.playing))
-        self.source.on_update(lambda _e: self._source_changed())
-        self.speed.on_update(lambda _e: self._speed_changed())
-        self.loop.on_update(lambda _e: self._loop_changed())
-        self.scrubber.on_update(self._scrubbed)
-        self.follow.on_update(lambda _e: self._follow_changed())
-        self.frame_button.on_click(lambda _e: self.frame_walk())
-        self.step_buttons.on_click(lambda e: self.step(-1 if e.target.value == STEP_BACK else 1))
 
     def _build_trials(self) -> None:
         gui = self.server.gui
@@ -335,14 +281,6 @@ class TunerApp:
         with self.server.gui.add_folder("Help", order=40, expand_by_default=False):
             self.server.gui.add_markdown("\n\n".join(rows))
 
-    def _build_plots(self) -> None:
-        panel = self.server.gui.add_panel()
-        with panel.add_tab("Plots", viser.Icon.CHART_LINE):
-            self.plots = Plots(self.server)
-        panel.dock_left()
-        panel.set_width(460)
-        self.plots_panel = panel
-
     # -- parameters -> worker ----------------------------------------------------------------------
     def _on_controls(self, values: dict) -> None:
         try:
@@ -382,11 +320,16 @@ class TunerApp:
         self.reference = trial
         if trial is None:
             self.pin_button.label, self.pin_button.icon = PIN, viser.Icon.PIN
-            self.plots.set_reference(None, None)
         else:
             self.pin_button.label = f"Unpin reference (trial #{trial.index})"
             self.pin_button.icon = viser.Icon.PINNED_OFF
-            self.plots.set_reference(trial.gait, trial.result)
+        for tab in self.presenter.tabs:
+            tab.plots.set_reference(*self._reference_curves())
+
+    def _reference_curves(self) -> tuple:
+        """(gait, result) of the pinned trial, or (None, None)."""
+        ref = self.reference
+        return (None, None) if ref is None else (ref.gait, ref.result)
 
     def undo(self) -> None:
         """Show and evaluate the parameters before the last change (Trials → Change)."""
@@ -403,9 +346,9 @@ class TunerApp:
         self.controls.show(params)
         self.submit(Request(params))
 
-    def export(self, what: str) -> tuple[str, bytes]:
+    def export(self, what: str, tab: Tab | None = None) -> tuple[str, bytes]:
         """(file name, content) of the trial on screen: its parameters as TOML or the plots' data as
-        CSV (``what``: EXPORT_TOML or EXPORT_CSV)."""
+        CSV (``what``: EXPORT_TOML or EXPORT_CSV; the charts of ``tab``, default the first tab's)."""
         with self._lock:
             trial = self.current
         if trial is None:
@@ -417,14 +360,17 @@ class TunerApp:
         if what == EXPORT_TOML:
             return f"{name}-trial{trial.index}.toml", trial.params.to_toml().encode()
         if what == EXPORT_CSV:
-            return f"{name}-trial{trial.index}.csv", self.plots.to_csv().encode()
+            tabs = self.presenter.tabs if tab is None else (tab,)
+            if not tabs:
+                raise TunerError("no charts to export: open the tuner in a browser tab first")
+            return f"{name}-trial{trial.index}.csv", tabs[0].plots.to_csv().encode()
         raise TunerError(f"export {what!r}; allowed: {EXPORT_TOML!r}, {EXPORT_CSV!r}")
 
     def _export_clicked(self, event: viser.GuiEvent) -> None:
         if event.client is None:
             return
         try:
-            filename, content = self.export(event.target.value)
+            filename, content = self.export(event.target.value, self.tabs.get(event.client_id or -1))
         except TunerError as exc:
             self._trials_message(f"**Not downloaded:** {exc}")
             return
@@ -432,13 +378,25 @@ class TunerApp:
         event.client.send_file_download(filename, content, save_immediately=True)
 
     def _evaluate(self, request: Request, token: CancelToken) -> Trial:
-        evaluation = self.pipeline.evaluator.nominal(request.candidate, token.stale)
-        planned = None
-        if evaluation.gait is not None and evaluation.error is None:
+        kinematic: list[BodyPoses | TunerError] = []
+
+        def show_plan(gait: Gait) -> None:
+            """Between planning and simulating: the plan's playback and charts go out first."""
             try:
-                planned = self.pipeline.kinematic_playback(evaluation.gait)
+                kinematic.append(self.pipeline.kinematic_playback(gait))
             except TunerError as exc:
-                evaluation = dataclasses.replace(evaluation, result=None, verdict=None, error=str(exc))
+                kinematic.append(exc)
+                return
+            if not token.stale():
+                self.presenter.publish(
+                    Trial(0, gait.params, gait=gait, planned=kinematic[0], source=request.source)  # type: ignore[arg-type]
+                )
+
+        evaluation = self.pipeline.evaluator.nominal(request.candidate, token.stale, on_planned=show_plan)
+        planned = kinematic[0] if kinematic else None
+        if isinstance(planned, TunerError):
+            evaluation = dataclasses.replace(evaluation, result=None, verdict=None, error=str(planned))
+            planned = None
         return Trial.of(0, evaluation, planned, request.source)  # numbered when shown
 
     def _show_verdict(self, trial: Trial) -> None:
@@ -534,8 +492,8 @@ class TunerApp:
         self.progress.visible = nominal or robust
         self.progress.color = "blue" if nominal else "gray"
         if nominal:
-            self.status.content = "Planning and simulating…"
-            self.strip.set_work("planning and simulating…")
+            self.status.content = "Planning…"
+            self.strip.set_work("planning…")
         elif robust:
             self.status.content = "Running the perturbation set…"
             self.strip.set_work("perturbation set…")
@@ -673,102 +631,52 @@ class TunerApp:
         self._trials_message(f"Loaded `{path.name}`; simulating it as saved…")
         self.submit(Request(gait.params, gait=gait, source=f"loaded {path.name}"))
 
-    # -- playback ----------------------------------------------------------------------------------
-    def set_playing(self, playing: bool) -> None:
-        with self.presenter.lock:
-            if playing and self.clock.t >= self.clock.duration and not self.clock.loop:
-                self.clock.t = 0.0
-            self.clock.playing = playing
-        self.play_button.label = "Pause" if playing else "Play"
-        self.play_button.icon = viser.Icon.PLAYER_PAUSE if playing else viser.Icon.PLAYER_PLAY
-        self.presenter.redraw()
+    # -- playback (every tab its own: tuner.ui.tab) --------------------------------------------------
+    def _tab_opened(self, client: viser.ClientHandle) -> None:
+        tab = Tab(client, self._bodies, self.presenter, self.camera, self.walk_box)
+        self.tabs[client.client_id] = tab
+        self.presenter.add(tab)
 
-    def step(self, direction: int) -> None:
-        """Pause and move the replay by one STEP_SECONDS back (-1) or forward (+1)."""
-        if self.clock.playing:
-            self.set_playing(False)
-        self.seek(self.clock.t + direction * STEP_SECONDS)
+    def _tab_closed(self, client: viser.ClientHandle) -> None:
+        tab = self.tabs.pop(client.client_id, None)
+        if tab is not None:
+            self.presenter.remove(tab)
+        self.camera.forget(client.client_id)
 
-    def seek(self, t: float) -> None:
-        with self.presenter.lock:
-            self.clock.seek(t)
-        self.presenter.redraw()
-
-    def _scrubbed(self, event) -> None:
-        if event.client_id is not None:  # a person dragged it (the presenter's own updates have no client)
-            self.seek(float(self.scrubber.value))
-
-    def _speed_changed(self) -> None:
-        with self.presenter.lock:
-            self.clock.speed = float(self.speed.value.rstrip("×"))
-
-    def _loop_changed(self) -> None:
-        with self.presenter.lock:
-            self.clock.loop = bool(self.loop.value)
-
-    def _source_changed(self) -> None:
-        self.presenter.publish(None)
-        self.presenter.redraw()
-
-    @property
-    def replay(self) -> Replay | None:
-        return self._replays.get(SOURCES[self.source.value]) or self._replays.get("planned")
-
-    def _apply(self, trial: Trial | None) -> None:
-        """Presenter thread: install a trial's replays, static overlays and chart data."""
-        if trial is not None and trial.gait is not None:
-            replays = {}
-            if trial.result is not None:
-                replays["simulated"] = Replay(trial.gait, "simulated", result=trial.result)
-            if trial.planned is not None:
-                replays["planned"] = Replay(trial.gait, "planned", planned=trial.planned)
-            self._replays = replays
-            self.scene.set_walk(trial.gait.footprints, trial.gait.com)
-            self.plots.set_trial(trial.gait, trial.result)
-        replay = self.replay
-        if replay is None:
+    def _apply(self, trial: Trial) -> None:
+        """Presenter thread: install a trial's replays, static overlays and every tab's charts; a
+        plan-only trial (numbered 0) says that the simulation is still running."""
+        if trial.gait is None:
             return
-        with self.presenter.lock:
-            self.clock.duration = replay.duration
-            self.clock.end_hold = FALL_HOLD if replay.fall_time is not None else 0.0
-            self.clock.seek(self.clock.t)
-        self.scrubber.max = max(replay.duration, 0.008)
-        marks = [(0.0, "0"), (round(replay.duration, 3), f"{replay.duration:.1f} s")]
-        if replay.fall_time is not None:  # the fall on the timeline
-            marks.insert(1, (round(replay.fall_time, 3), f"fell {replay.fall_time:.1f} s"))
-        self.scrubber._marks = tuple(GuiSliderMark(value, label) for value, label in marks)
+        replays = {}
+        if trial.result is not None:
+            replays["simulated"] = Replay(trial.gait, "simulated", result=trial.result)
+        if trial.planned is not None:
+            replays["planned"] = Replay(trial.gait, "planned", planned=trial.planned)
+        self._replays, self._shown = replays, trial
+        self.scene.set_walk(trial.gait.footprints, trial.gait.com)
+        for tab in self.presenter.tabs:
+            self._install(tab)
+        if trial.index == 0 and self.worker.busy:  # sent after the plan's data: what the page sees first
+            self.status.content = "Plan shown; simulating…"
+            self.strip.set_work("plan shown · simulating…")
 
-    def _draw(self, t: float) -> None:
-        replay = self.replay
-        if replay is not None:
-            frame = replay.frame(t)
-            self.scene.show(frame)
-            self.camera.follow(frame.com)
+    def _install(self, tab: Tab) -> None:
+        """Presenter thread: show the installed trial in ``tab`` (a new tab, or its source changed)."""
+        shown = self._shown
+        if shown is not None:
+            tab.show(self._replays, shown.gait, shown.result, self._reference_curves())
 
-    def _follow_changed(self) -> None:
-        self.camera.enabled = bool(self.follow.value)
-        self.presenter.redraw()
-
-    def frame_walk(self) -> None:
-        """Show the whole walk of the trial on screen in every tab (following off)."""
+    def walk_box(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The world box (lo, hi; m) around the walk of the trial on screen (Frame the whole walk)."""
         with self._lock:
             trial = self.current
         if trial is None or trial.gait is None:
-            return
+            return None
         xy = np.asarray(trial.gait.footprints, float)[:, :2]
         if not len(xy):
             xy = np.asarray(trial.gait.com, float)[:, :2]
-        lo = np.array([*xy.min(axis=0), 0.0])
-        hi = np.array([*xy.max(axis=0), 0.3])
-        self.follow.value = False  # type: ignore[misc]  # its callback turns following off (viser's setter)
-        self.camera.frame_walk(lo, hi)
-
-    def _on_tick(self, t: float, playing: bool) -> None:
-        self.plots.set_cursor(t, force=not playing)
-        now = time.perf_counter()
-        if not playing or now - self._last_scrub >= SCRUBBER_PERIOD:
-            self._last_scrub = now
-            self.scrubber.value = round(t / 0.008) * 0.008  # type: ignore[misc]  # viser's value setter is not adjacent to its getter
+        return np.array([*xy.min(axis=0), 0.0]), np.array([*xy.max(axis=0), 0.3])
 
     # -- lifecycle ---------------------------------------------------------------------------------
     def wait_idle(self, timeout: float = 60.0) -> bool:

@@ -3,9 +3,9 @@
 Two sources can be replayed: the *simulated* walk (MuJoCo body poses, the measured centre of pressure
 and the support polygon of the feet actually in contact) and the *planned* walk (kinematic playback of
 the joint targets with the stance foot pinned, the planned support polygon). The presenter is the only
-thread that touches the 3D scene and the plots' cursor: it wakes at a fixed cadence (absolute
-deadlines, never a busy loop — viser's sender would starve, ``facts/libraries.md`` §3), applies a newly
-published trial, advances the clock and draws one frame.
+thread that touches the 3D scenes and the charts: it wakes at a fixed cadence (absolute deadlines,
+never a busy loop — viser's sender would starve, ``facts/libraries.md`` §3), applies a newly published
+trial, advances every tab's clock and draws one frame per playing tab.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Generic, Protocol, TypeVar
 
 import numpy as np
 
@@ -228,52 +228,86 @@ T = TypeVar("T")
 """What the presenter installs (the UI's trials)."""
 
 
-class Presenter(Generic[T]):
-    """The paced thread that draws: new trial → static overlays and plots; each tick → one frame.
+class Tab(Protocol):
+    """What the presenter drives in each browser tab: its own clock, a frame drawn at a time."""
 
-    ``draw(t)`` draws the current replay at time t; ``apply(item)`` installs a published item (called in
-    this thread so no two threads ever write the scene); ``on_tick(t, playing)`` runs after each drawn
-    frame (the scrubber and the plot cursor throttle themselves).
+    clock: PlaybackClock
+
+    def draw(self, t: float) -> None:
+        """Draw the tab's replay at time ``t`` (s from its start)."""
+
+    def on_tick(self, t: float, playing: bool) -> None:
+        """After a drawn frame (the tab's scrubber and chart cursor throttle themselves)."""
+
+
+K = TypeVar("K", bound=Tab)
+"""The tabs the presenter draws."""
+
+
+class Presenter(Generic[T, K]):
+    """The paced thread that draws: a new trial → ``apply(item)`` (static overlays, every tab's charts);
+    a new tab → ``install(tab)``; each tick → every tab's clock advances and one frame is drawn per tab
+    that plays (or was asked to redraw). Every write to the 3D scenes and charts happens in this thread.
+
+    One thread for every tab, each with its own :class:`PlaybackClock`: pausing one tab leaves the others
+    playing, and the replay data (one :class:`Replay` per trial and source) is shared.
     """
 
     def __init__(
         self,
-        clock: PlaybackClock,
-        draw: Callable[[float], None],
         apply: Callable[[T], None],
-        on_tick: Callable[[float, bool], None],
+        install: Callable[[K], None],
         rate: float = FRAME_RATE,
     ) -> None:
-        self.clock = clock
-        self._draw, self._apply, self._on_tick = draw, apply, on_tick
+        self._apply, self._install = apply, install
         self.period = 1.0 / rate
         self.lock = threading.Lock()
+        """Guards every tab's clock (GUI callbacks seek and pause while this thread advances)."""
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._pending: list[tuple[T, float]] = []
-        self._dirty = True
+        self._tabs: list[K] = []
+        self._new: list[K] = []
+        self._dirty: set[int] = set()
         self.hold = False
-        """Freeze the replay (no clock, no frames) — set while a new trial is computed, so the browser
-        stops rendering and the simulation gets the CPU (2 cores: SwiftShader alone takes one)."""
+        """Freeze every replay (no clock, no frames but a redraw) — set while a new trial is computed,
+        so the browser stops rendering and the simulation gets the CPU (2 cores: SwiftShader alone
+        takes one)."""
         self.sent: deque[float] = deque(maxlen=2000)
         """perf_counter() of every frame drawn (for the cadence benchmark)."""
         self.errors: deque[str] = deque(maxlen=20)
         self._thread = threading.Thread(target=self._loop, name="presenter", daemon=True)
         self._thread.start()
 
-    def publish(self, item: T, delay: float = 0.0) -> None:
-        """Hand over an item for ``apply`` after ``delay`` seconds (the newest pending item wins, except
-        that None — "re-read the settings" — never replaces a pending trial, whose apply reads them too:
-        a source switch right after a change must not drop the new trial)."""
+    @property
+    def tabs(self) -> tuple[K, ...]:
+        """The tabs drawn (installed) so far."""
         with self.lock:
-            if item is None and any(pending is not None for pending, _when in self._pending):
-                return
+            return tuple(self._tabs)
+
+    def add(self, tab: K) -> None:
+        """Draw ``tab`` from the next tick, after ``install(tab)``; again for a tab already drawn
+        re-installs it (its replay source changed)."""
+        with self.lock:
+            if tab not in self._new:
+                self._new.append(tab)
+        self._wake.set()
+
+    def remove(self, tab: K) -> None:
+        with self.lock:
+            self._tabs = [t for t in self._tabs if t is not tab]
+            self._new = [t for t in self._new if t is not tab]
+
+    def publish(self, item: T, delay: float = 0.0) -> None:
+        """Hand over an item for ``apply`` after ``delay`` seconds (the newest pending item wins)."""
+        with self.lock:
             self._pending = [(item, time.perf_counter() + delay)]
         self._wake.set()
 
-    def redraw(self) -> None:
-        """Draw the current time again at the next tick (after a seek, a source switch, …)."""
-        self._dirty = True
+    def redraw(self, tab: K | None = None) -> None:
+        """Draw ``tab`` (every tab: None) at its current time at the next tick (a seek, a pause…)."""
+        with self.lock:
+            self._dirty.update(id(t) for t in (self._tabs if tab is None else [tab]))
         self._wake.set()
 
     def close(self) -> None:
@@ -290,24 +324,35 @@ class Presenter(Generic[T]):
                 due = [item for item, when in self._pending if when <= now]
                 if due:
                     self._pending = []
+                new, self._new = self._new, []
+            any_playing = False
             try:
                 for item in due:
                     self._apply(item)
-                    self._dirty = True
-                    now = time.perf_counter()
-                with self.lock:
-                    if not self.hold:
-                        self.clock.advance(now - last)
-                    t, playing = self.clock.t, self.clock.playing and not self.hold
-                last = now
-                if playing or self._dirty:
-                    self._dirty = False
-                    self._draw(t)
-                    self.sent.append(time.perf_counter())
-                    self._on_tick(t, playing)
+                    self.redraw()
+                for tab in new:
+                    self._install(tab)
+                    with self.lock:
+                        if tab not in self._tabs:
+                            self._tabs.append(tab)
+                        self._dirty.add(id(tab))
+                now = time.perf_counter()
+                for tab in self.tabs:
+                    with self.lock:
+                        if not self.hold:
+                            tab.clock.advance(now - last)
+                        t, playing = tab.clock.t, tab.clock.playing and not self.hold
+                        dirty = id(tab) in self._dirty
+                        self._dirty.discard(id(tab))
+                    any_playing |= playing
+                    if playing or dirty:
+                        tab.draw(t)
+                        self.sent.append(time.perf_counter())
+                        tab.on_tick(t, playing)
             except Exception as exc:  # a drawing bug must not kill playback; it is shown in the panel
                 self.errors.append(f"{type(exc).__name__}: {exc}")
-            if playing:
+            last = now
+            if any_playing:
                 next_tick += self.period
                 delay = next_tick - time.perf_counter()
                 if delay < -self.period:  # fell behind (e.g. a large trial upload): resynchronise

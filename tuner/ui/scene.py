@@ -54,7 +54,9 @@ class _Batch:
 class RobotMirror:
     """The robot as batched meshes, posed from per-body world poses."""
 
-    def __init__(self, server: viser.ViserServer, bodies: Sequence, root: str = "/robot") -> None:
+    def __init__(
+        self, target: viser.ViserServer | viser.ClientHandle, bodies: Sequence, root: str = "/robot"
+    ) -> None:
         body_index, local_pos, local_quat, kinds, sizes, colors = [], [], [], [], [], []
         for b, body in enumerate(bodies):
             for g in body.geoms:
@@ -81,7 +83,7 @@ class RobotMirror:
         for n, (key, members) in enumerate(groups.items()):
             idx = np.asarray(members, int)
             mesh, scales = _unit_mesh(key, sizes_arr[idx])
-            handle = server.scene.add_batched_meshes_simple(
+            handle = target.scene.add_batched_meshes_simple(
                 f"{root}/batch{n}_{key[0]}",
                 vertices=mesh.vertices.astype(np.float32),
                 faces=mesh.faces.astype(np.uint32),
@@ -218,68 +220,21 @@ class Frame:
     """The simulated robot has fallen by now (it is drawn tinted)."""
 
 
-class WalkScene:
-    """The whole 3D view: robot mirror, floor overlays, markers and trails."""
+Target = viser.ViserServer | viser.ClientHandle
+"""Where nodes are added: every tab (the server) or one tab (a client)."""
 
-    def __init__(self, server: viser.ViserServer, bodies: Sequence) -> None:
+
+class WalkScene:
+    """What every tab's 3D view shares: the floor and the trial's static overlays (footprints, CoM path)."""
+
+    def __init__(self, server: viser.ViserServer) -> None:
         self._server = server
         server.scene.set_up_direction("+z")
         server.scene.add_grid(
             "/floor", width=3.0, height=1.5, cell_size=0.05, position=(0.6, 0.0, 0.0), section_size=0.25
         )
-        self.robot = RobotMirror(server, bodies)
-        seg_colors = np.tile(np.array(COLOR_SUPPORT, np.uint8), (POLYGON_VERTICES, 2, 1))
-        self._support = server.scene.add_line_segments(
-            "/overlay/support_polygon",
-            closed_segments(np.zeros((0, 2)), POLYGON_VERTICES),
-            seg_colors,
-            thickness=3.0,
-            thickness_units="screen",
-        )
-        self._trails = {}
-        self._markers = {}
-        for key, color, size in (
-            ("zmp_ref", COLOR_ZMP_REF, 0.006),
-            ("zmp_plan", COLOR_ZMP_PLAN, 0.006),
-            ("cop", COLOR_COP, 0.007),
-        ):
-            self._trails[key] = server.scene.add_point_cloud(
-                f"/overlay/{key}_trail",
-                np.zeros((TRAIL_SAMPLES, 3), np.float32),
-                color,
-                point_size=size * 0.6,
-                point_shape="circle",
-                precision="float32",
-                point_shading="flat",
-            )
-            self._markers[key] = server.scene.add_icosphere(
-                f"/overlay/{key}",
-                radius=size,
-                color=color,
-                cast_shadow=False,
-                receive_shadow=False,
-            )
-        self._com = server.scene.add_icosphere(
-            "/overlay/com", radius=0.01, color=COLOR_COM, cast_shadow=False, receive_shadow=False
-        )
-        self._com_shadow = server.scene.add_icosphere(
-            "/overlay/com_ground", radius=0.006, color=COLOR_COM, cast_shadow=False, receive_shadow=False
-        )
         self._footprints: viser.SceneNodeHandle | None = None
         self._com_path: list[viser.SceneNodeHandle] = []
-        self._fill_light = server.scene.add_light_hemisphere(
-            "/lights/fill", sky_color=(255, 255, 255), ground_color=(120, 120, 130), intensity=2.2
-        )
-        self.set_quality(full=False)
-
-    def set_quality(self, full: bool) -> None:
-        """Full = image-based lighting and shadows (a GPU draws them for free); fast = a hemisphere
-        light, no shadows: with software WebGL (SwiftShader) this doubles the frame rate and halves the
-        browser's input latency, measured on 2 cores (benchmarks/bench_ui.py)."""
-        self._server.scene.configure_environment_map("warehouse" if full else None)
-        self._server.scene.configure_default_lights(enabled=True, cast_shadow=full)
-        self._fill_light.visible = not full
-        self.robot.set_shadows(full)
 
     def set_walk(self, footprints: np.ndarray, com_path: np.ndarray) -> None:
         """Replace the static overlays of a trial: planned footprints (k,4) and CoM path (n,3)."""
@@ -313,9 +268,68 @@ class WalkScene:
                     )
                 )
 
+
+class TabScene:
+    """What one tab's 3D view draws at its own replay time: the robot, the support polygon, the ZMP
+    and CoP points with their trails, the CoM marker (and the lights its quality setting picks)."""
+
+    def __init__(self, target: Target, bodies: Sequence) -> None:
+        self._target = target
+        self.robot = RobotMirror(target, bodies)
+        seg_colors = np.tile(np.array(COLOR_SUPPORT, np.uint8), (POLYGON_VERTICES, 2, 1))
+        self._support = target.scene.add_line_segments(
+            "/tab/support_polygon",
+            closed_segments(np.zeros((0, 2)), POLYGON_VERTICES),
+            seg_colors,
+            thickness=3.0,
+            thickness_units="screen",
+        )
+        self._trails = {}
+        self._markers = {}
+        for key, color, size in (
+            ("zmp_ref", COLOR_ZMP_REF, 0.006),
+            ("zmp_plan", COLOR_ZMP_PLAN, 0.006),
+            ("cop", COLOR_COP, 0.007),
+        ):
+            self._trails[key] = target.scene.add_point_cloud(
+                f"/tab/{key}_trail",
+                np.zeros((TRAIL_SAMPLES, 3), np.float32),
+                color,
+                point_size=size * 0.6,
+                point_shape="circle",
+                precision="float32",
+                point_shading="flat",
+            )
+            self._markers[key] = target.scene.add_icosphere(
+                f"/tab/{key}",
+                radius=size,
+                color=color,
+                cast_shadow=False,
+                receive_shadow=False,
+            )
+        self._com = target.scene.add_icosphere(
+            "/tab/com", radius=0.01, color=COLOR_COM, cast_shadow=False, receive_shadow=False
+        )
+        self._com_shadow = target.scene.add_icosphere(
+            "/tab/com_ground", radius=0.006, color=COLOR_COM, cast_shadow=False, receive_shadow=False
+        )
+        self._fill_light = target.scene.add_light_hemisphere(
+            "/tab/fill_light", sky_color=(255, 255, 255), ground_color=(120, 120, 130), intensity=2.2
+        )
+        self.set_quality(full=False)
+
+    def set_quality(self, full: bool) -> None:
+        """Full = image-based lighting and shadows (a GPU draws them for free); fast = a hemisphere
+        light, no shadows: with software WebGL (SwiftShader) this doubles the frame rate and halves the
+        browser's input latency, measured on 2 cores (benchmarks/bench_ui.py)."""
+        self._target.scene.configure_environment_map("warehouse" if full else None)
+        self._target.scene.configure_default_lights(enabled=True, cast_shadow=full)
+        self._fill_light.visible = not full
+        self.robot.set_shadows(full)
+
     def show(self, frame: Frame) -> None:
         """Draw one instant (call from the one presenter thread, paced ≤ 60 Hz)."""
-        with self._server.atomic():
+        with self._target.atomic():
             self.robot.set_pose(frame.body_pos, frame.body_quat)
             self.robot.set_tint(frame.fallen)
             self._support.points = closed_segments(frame.support_xy, POLYGON_VERTICES).astype(np.float32)
