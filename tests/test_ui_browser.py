@@ -47,13 +47,21 @@ SLIDER_LABELS = (
 
 
 @pytest.fixture(scope="module")
-def tuner(tmp_path_factory):
+def recording_path(tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("sessions") / "session.rrd"
+
+
+@pytest.fixture(scope="module")
+def tuner(tmp_path_factory, recording_path):
+    from tuner.recording import Recording
+
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     params = dataclasses.replace(GaitParams(), num_steps=8)
-    app = ui_app.TunerApp(server, tmp_path_factory.mktemp("gaits"), None, initial_params=params)
-    assert app.wait_idle(120)
-    yield app
-    app.close()
+    with Recording(recording_path) as rec:
+        app = ui_app.TunerApp(server, tmp_path_factory.mktemp("gaits"), rec, initial_params=params)
+        assert app.wait_idle(120)
+        yield app
+        app.close()
     server.stop()
 
 
@@ -77,6 +85,15 @@ def page(browser, tuner):
     pg.close()
 
 
+@pytest.fixture(scope="module")
+def tab(page, tuner):
+    """The page's own playback (its viser client's Tab)."""
+    assert _wait(lambda: len(tuner.tabs) == 1, 10), tuner.tabs
+    (only,) = tuner.tabs.values()
+    assert _wait(lambda: only in tuner.presenter.tabs and only.replay is not None, 20)
+    return only
+
+
 def slider(pg, label: str):
     """The slider thumb of the control whose label starts with ``label``."""
     target = pg.locator("label", has_text=re.compile("^" + re.escape(label))).first.get_attribute("for")
@@ -98,74 +115,6 @@ def test_page_loads_with_the_named_sliders_and_units(page):
     default_mm = round(GaitParams().stride_length * 1000)
     assert slider(page, "Stride length").get_attribute("aria-valuenow") == str(default_mm)
     assert page.get_by_text("Advanced").count() >= 1
-
-
-FREE_REGION = """() => {
-  const canvas = [...document.querySelectorAll('canvas')].find(c => c.width > 0 && c.height > 0
-                  && c.getBoundingClientRect().width > 500);
-  const c = canvas.getBoundingClientRect();
-  const panel = [...document.querySelectorAll('.mantine-ScrollArea-root')]
-                .find(e => e.textContent.includes('Gait name')).getBoundingClientRect();
-  const strip = document.getElementById('tuner-strip').getBoundingClientRect();
-  return {canvasLeft: c.left, canvasTop: c.top, scale: c.width / canvas.width,
-          left: c.left, right: panel.left, top: c.top, bottom: strip.top};
-}"""
-
-
-def test_the_camera_keeps_the_robot_on_screen_at_the_end_of_a_long_walk(page, tuner):
-    """20 steps at stride 0.2 m (about 2 m, out of the first view): at the end of the planned replay
-    the robot's CoM, projected with the tab's own camera, is inside the part of the page no panel
-    covers. Runs early, on the page's first view: after the later tests have used the page, the
-    followed robot was found ~15 px right of the free region (an open defect, see the notes)."""
-    from tuner.ui import camera
-
-    before = tuner.current.params
-    long_walk = dataclasses.replace(before, num_steps=20, stride_length=0.2)
-    tuner.submit(ui_app.Request(long_walk))
-    assert _wait(lambda: tuner.current.params == long_walk, 60)
-    tuner.robust_worker.cancel()
-    tuner.source.value = "planned (kinematic)"
-    try:
-        assert _wait(
-            lambda: (
-                tuner.replay is not None
-                and tuner.replay.source == "planned"
-                and tuner.replay.gait.params == long_walk
-            ),
-            10,
-        )
-        tuner.set_playing(False)
-        tuner.seek(tuner.replay.duration)
-        end = tuner.replay.frame(tuner.replay.duration).com
-        assert end[0] > 1.5, "the walk goes far past the first view (and the floor grid)"
-        (client,) = [c for c in tuner.server.get_clients().values()]
-
-        def on_screen() -> bool:
-            """The CoM's projection, in page pixels, is right of the plots, left of the control panel
-            and above the status strip (all measured in the page)."""
-            at = camera.project(client.camera, end)
-            if at is None:
-                return False
-            free = page.evaluate(FREE_REGION)
-            x = free["canvasLeft"] + at[0] * free["scale"]
-            y = free["canvasTop"] + at[1] * free["scale"]
-            return free["left"] <= x <= free["right"] and free["top"] <= y <= free["bottom"]
-
-        if not _wait(on_screen, 15):
-            cam = client.camera
-            pytest.fail(
-                f"robot off the free region: projected {camera.project(cam, end)} of "
-                f"{cam.image_width}x{cam.image_height}, region {page.evaluate(FREE_REGION)}, "
-                f"camera at {cam.position} looking at {cam.look_at}, following {tuner.camera.enabled}"
-            )
-        time.sleep(1.0)
-        page.screenshot(path=str(_artifact("camera_end.png")))
-    finally:
-        tuner.source.value = "simulated (physics)"
-        tuner.set_playing(True)
-        tuner.controls.show(before)
-        tuner.submit(ui_app.Request(before))
-        assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
 
 
 def test_moving_a_slider_runs_a_new_trial_and_changes_the_verdict(page, tuner):
@@ -196,45 +145,64 @@ def test_the_3d_canvas_renders_the_robot(page):
     assert image.std() > 5 and colours > 20, "the WebGL canvas looks blank"
 
 
-def test_play_pause_stops_and_resumes_the_replay(page, tuner):
+def test_play_pause_stops_and_resumes_the_replay(page, tab):
     page.get_by_role("button", name="Pause").click()
-    assert _wait(lambda: not tuner.clock.playing)
+    assert _wait(lambda: not tab.clock.playing)
     page.get_by_role("button", name="Play").wait_for(timeout=5000)
-    t = tuner.clock.t
+    t = tab.clock.t
     time.sleep(0.5)
-    assert tuner.clock.t == t
+    assert tab.clock.t == t
     page.get_by_role("button", name="Play").click()
-    assert _wait(lambda: tuner.clock.playing and tuner.clock.t != t)
+    assert _wait(lambda: tab.clock.playing and tab.clock.t != t)
     page.get_by_role("button", name="Pause").wait_for(timeout=5000)
 
 
-def test_a_second_tab_shows_the_same_state(browser, page, tuner):
+def _time_shown(pg) -> float:
+    """The page's time slider (Playback → Time), as the page shows it; s."""
+    return float(slider(pg, "Time").get_attribute("aria-valuenow"))
+
+
+def test_two_tabs_keep_separate_playback_of_the_same_trial(browser, page, tab, tuner):
+    """A second tab: pausing it (its own Pause button) leaves the first tab playing, and each page's
+    time slider shows its own time; both show the same trial and verdict, also after a change made
+    in the second tab (issue 12, item 7)."""
+    tab.set_playing(True)
     other = browser.new_page(viewport={"width": 1280, "height": 800})
     try:
         other.goto(f"http://127.0.0.1:{tuner.server.get_port()}/")
         other.wait_for_selector("[role=slider]", timeout=30000)
-        assert _wait(
-            lambda: (
-                slider(other, "Stride length").get_attribute("aria-valuenow")
-                == slider(page, "Stride length").get_attribute("aria-valuenow")
-            )
-        )
+        assert _wait(lambda: len(tuner.tabs) == 2, 10)
+        (second,) = [t for t in tuner.tabs.values() if t is not tab]
+        assert _wait(lambda: second in tuner.presenter.tabs and second.replay is not None, 20)
+        assert _wait(lambda: verdict_trial(page) == verdict_trial(other) == tuner.current.index, 20)
+        other.get_by_role("button", name="Pause").click()
+        assert _wait(lambda: not second.clock.playing)
+        other.get_by_role("button", name="Play").wait_for(timeout=10000)
+        assert tab.clock.playing and page.get_by_role("button", name="Pause").is_visible()
+        paused_at, playing_at = _time_shown(other), tab.clock.t
+        time.sleep(1.5)
+        assert _time_shown(other) == paused_at and second.clock.t == pytest.approx(paused_at, abs=0.01)
+        assert tab.clock.t != playing_at
+        assert _wait(lambda: _time_shown(page) != _time_shown(other), 5), "the first page's time moves on"
+        strip = "#tuner-strip [data-part=trial]"
+        assert page.locator(strip).inner_text() == other.locator(strip).inner_text()
+
         thumb = slider(other, "ZMP offset")
-        shown = GaitParams().zmp_offset * 1000 + 0.5
+        shown = tuner.current.params.zmp_offset * 1000 + 0.5
         thumb.focus()
         thumb.press("ArrowRight")
-        page.wait_for_function(
-            "() => [...document.querySelectorAll('[role=slider]')]"
-            f".some(e => e.getAttribute('aria-valuenow') === '{shown:g}')",
-            timeout=10000,
-        )
         assert _wait(
             lambda: tuner.current.params.zmp_offset == pytest.approx(shown / 1000) and not tuner.worker.busy,
             30,
         )
-        assert _wait(lambda: verdict_trial(page) == verdict_trial(other) == tuner.current.index)
+        assert _wait(lambda: verdict_trial(page) == verdict_trial(other) == tuner.current.index, 20)
+        assert _wait(lambda: page.locator(strip).inner_text() == other.locator(strip).inner_text(), 10)
+        assert not second.clock.playing and tab.clock.playing, "a new trial keeps each tab's playback"
+        page.screenshot(path=str(_artifact("two_tabs_first_playing.png")))
+        other.screenshot(path=str(_artifact("two_tabs_second_paused.png")))
     finally:
         other.close()
+    assert _wait(lambda: len(tuner.tabs) == 1 and len(tuner.presenter.tabs) == 1, 10), "closed tab dropped"
 
 
 def test_the_r_slider_moves_in_decades_and_shows_the_actual_weight(page, tuner):
@@ -307,7 +275,7 @@ def test_garbage_and_out_of_range_numbers_evaluate_nothing_and_box_equals_slider
     assert f"{tuner.controls.handles['stride_length'].value:g}" == shown
 
 
-def test_negative_ticks_keep_their_minus_sign(page, tuner):
+def test_negative_ticks_keep_their_minus_sign(page, tab, tuner):
     """ZMP x data down to -1,500 mm (a long backward walk) puts the chart's ticks at -1,000 and below:
     the value axis is wide enough that no label is clipped at the chart's left edge (the minus sign
     used to vanish)."""
@@ -315,9 +283,9 @@ def test_negative_ticks_keep_their_minus_sign(page, tuner):
 
     from tuner.ui import plots
 
-    tuner.set_playing(False)
+    tab.set_playing(False)
     time.sleep(0.3)  # the presenter's last cursor update is out; paused, it sends nothing more
-    chart_x = tuner.plots.zmp["x"]
+    chart_x = tab.plots.zmp["x"]
     t = np.linspace(0.0, 10.0, 50)
     chart_x.data = tuple([t] + [np.linspace(0.0, -1500.0, 50)] * (len(chart_x.data) - 1))  # type: ignore[misc]
     try:
@@ -332,8 +300,8 @@ def test_negative_ticks_keep_their_minus_sign(page, tuner):
         labels = plot_top[:, int(10 * scale) : int((plots.VALUE_AXIS_SIZE - 16) * scale)]
         assert labels.min() < 120, "the value axis shows no tick labels at all"
     finally:
-        tuner.plots.set_trial(tuner.current.gait, tuner.current.result)
-        tuner.set_playing(True)
+        tab.plots.set_trial(tuner.current.gait, tuner.current.result)
+        tab.set_playing(True)
 
 
 def test_download_the_parameters_as_toml(page, tuner, tmp_path):
@@ -349,7 +317,7 @@ def test_download_the_parameters_as_toml(page, tuner, tmp_path):
     assert GaitParams.from_toml(path.read_bytes()) == tuner.current.params
 
 
-def test_a_pinned_reference_is_drawn_dashed_orange_on_the_charts(page, tuner):
+def test_a_pinned_reference_is_drawn_dashed_orange_on_the_charts(page, tab, tuner):
     """Pin the trial on screen, run another: the ZMP x chart shows the reference's curve in orange."""
     from PIL import Image
 
@@ -370,10 +338,149 @@ def test_a_pinned_reference_is_drawn_dashed_orange_on_the_charts(page, tuner):
     changed = dataclasses.replace(before, stride_length=0.06)
     tuner.submit(ui_app.Request(changed))
     try:
-        assert _wait(lambda: tuner.plots._trial is not None and tuner.plots._trial[0].params == changed, 60)
+        assert _wait(lambda: tab.plots._trial is not None and tab.plots._trial[0].params == changed, 60)
         assert _wait(lambda: orange_pixels() > 200, 10), "the pinned trial's curve is not drawn"
     finally:
         tuner.pin(None)
+        tuner.controls.show(before)
+        tuner.submit(ui_app.Request(before))
+        assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
+
+
+FALL_RED = (0x7A, 0x00, 0x16)
+"""The charts' fall line (tuner/ui/plots.py: the 'fell' series)."""
+
+
+def test_a_fall_shows_its_marker_on_the_timeline_and_the_charts(page, tab, tuner):
+    """A gait that falls fast (CoM offset ν = 25 mm: falls at ~1.6 s): the time slider carries a
+    "fell … s" mark, the ZMP x chart a dark-red line at the fall time, and the strip says FELL."""
+    from PIL import Image
+
+    assert tuner.wait_idle(60)
+    before = tuner.current.params
+    falls = dataclasses.replace(before, com_offset=0.025)
+    tuner.controls.show(falls)
+    tuner.submit(ui_app.Request(falls))
+    try:
+        assert _wait(lambda: tuner.current.params == falls, 60)
+        verdict = tuner.current.verdict
+        assert verdict.fell and verdict.fall_time < 3.0, verdict.fall_time
+        page.get_by_text(f"fell {verdict.fall_time:.1f} s").first.wait_for(timeout=15000)
+        page.locator("#tuner-strip", has_text="FELL").wait_for(timeout=15000)
+        assert _wait(lambda: tab.plots.fall_time == pytest.approx(verdict.fall_time), 15)
+        tab.set_playing(False)
+        tab.seek(0.0)
+        time.sleep(1.0)  # the paused page draws the new charts
+        chart = page.locator(".uplot", has_text="ZMP x [mm]")
+        canvas, over = chart.locator("canvas").first, chart.locator(".u-over").first
+        shot = canvas.screenshot(path=str(_artifact("fall_marker_zmp_x.png")))
+        image = np.asarray(Image.open(io.BytesIO(shot)).convert("RGB")).astype(int)
+        red = np.abs(image - np.array(FALL_RED)).sum(axis=2) < 60
+        assert red.sum() > 40, "no fall line on the ZMP x chart"
+        box, area = canvas.bounding_box(), over.bounding_box()
+        scale = image.shape[1] / box["width"]
+        x = (np.median(np.nonzero(red)[1]) / scale + box["x"] - area["x"]) / area["width"]
+        t = tab.plots._t
+        assert x == pytest.approx((verdict.fall_time - t[0]) / (t[-1] - t[0]), abs=0.03), (
+            "the line is at the fall"
+        )
+        page.screenshot(path=str(_artifact("fall_marker_page.png")))
+    finally:
+        tab.set_playing(True)
+        tuner.controls.show(before)
+        tuner.submit(ui_app.Request(before))
+        assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)
+
+
+def test_trial_numbers_have_no_gaps_and_match_the_recording(page, tuner, recording_path):
+    """A burst of slider keys (superseded evaluations use no number): the session's trials are 1..n
+    without gaps, each one is in the session's .rrd under the same number, and the page's "Trial #n"
+    is the recording's last trial."""
+    from tuner.recording import read_recording
+
+    assert tuner.wait_idle(60)
+    thumb = slider(page, "Stride length")
+    thumb.focus()
+    for key in ("ArrowLeft",) * 4 + ("ArrowRight",) * 2:
+        thumb.press(key)
+    assert _wait(lambda: tuner.worker.busy, 5) and tuner.wait_idle(120)
+    history = [t.index for t in tuner.history.snapshot()]
+    assert history == list(range(1, len(history) + 1)), history
+    store = read_recording(recording_path)
+    recorded = sorted(
+        {
+            int(m.group(1))
+            for c in store.stream().to_chunks()
+            if (m := re.search(r"/trial_(\d+)/", c.entity_path))
+        }
+    )
+    assert recorded == history, "every trial of the session is recorded under its number"
+    assert _wait(lambda: verdict_trial(page) == tuner.current.index == recorded[-1], 10)
+
+
+FREE_REGION = """() => {
+  const canvas = [...document.querySelectorAll('canvas')].find(c => c.width > 0 && c.height > 0
+                  && c.getBoundingClientRect().width > 500);
+  const c = canvas.getBoundingClientRect();
+  const panel = [...document.querySelectorAll('.mantine-ScrollArea-root')]
+                .find(e => e.textContent.includes('Gait name')).getBoundingClientRect();
+  const strip = document.getElementById('tuner-strip').getBoundingClientRect();
+  return {canvasLeft: c.left, canvasTop: c.top, scale: c.width / canvas.width,
+          left: c.left, right: panel.left, top: c.top, bottom: strip.top};
+}"""
+
+
+def test_the_camera_keeps_the_robot_on_screen_at_the_end_of_a_long_walk(page, tab, tuner):
+    """20 steps at stride 0.2 m (about 2 m, out of the first view): at the end of the planned replay
+    the robot's CoM, projected with the tab's own camera, is inside the part of the page no panel
+    covers."""
+    from tuner.ui import camera
+
+    before = tuner.current.params
+    long_walk = dataclasses.replace(before, num_steps=20, stride_length=0.2)
+    tuner.submit(ui_app.Request(long_walk))
+    assert _wait(lambda: tuner.current.params == long_walk, 60)
+    tuner.robust_worker.cancel()
+    tab.source.value = "planned (kinematic)"
+    try:
+        assert _wait(
+            lambda: (
+                tab.replay is not None
+                and tab.replay.source == "planned"
+                and tab.replay.gait.params == long_walk
+            ),
+            10,
+        )
+        tab.set_playing(False)
+        tab.seek(tab.replay.duration)
+        end = tab.replay.frame(tab.replay.duration).com
+        assert end[0] > 1.5, "the walk goes far past the first view (and the floor grid)"
+        client = tab.client
+
+        def on_screen() -> bool:
+            """The CoM's projection, in page pixels, is right of the plots, left of the control panel
+            and above the status strip (all measured in the page)."""
+            at = camera.project(client.camera, end)
+            if at is None:
+                return False
+            free = page.evaluate(FREE_REGION)
+            x = free["canvasLeft"] + at[0] * free["scale"]
+            y = free["canvasTop"] + at[1] * free["scale"]
+            return free["left"] <= x <= free["right"] and free["top"] <= y <= free["bottom"]
+
+        if not _wait(on_screen, 15):
+            cam = client.camera
+            pytest.fail(
+                f"robot off the free region: projected {camera.project(cam, end)} of "
+                f"{cam.image_width}x{cam.image_height}, region {page.evaluate(FREE_REGION)}, "
+                f"camera at {cam.position} looking at {cam.look_at}, "
+                f"following {tuner.camera.following(client.client_id)}"
+            )
+        time.sleep(1.0)
+        page.screenshot(path=str(_artifact("camera_end.png")))
+    finally:
+        tab.source.value = "simulated (physics)"
+        tab.set_playing(True)
         tuner.controls.show(before)
         tuner.submit(ui_app.Request(before))
         assert _wait(lambda: tuner.current.params == before, 60) and tuner.wait_idle(120)

@@ -809,8 +809,7 @@ def test_two_tabs_keep_separate_playback_of_the_same_trial(server, tmp_path, ope
 
 def test_the_plan_and_its_playback_are_shown_before_the_simulation_ends(server, tmp_path, open_tab):
     """A slow simulation: while it runs, the tab replays the new plan kinematically and charts the
-    planned curves with a finite range (all-NaN measured curves must not blank them); the verdict
-    follows."""
+    planned curves (all-NaN measured curves must not blank them); the verdict follows."""
     counting = Counting()
     app = make_app(server, tmp_path, counting)
     tab = open_tab(app)
@@ -818,18 +817,28 @@ def test_the_plan_and_its_playback_are_shown_before_the_simulation_ends(server, 
         counting.sim_delay = 1.5
         app.controls.handles["stride_length"].value = 60.0
         assert wait_for(
-            lambda: tab.plots._trial is not None and tab.plots._trial[0].params.stride_length == 0.06, 1.0
+            lambda: (
+                tab.plots._trial is not None
+                and tab.plots._trial[0].params.stride_length == 0.06
+                and tab.replay.gait.params.stride_length == 0.06
+            ),
+            1.0,
         ), "the plan was not shown within 1 s"
         assert app.worker.busy and app.current.index == 1, "shown before the simulation ended"
         assert tab.replay.source == "planned" and tab.plots._trial[1] is None
         for chart in (tab.plots.zmp["x"], tab.plots.zmp["y"], tab.plots.com, tab.plots.joint):
-            lo, hi = chart.scales["y"]["range"]
-            assert np.isfinite([lo, hi]).all() and lo < hi, chart.title
+            # every curve uPlot ranges has a finite value (an all-NaN one blanks the chart); the
+            # measured ones are nothing but that one sample
+            for series, values in zip(chart.series[1:], chart.data[1:], strict=True):
+                if series.get("auto", True) is not False:
+                    assert np.isfinite(values).any(), (chart.title, series["label"])
+            measured = chart.data[5 if chart in tab.plots.zmp.values() else 2]
+            assert np.isfinite(measured).sum() == 1, chart.title
         assert wait_for(lambda: "plan shown" in app.strip.content, 2)
         counting.sim_delay = 0.0  # the perturbation set runs fast
         assert wait_for(lambda: app.current.index == 2, 5) and app.wait_idle(10)
-        assert wait_for(lambda: tab.replay.source == "simulated")
-        assert tab.plots.zmp["x"].scales["y"] == {"auto": True}, "a simulation ranges itself"
+        assert wait_for(lambda: tab.plots._trial[1] is not None and tab.replay.source == "simulated")
+        assert np.isfinite(tab.plots.zmp["x"].data[5]).sum() > 10, "the measured CoP"
     finally:
         app.close()
 

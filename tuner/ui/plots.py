@@ -88,14 +88,26 @@ def _phase_series() -> tuple[uplot.Series, uplot.Series, uplot.Series]:
     return ds, fell, now
 
 
-def _range_of(values: list[np.ndarray]) -> uplot.Scale:
-    """A fixed scale spanning the finite ``values`` with 5 % room (auto if there are none)."""
-    finite = np.concatenate([v[np.isfinite(v)] for v in values]) if values else np.zeros(0)
-    if not len(finite):
-        return {"auto": True}
-    lo, hi = float(finite.min()), float(finite.max())
-    pad = max(0.05 * (hi - lo), 1e-3 * max(abs(lo), abs(hi)), 0.5)
-    return {"auto": False, "range": (lo - pad, hi + pad)}
+def _drawable(chart: viser.GuiUplotHandle, data: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """``data`` as a chart can draw it. uPlot's auto range of a scale fails when a curve on it has no
+    finite value at all — a plan-only trial's measured curves — and the whole chart draws nothing. Such a
+    curve is sent with one finite sample instead, at the first time: the first finite value of another
+    curve on its scale (0 if none). A lone sample between gaps draws no line, and the range stays
+    that of the drawn curves. (The CSV export reads the data as charted, without it.)"""
+    out = list(data)
+    scale_of = [s.get("scale", "y") for s in chart.series]
+    auto = [s.get("auto", True) is not False for s in chart.series]
+    for k in range(1, len(out)):
+        if not auto[k] or len(out[k]) == 0 or np.isfinite(out[k]).any():
+            continue
+        others = [
+            v[np.isfinite(v)]
+            for j, v in enumerate(out[1:], 1)
+            if j != k and auto[j] and scale_of[j] == scale_of[k] and np.isfinite(v).any()
+        ]
+        out[k] = out[k].copy()
+        out[k][0] = others[0][0] if others else 0.0
+    return tuple(out)
 
 
 def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
@@ -182,8 +194,6 @@ class Plots:
             title=f"{DEFAULT_JOINT} [deg]",
             **common,
         )
-        self._auto_scales = {id(c): c.scales for c in self._charts()}
-        """Each chart's scales as created (auto ranges), restored when a simulation is charted."""
         self.joint_dropdown.on_update(lambda _event: self._refresh_joint())
         self._lock = threading.RLock()
         """The presenter thread and the joint dropdown's callback both write the charts."""
@@ -195,32 +205,6 @@ class Plots:
         """When the charted trial fell (its marker is drawn on every chart); None if it did not; s."""
         self._last_cursor = 0.0
         self._cursor_index = -1
-
-    def _charts(self) -> tuple[viser.GuiUplotHandle, ...]:
-        return (self.zmp["x"], self.zmp["y"], self.com, self.joint)
-
-    def _set_ranges(self, planned_only: bool) -> None:
-        """Plan only, every measured curve is all NaN, which blanks uPlot's auto range (the whole
-        chart draws nothing): each value scale then gets the range of the planned curves on it. With
-        a simulation the charts range themselves."""
-        for chart in self._charts():
-            scales = dict(self._auto_scales[id(chart)] or {})
-            if planned_only:
-                series, data = chart.series, self._base[self._base_key(chart)]
-                for name in [k for k in scales if k not in ("x", _PHASE)]:
-                    values = [
-                        np.asarray(d, float)
-                        for s, d in zip(series[1:], data[1:], strict=False)
-                        if s.get("scale", "y") == name and s.get("auto", True) is not False
-                    ]
-                    scales[name] = _range_of(values)
-            if scales != chart.scales:
-                chart.scales = scales
-
-    def _base_key(self, chart: viser.GuiUplotHandle) -> str:
-        return {id(self.zmp["x"]): "zmp_x", id(self.zmp["y"]): "zmp_y", id(self.com): "com"}.get(
-            id(chart), "joint"
-        )
 
     # -- data --------------------------------------------------------------------------------------
     def set_trial(self, gait, result) -> None:
@@ -324,9 +308,7 @@ class Plots:
         self._trial = (gait, result, n, stride)
         self._cursor_index = -1
         self._joint_base()
-        with self._target.atomic():
-            self._set_ranges(planned_only=result is None)
-            self._send(force_index=0)
+        self._send(force_index=0)
 
     def _joint_base(self) -> None:
         if self._trial is None:
@@ -352,9 +334,9 @@ class Plots:
         self._joint_base()
         self.joint.title = f"{self.joint_dropdown.value} [deg]"
         if "joint" in self._base:
-            with self._target.atomic():
-                self._set_ranges(planned_only=self._trial is not None and self._trial[1] is None)
-                self.joint.data = (*self._base["joint"], self._cursor_series(self._cursor_index))
+            self.joint.data = _drawable(
+                self.joint, (*self._base["joint"], self._cursor_series(self._cursor_index))
+            )
 
     # -- export ------------------------------------------------------------------------------------
     def to_csv(self) -> str:
@@ -416,7 +398,6 @@ class Plots:
         self._cursor_index = force_index
         now = self._cursor_series(force_index)
         with self._target.atomic():
-            self.zmp["x"].data = (*self._base["zmp_x"], now)
-            self.zmp["y"].data = (*self._base["zmp_y"], now)
-            self.com.data = (*self._base["com"], now)
-            self.joint.data = (*self._base["joint"], now)
+            for chart, key in ((self.zmp["x"], "zmp_x"), (self.zmp["y"], "zmp_y"), (self.com, "com")):
+                chart.data = _drawable(chart, (*self._base[key], now))
+            self.joint.data = _drawable(self.joint, (*self._base["joint"], now))

@@ -128,10 +128,10 @@ class Tab:
     def show(self, replays: dict[str, Replay], gait, result, reference: tuple | None) -> None:
         """Install a trial's replays and charts (``gait`` None: only re-read the replay source);
         ``reference``: the pinned (gait, result) overlaid on the charts, or None."""
-        self._replays = replays
         if gait is not None:
             self.plots.set_reference(*(reference or (None, None)))
             self.plots.set_trial(gait, result)
+        self._replays = replays
         replay = self.replay
         if replay is None:
             return
