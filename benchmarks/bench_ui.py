@@ -7,13 +7,15 @@
    software WebGL takes to even receive the key.
    Measured with the app idle (the previous trial's perturbation set finished) and while the
    perturbation set of the previous trial is still running. Target: median <= 0.6 s idle
-   (issue 12). Also: keydown -> the first visible change (the status strip says "planning and
-   simulating"); target <= 0.2 s.
+   (issue 12, item 9). Also keydown -> the first visible change: the new plan's pose and ZMP/CoM
+   charts, which go out before the simulation runs; the page sees them when the status strip says
+   "plan shown" (sent right after the plan's scene and chart data, so it is drawn by then); target
+   <= 0.2 s. And keydown -> the strip's "planning…" (the server got the change).
 2. Playback cadence: pose frames the presenter sent per second while replaying at 1x real time, the
    jitter of their intervals (viser then coalesces updates to <= 60 messages/s per client).
    Target: >= 30 pose updates/s without stutter.
 
-Run: PYTHONPATH=. /work/venv/bin/python benchmarks/bench_ui.py [--presses 9]
+Run: PYTHONPATH=. .venv/bin/python benchmarks/bench_ui.py [--presses 9]
 """
 
 from __future__ import annotations
@@ -48,8 +50,10 @@ OBSERVER = """() => {
     if (m && !seen.has(m[1])) { seen.add(m[1]); window.__verdicts.push([+m[1], performance.now()]); }
   };
   window.__busy = [];
+  window.__plan = [];
   const busy = (text) => {
-    if ((text || "").includes("planning and simulating")) window.__busy.push(performance.now());
+    if ((text || "").includes("planning…")) window.__busy.push(performance.now());
+    if ((text || "").includes("plan shown")) window.__plan.push(performance.now());
   };
   note(document.body.innerText);
   document.addEventListener("keydown", () => { window.__keydown = performance.now(); }, true);
@@ -75,13 +79,11 @@ def stride_thumb(page):
     return page.locator(f'[id="{target}"] [role=slider]')
 
 
-def release_to_verdict(
-    page, app: TunerApp, presses: int, wait_robustness: bool
-) -> tuple[list, list, list, list]:
-    """Latencies from the press (playwright) and from the page's keydown event to the verdict, the
-    part of the latter that is not planning + simulation (event to server, transfer, render), and
-    from the keydown to the first visible change (the status strip's "planning and simulating"); s."""
-    from_press, from_event, overhead, first_change = [], [], [], []
+def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool) -> dict[str, list]:
+    """Latencies (s): from the press (playwright) and from the page's keydown event to the verdict,
+    the part of the latter that is not planning + simulation (event to server, transfer, render),
+    from the keydown to the plan shown (the first visible change) and to the strip's "planning…"."""
+    out: dict[str, list] = {"press": [], "verdict": [], "overhead": [], "plan": [], "ack": []}
     thumb = stride_thumb(page)
     for k in range(presses):
         if wait_robustness:
@@ -96,14 +98,24 @@ def release_to_verdict(
         page.wait_for_function(f"window.__verdicts.some(v => v[0] >= {expected})", timeout=30000, polling=20)
         t1 = page.evaluate(f"window.__verdicts.find(v => v[0] >= {expected})[1]")
         keydown = page.evaluate("window.__keydown")
-        changed = page.evaluate(f"window.__busy.find(t => t >= {keydown})")
-        if changed is not None:
-            first_change.append((changed - keydown) / 1000.0)
-        from_press.append((t1 - t0) / 1000.0)
-        from_event.append((t1 - keydown) / 1000.0)
+        for key, name in (("ack", "__busy"), ("plan", "__plan")):
+            seen = page.evaluate(f"window.{name}.find(t => t >= {keydown})")
+            if seen is not None and seen <= t1:
+                out[key].append((seen - keydown) / 1000.0)
+        out["press"].append((t1 - t0) / 1000.0)
+        out["verdict"].append((t1 - keydown) / 1000.0)
         trial = app.history.get(expected)
-        overhead.append(from_event[-1] - trial.plan_seconds - trial.sim_seconds)
-    return from_press, from_event, overhead, first_change
+        out["overhead"].append(out["verdict"][-1] - trial.plan_seconds - trial.sim_seconds)
+    return out
+
+
+def _report(what: str, seconds: list, target: float | None) -> None:
+    if not seconds:
+        print(f"{what}: not observed")
+        return
+    median = statistics.median(seconds)
+    line = f"{what}: median {median:.3f} s, min {min(seconds):.3f}, max {max(seconds):.3f} (n={len(seconds)})"
+    print(line + ("" if target is None else f"; target {target:g} s -> ratio {median / target:.2f}"))
 
 
 def main() -> None:
@@ -133,34 +145,28 @@ def main() -> None:
             time.sleep(2.0)
 
             for label, wait in (("app idle", True), ("perturbation set running", False)):
-                lat_press, lat, overhead, first = release_to_verdict(page, app, args.presses, wait)
+                lat = release_to_verdict(page, app, args.presses, wait)
                 trials = app.history.snapshot()[-args.presses :]
                 sim = statistics.median(t.plan_seconds + t.sim_seconds for t in trials)
-                print(
-                    f"keydown -> verdict shown ({label}): median {statistics.median(lat):.3f} s, "
-                    f"min {min(lat):.3f}, max {max(lat):.3f} (n={len(lat)}); "
-                    f"plan+simulate median {sim:.3f} s; "
-                    f"target 0.6 s -> ratio {statistics.median(lat) / 0.6:.2f}"
+                _report(f"keydown -> plan shown, the first visible change ({label})", lat["plan"], 0.2)
+                _report(f"keydown -> verdict shown ({label})", lat["verdict"], 0.6)
+                print(f"  plan+simulate+kinematic playback median {sim:.3f} s")
+                if lat["ack"]:
+                    _report("  keydown -> strip says planning… (server got the key)", lat["ack"], None)
+                _report(
+                    "  verdict, not plan+simulate (key to server, transfer, render)", lat["overhead"], None
                 )
-                if first:
-                    print(
-                        f"keydown -> first visible change (strip: planning and simulating) ({label}): "
-                        f"median {statistics.median(first):.3f} s, max {max(first):.3f} s (n={len(first)}); "
-                        f"target 0.2 s -> ratio {statistics.median(first) / 0.2:.2f}"
-                    )
-                print(
-                    f"  of which not plan+simulate (key to server, transfer, render): median "
-                    f"{statistics.median(overhead):.3f} s, max {max(overhead):.3f} s"
-                )
-                print(
-                    f"  from the playwright key press (adds the busy renderer's input delay): median "
-                    f"{statistics.median(lat_press):.3f} s, max {max(lat_press):.3f} s"
+                _report(
+                    "  verdict from the playwright key press (+ the renderer's input delay)",
+                    lat["press"],
+                    None,
                 )
 
             app.wait_idle(120)
-            app.set_playing(True)
+            (tab,) = app.tabs.values()
+            tab.set_playing(True)
             with app.presenter.lock:
-                app.clock.speed = 1.0
+                tab.clock.speed = 1.0
             start = time.perf_counter()
             time.sleep(args.playback_seconds)
             end = time.perf_counter()

@@ -381,16 +381,17 @@ class TunerApp:
         kinematic: list[BodyPoses | TunerError] = []
 
         def show_plan(gait: Gait) -> None:
-            """Between planning and simulating: the plan's playback and charts go out first."""
+            """Between planning and simulating: the plan's charts and footprints go out at once, its
+            kinematic playback (tens of ms to compute) right after, both before the simulation."""
+            self.presenter.publish(Trial(0, gait.params, gait=gait, source=request.source))
             try:
-                kinematic.append(self.pipeline.kinematic_playback(gait))
+                poses = self.pipeline.kinematic_playback(gait)
             except TunerError as exc:
                 kinematic.append(exc)
                 return
+            kinematic.append(poses)
             if not token.stale():
-                self.presenter.publish(
-                    Trial(0, gait.params, gait=gait, planned=kinematic[0], source=request.source)  # type: ignore[arg-type]
-                )
+                self.presenter.publish(Trial(0, gait.params, gait=gait, planned=poses, source=request.source))
 
         evaluation = self.pipeline.evaluator.nominal(request.candidate, token.stale, on_planned=show_plan)
         planned = kinematic[0] if kinematic else None
@@ -644,20 +645,26 @@ class TunerApp:
         self.camera.forget(client.client_id)
 
     def _apply(self, trial: Trial) -> None:
-        """Presenter thread: install a trial's replays, static overlays and every tab's charts; a
-        plan-only trial (numbered 0) says that the simulation is still running."""
+        """Presenter thread: install a trial's replays, static overlays and every tab's charts (the
+        charts and overlays only when they changed: the plan's kinematic playback and then its
+        simulation arrive as new trials of the same gait). A plan-only trial (numbered 0) says that the
+        simulation is still running."""
         if trial.gait is None:
             return
+        previous = self._shown
+        same_gait = previous is not None and previous.gait is trial.gait
+        same_charts = same_gait and previous is not None and previous.result is trial.result
         replays = {}
         if trial.result is not None:
             replays["simulated"] = Replay(trial.gait, "simulated", result=trial.result)
         if trial.planned is not None:
             replays["planned"] = Replay(trial.gait, "planned", planned=trial.planned)
         self._replays, self._shown = replays, trial
-        self.scene.set_walk(trial.gait.footprints, trial.gait.com)
+        if not same_gait:
+            self.scene.set_walk(trial.gait.footprints, trial.gait.com)
         for tab in self.presenter.tabs:
-            self._install(tab)
-        if trial.index == 0 and self.worker.busy:  # sent after the plan's data: what the page sees first
+            tab.show(replays, None if same_charts else trial.gait, trial.result, self._reference_curves())
+        if trial.index == 0 and not same_gait and self.worker.busy:  # after the plan's data: seen first
             self.status.content = "Plan shown; simulating…"
             self.strip.set_work("plan shown · simulating…")
 

@@ -126,7 +126,7 @@ class Tab:
         return self._replays.get(SOURCES[self.source.value]) or self._replays.get("planned")
 
     def show(self, replays: dict[str, Replay], gait, result, reference: tuple | None) -> None:
-        """Install a trial's replays and charts (``gait`` None: only re-read the replay source);
+        """Install a trial's replays and charts (``gait`` None: the charts stay as they are);
         ``reference``: the pinned (gait, result) overlaid on the charts, or None."""
         if gait is not None:
             self.plots.set_reference(*(reference or (None, None)))
