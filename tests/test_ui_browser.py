@@ -425,7 +425,7 @@ FREE_REGION = """() => {
   const panel = [...document.querySelectorAll('.mantine-ScrollArea-root')]
                 .find(e => e.textContent.includes('Gait name')).getBoundingClientRect();
   const strip = document.getElementById('tuner-strip').getBoundingClientRect();
-  return {canvasLeft: c.left, canvasTop: c.top, scale: c.width / canvas.width,
+  return {canvasLeft: c.left, canvasTop: c.top, cssWidth: c.width,
           left: c.left, right: panel.left, top: c.top, bottom: strip.top};
 }"""
 
@@ -464,8 +464,11 @@ def test_the_camera_keeps_the_robot_on_screen_at_the_end_of_a_long_walk(page, ta
             if at is None:
                 return False
             free = page.evaluate(FREE_REGION)
-            x = free["canvasLeft"] + at[0] * free["scale"]
-            y = free["canvasTop"] + at[1] * free["scale"]
+            # image pixels of the size the tab reported with its camera: viser's adaptive resolution
+            # changes the canvas' pixel size on a slow page without a new camera report
+            scale = free["cssWidth"] / float(client.camera.image_width)
+            x = free["canvasLeft"] + at[0] * scale
+            y = free["canvasTop"] + at[1] * scale
             return free["left"] <= x <= free["right"] and free["top"] <= y <= free["bottom"]
 
         if not _wait(on_screen, 15):
