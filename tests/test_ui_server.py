@@ -807,6 +807,29 @@ def test_two_tabs_keep_separate_playback_of_the_same_trial(server, tmp_path, ope
         app.close()
 
 
+def test_frame_the_whole_walk_turns_following_off_in_that_tab_only(server, tmp_path, open_tab):
+    """Frame the whole walk in one tab: its camera shows every footprint and stops following; the
+    other tab keeps following the robot."""
+    from tuner.ui import camera
+
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+    one, two = open_tab(app), open_tab(app)
+    try:
+        assert wait_for(lambda: one.replay is not None and two.replay is not None)
+        one.frame_walk()
+        assert one.follow.value is False and two.follow.value is True
+        assert not app.camera.following(one.client.client_id) and app.camera.following(two.client.client_id)
+        cam = one.client.camera
+        for x, y, _side, _t in app.current.gait.footprints:
+            at = camera.project(cam, np.array([x, y, 0.0]))
+            assert at is not None and 0 <= at[0] <= cam.image_width and 0 <= at[1] <= cam.image_height
+        one.follow.value = True
+        assert app.camera.following(one.client.client_id)
+    finally:
+        app.close()
+
+
 def test_the_plan_and_its_playback_are_shown_before_the_simulation_ends(server, tmp_path, open_tab):
     """A slow simulation: while it runs, the tab replays the new plan kinematically and charts the
     planned curves (all-NaN measured curves must not blank them); the verdict follows."""

@@ -42,6 +42,10 @@ FALLEN_TINT = 0.55
 """Share of COLOR_FALLEN mixed into the robot's colours after a fall; 0..1."""
 
 
+Target = viser.ViserServer | viser.ClientHandle
+"""Where nodes are added: every tab (the server) or one tab (a client)."""
+
+
 @dataclass(frozen=True)
 class _Batch:
     """One batched mesh: which geoms it draws and their per-instance scale."""
@@ -54,9 +58,7 @@ class _Batch:
 class RobotMirror:
     """The robot as batched meshes, posed from per-body world poses."""
 
-    def __init__(
-        self, target: viser.ViserServer | viser.ClientHandle, bodies: Sequence, root: str = "/robot"
-    ) -> None:
+    def __init__(self, target: Target, bodies: Sequence, root: str = "/robot") -> None:
         body_index, local_pos, local_quat, kinds, sizes, colors = [], [], [], [], [], []
         for b, body in enumerate(bodies):
             for g in body.geoms:
@@ -218,10 +220,6 @@ class Frame:
     """CoM in N (3,); m."""
     fallen: bool = False
     """The simulated robot has fallen by now (it is drawn tinted)."""
-
-
-Target = viser.ViserServer | viser.ClientHandle
-"""Where nodes are added: every tab (the server) or one tab (a client)."""
 
 
 class WalkScene:
