@@ -10,9 +10,9 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
   perturbation set (:meth:`~tuner.evaluation.Evaluator.robustness`) in a low-priority child process
   (:mod:`tuner.sim.variant_runner`; stopped when superseded) and adds the report to the trial's entry
   in the recording when the set finished — so every shown trial is recorded once, in order.
-* Between planning and simulating, the nominal worker computes the plan's kinematic playback and
-  publishes the plan alone (a trial numbered 0: no verdict yet), so the plan's pose and its ZMP/CoM
-  charts appear well before the physics verdict (issue 12, item 9).
+* Between planning and simulating, the nominal worker publishes the plan alone (a trial numbered 0:
+  no verdict yet) — its ZMP/CoM charts and footprints at once, its kinematic playback as soon as it is
+  computed — so the plan appears well before the physics verdict (issue 12, item 9).
 * The presenter (:class:`~tuner.ui.playback.Presenter`) is the only thread that writes the 3D scenes and
   the charts, paced at 50 Hz while a tab plays.
 * The Deploy panel (:mod:`tuner.ui.deploy_panel`) connects in its own thread and watches a running
