@@ -15,6 +15,14 @@
    jitter of their intervals (viser then coalesces updates to <= 60 messages/s per client).
    Target: >= 30 pose updates/s without stutter.
 
+Measured 2026-12-17 on 2 cores that were *not* idle (load average 8-10 from other jobs; simulating the
+default walk took 0.9-1.5 s instead of ~0.55 s idle), app idle / perturbation set running, medians of 9:
+keydown -> plan shown 0.31 / 0.23 s (before the plan stage: the plan only came with the verdict,
+1.35 / 2.83 s); keydown -> verdict 1.33 / 1.16 s, of which plan + kinematic playback + simulation
+1.26 / 1.05 s. The server's answer to a key (the strip's "planning…") alone took ~0.2 s on that load.
+Idle, planning (20-50 ms) + the kinematic playback (~30 ms) + the simulation (~0.55 s) put the verdict
+near 0.7 s: the 0.6 s target needs a faster nominal simulation.
+
 Run: PYTHONPATH=. .venv/bin/python benchmarks/bench_ui.py [--presses 9]
 """
 

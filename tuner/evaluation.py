@@ -64,7 +64,7 @@ class Evaluation:
     plan_seconds: float = 0.0
     """Wall time of planning; s."""
     sim_seconds: float = 0.0
-    """Wall time of the nominal simulation; s."""
+    """Wall time of the nominal simulation (with ``on_planned``'s, when given); s."""
     robust_seconds: float = 0.0
     """Wall time of the perturbed runs; s."""
 
