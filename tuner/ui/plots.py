@@ -88,6 +88,28 @@ def _phase_series() -> tuple[uplot.Series, uplot.Series, uplot.Series]:
     return ds, fell, now
 
 
+def _drawable(chart: viser.GuiUplotHandle, data: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """``data`` as a chart can draw it. uPlot's auto range of a scale fails when a curve on it has no
+    finite value at all — a plan-only trial's measured curves — and the whole chart draws nothing. Such a
+    curve is sent with one finite sample instead, at the first time: the first finite value of another
+    curve on its scale (0 if none). A lone sample between gaps draws no line, and the range stays
+    that of the drawn curves. (The CSV export reads the data as charted, without it.)"""
+    out = list(data)
+    scale_of = [s.get("scale", "y") for s in chart.series]
+    auto = [s.get("auto", True) is not False for s in chart.series]
+    for k in range(1, len(out)):
+        if not auto[k] or len(out[k]) == 0 or np.isfinite(out[k]).any():
+            continue
+        others = [
+            v[np.isfinite(v)]
+            for j, v in enumerate(out[1:], 1)
+            if j != k and auto[j] and scale_of[j] == scale_of[k] and np.isfinite(v).any()
+        ]
+        out[k] = out[k].copy()
+        out[k][0] = others[0][0] if others else 0.0
+    return tuple(out)
+
+
 def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
     """Linear resampling onto ``t_dst``; NaN outside ``t_src`` (e.g. after a fall ended the sim)."""
     out = np.interp(t_dst, t_src, values)
@@ -98,8 +120,10 @@ def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.nd
 class Plots:
     """The charts in the plots panel; ``set_trial`` replaces their data, ``set_cursor`` moves 'now'."""
 
-    def __init__(self, server: viser.ViserServer) -> None:
-        self._server = server
+    def __init__(self, target: viser.ViserServer | viser.ClientHandle) -> None:
+        """Charts in ``target``'s GUI: one browser tab's (a client), or every tab's (the server)."""
+        self._target = target
+        server = target
         ds, fell, now = _phase_series()
         legend = uplot.Legend(live=False)
         common: dict[str, Any] = dict(
@@ -310,7 +334,9 @@ class Plots:
         self._joint_base()
         self.joint.title = f"{self.joint_dropdown.value} [deg]"
         if "joint" in self._base:
-            self.joint.data = (*self._base["joint"], self._cursor_series(self._cursor_index))
+            self.joint.data = _drawable(
+                self.joint, (*self._base["joint"], self._cursor_series(self._cursor_index))
+            )
 
     # -- export ------------------------------------------------------------------------------------
     def to_csv(self) -> str:
@@ -371,8 +397,7 @@ class Plots:
     def _send(self, force_index: int) -> None:
         self._cursor_index = force_index
         now = self._cursor_series(force_index)
-        with self._server.atomic():
-            self.zmp["x"].data = (*self._base["zmp_x"], now)
-            self.zmp["y"].data = (*self._base["zmp_y"], now)
-            self.com.data = (*self._base["com"], now)
-            self.joint.data = (*self._base["joint"], now)
+        with self._target.atomic():
+            for chart, key in ((self.zmp["x"], "zmp_x"), (self.zmp["y"], "zmp_y"), (self.com, "com")):
+                chart.data = _drawable(chart, (*self._base[key], now))
+            self.joint.data = _drawable(self.joint, (*self._base["joint"], now))
