@@ -17,6 +17,7 @@ from tuner.control import (
     ANKLE_ROLL,
     GOAL_SPEED_LIMIT,
     MAX_CORRECTION_STEP,
+    TILT_FUSION_TIME,
     TORSO_PITCH_PER_JOINT,
     TORSO_ROLL_PER_JOINT,
     Controller,
@@ -52,10 +53,10 @@ def _mirror(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _controller(stance: int, settings: ControllerSettings = SETTINGS) -> Controller:
-    q = np.zeros((N, darwin.NUM_JOINTS))
-    plan_ = ControllerPlan(torque=np.zeros((N, darwin.NUM_JOINTS)), imu=np.zeros((N, 4)))
-    return Controller(q, np.full(N, stance), np.zeros(N, dtype=bool), settings, plan=plan_)
+def _controller(stance: int, settings: ControllerSettings = SETTINGS, n: int = N) -> Controller:
+    q = np.zeros((n, darwin.NUM_JOINTS))
+    plan_ = ControllerPlan(torque=np.zeros((n, darwin.NUM_JOINTS)), imu=np.zeros((n, 4)))
+    return Controller(q, np.full(n, stance), np.zeros(n, dtype=bool), settings, plan=plan_)
 
 
 def _leaning(
@@ -132,6 +133,43 @@ def test_the_feedback_is_mirror_symmetric(stance: int) -> None:
     mirrored_correction = _controller(-stance).correct(0, mirrored)
     assert np.count_nonzero(correction[LEG]) >= 4
     np.testing.assert_allclose(mirrored_correction, _mirror(correction), atol=1e-12)
+
+
+def _tilt_only(n: int = N) -> Controller:
+    """A left-stance controller whose only term is the tilt (gain 1, no rate term, no low-pass)."""
+    settings = ControllerSettings(balance=True, tilt_gain=1.0, limit=1.0, cutoff=1e6)
+    return _controller(1, settings, n)
+
+
+def _tilt_correction(ctrl: Controller, readings: list[ImuReading]) -> float:
+    """The stance (left) ankle's pitch correction after the readings, as torso pitch (forward +)."""
+    col = ANKLE_PITCH[0]
+    return [TORSO_PITCH_PER_JOINT[col] * ctrl.correct(k, r)[col] for k, r in enumerate(readings)][-1]
+
+
+def test_the_tilt_follows_the_gyro_at_once() -> None:
+    """A torso pitching forward at 0.5 rad/s for 0.16 s with the accelerometer still reading upright
+    (it lags): the tilt error is the integrated rate, ≈ 0.08 rad, and is corrected backward."""
+    ticks = 20
+    back = _tilt_correction(_tilt_only(), [_leaning(rate_pitch=0.5) for _ in range(ticks)])
+    assert back == pytest.approx(-0.5 * ticks * darwin.CONTROL_PERIOD, rel=0.15)
+
+
+def test_the_tilt_settles_on_the_accelerometer_and_ignores_its_sway() -> None:
+    """A still lean the gyro never saw (it started before) is taken from the accelerometer within a few
+    fusion times; an accelerometer swinging at 1 Hz with a still gyro (a torso rocked by its
+    acceleration, not tilted) moves the tilt error by a fifth of its swing at most."""
+    dt = darwin.CONTROL_PERIOD
+    ticks = round(4 * TILT_FUSION_TIME / dt)
+    ctrl = _tilt_only(ticks + 1)
+    ctrl.correct(0, _leaning())
+    settled = _tilt_correction(ctrl, [_leaning(pitch=0.05) for _ in range(ticks)])
+    assert settled == pytest.approx(-0.05, rel=0.05)
+    swing = [_leaning(pitch=0.05 * math.sin(2 * math.pi * k * dt)) for k in range(ticks)]
+    ctrl = _tilt_only(ticks)
+    col = ANKLE_PITCH[0]
+    response = [ctrl.correct(k, r)[col] for k, r in enumerate(swing)]
+    assert np.abs(response[len(response) // 2 :]).max() < 0.2 * 0.05
 
 
 def test_corrections_are_clipped_and_rate_limited() -> None:

@@ -19,13 +19,19 @@ Advanced group):
    back-EMF damping D·q̇ and the armature's inertia, so the servo's own first-order lag (time
    constant D/K ≈ 35 ms) is led by the same term — the bus delay is the only lead left to add.
 3. **IMU balance feedback** (thesis §4.3, future work: "the inputs from the gyroscope and
-   accelerometer could be … used to … adjust"): per tick, the torso's tilt as the accelerometer
-   sees it and its pitch / roll rate (gyro), each against what the plan makes the IMU read
-   (:attr:`ControllerPlan.imu`), low-passed; the error turns the support leg(s)' ankle pitch and
-   roll (and, with ``hip_gain``, the stance hip) so as to rotate the torso back — the ankle
-   strategy. Comparing the accelerometer with the *planned specific force* rather than with gravity
-   keeps the planned sway's acceleration (≈ 0.04 g) out of the tilt. Corrections are clipped to
-   ``limit`` and change by at most :data:`MAX_CORRECTION_STEP` per tick.
+   accelerometer could be … used to … adjust"): per tick, the torso's pitch / roll rate (gyro) and
+   its tilt, each against what the plan makes the IMU read (:attr:`ControllerPlan.imu`), low-passed;
+   the error turns the support leg(s)' ankle pitch and roll (and, with ``hip_gain``, the stance hip)
+   so as to rotate the torso back — the ankle strategy. The tilt error is a complementary filter
+   (:data:`TILT_FUSION_TIME`): the gyro's rate error integrated, held to the accelerometer's tilt
+   error only at low frequency — the accelerometer alone reads a torso rocking over its sole as
+   tilt (its acceleration), the gyro alone drifts. Comparing with the *planned* specific force
+   rather than with gravity keeps the planned sway's acceleration (≈ 0.04 g) out of the tilt. What
+   the tilt term corrects is slow: soft pitch servos sag more than the feed-forward (the profile's
+   nominal stiffness) expects, the torso settles leaning back and the CoM behind the plan; the rate
+   term alone damps but never brings it back (measured: backward falls on the soft draws of the
+   perturbation set, README). Corrections are clipped to ``limit`` and change by at most
+   :data:`MAX_CORRECTION_STEP` per tick.
 
 Joint signs come from the model (pinned by tests/test_controller.py): with the foot held, +1 rad on
 the right ankle pitch servo pitches the torso forward by 1 rad, on the left one backward, etc.
@@ -80,6 +86,12 @@ that time, so the fed-forward goals stay within deploy's per-tick step; s."""
 GOAL_SPEED_LIMIT = 0.9 * NO_LOAD_SPEED
 """The fed-forward goals move no faster than this (deploy's default per-tick limit, 90 % of the
 MX-28's no-load speed): the added deflection must not make a deployable plan undeployable; rad/s."""
+TILT_FUSION_TIME = 1.0
+"""Time constant of the complementary filter that estimates the torso's tilt error: the gyro's rate
+error integrated, pulled towards the accelerometer's tilt error with this time constant. Alone the
+accelerometer reads the torso's acceleration as tilt (a robot rocking over its sole, the sway of a
+step: ~1 Hz), so its tilt is trusted only below ~1/(2π·1 s) = 0.16 Hz, where a sag or a CoM error
+shows; the gyro carries the rest without lag (its bias, ~1 count, is what the pull removes); s."""
 IMU_COLUMNS = ("tilt pitch", "tilt roll", "rate pitch", "rate roll")
 """Columns of :attr:`ControllerPlan.imu`."""
 
@@ -262,6 +274,7 @@ class Controller:
     def reset(self) -> None:
         """Forget the filter state and corrections (before a new walk)."""
         self._filtered: np.ndarray | None = None
+        self._tilt: np.ndarray | None = None
         self._correction = np.zeros(NUM_JOINTS)
 
     def step(self, k: int, reading: ImuReading) -> np.ndarray:
@@ -280,6 +293,13 @@ class Controller:
         if not np.all(np.isfinite(measured)):
             measured = plan.imu[k]  # a lost reading corrects nothing (deploy stops on silence)
         error = measured - plan.imu[k]
+        # The tilt error: the gyro's rate error integrated, pulled towards the accelerometer's.
+        if self._tilt is None:
+            self._tilt = error[:2].copy()
+        else:
+            self._tilt = self._tilt + self.dt * error[2:]
+            self._tilt = self._tilt + (self.dt / TILT_FUSION_TIME) * (error[:2] - self._tilt)
+        error = np.concatenate([self._tilt, error[2:]])
         if self._filtered is None:
             self._filtered = error
         else:
