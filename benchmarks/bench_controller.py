@@ -32,8 +32,8 @@ from tuner.sim.robustness import evaluate_robustness
 from tuner.sim.run import controller_for, simulate
 
 MODES = {
-    "off": {},
-    "feed-forward": {"feedforward": "on"},
+    "off": {"feedforward": "off", "balance": "off"},
+    "feed-forward": {"feedforward": "on", "balance": "off"},
     "ff + balance": {"feedforward": "on", "balance": "on"},
 }
 IMPULSES = (0.2, 0.3, 0.45, 0.6, 0.8, 1.0, 1.2, 1.5, 2.0)

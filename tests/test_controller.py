@@ -39,6 +39,8 @@ from tuner.sim.run import _bodies_on_unmoved_torso, controller_arrays, controlle
 
 N = 50
 LEG = slice(6, 18)
+OPEN_LOOP = {"feedforward": "off", "balance": "off"}
+"""GaitParams fields that turn the default gait's controller off."""
 SETTINGS = ControllerSettings(
     balance=True, tilt_gain=0.5, rate_gain=0.05, hip_gain=0.02, limit=0.2, cutoff=50.0
 )
@@ -196,15 +198,18 @@ def test_feedback_needs_a_plan_and_feedforward_a_stiffness() -> None:
         Controller(q, np.ones(N), np.zeros(N, dtype=bool), ControllerSettings(feedforward=True), plan=plan_)
 
 
-def test_settings_from_params_default_to_the_open_loop() -> None:
-    assert ControllerSettings.from_params(GaitParams().to_dict()) == ControllerSettings()
+def test_settings_from_params_off_or_missing_are_the_open_loop() -> None:
+    """A gait saved before the controller fields, or with them off, is replayed as planned; the
+    default gait runs both layers with its own gains."""
+    assert ControllerSettings.from_params(GaitParams(**OPEN_LOOP).to_dict()) == ControllerSettings()
     assert ControllerSettings.from_params({}) == ControllerSettings()
-    on = ControllerSettings.from_params(GaitParams(feedforward="on", balance="on").to_dict())
+    on = ControllerSettings.from_params(GaitParams().to_dict())
     assert on.feedforward and on.balance and on.rate_gain == GaitParams().balance_rate_gain
+    assert on.tilt_gain == GaitParams().balance_tilt_gain
 
 
 def test_the_open_loop_is_the_saved_gait_exactly() -> None:
-    gait = plan(GaitParams(num_steps=4))
+    gait = plan(GaitParams(num_steps=4, **OPEN_LOOP))
     ctrl = controller_for(gait, ModelVariant())
     assert not ctrl.feedback and ctrl.plan is None
     assert ctrl.goals is gait.q or np.array_equal(ctrl.goals, gait.q)
@@ -228,7 +233,7 @@ def test_feedforward_leads_by_the_bus_delay_and_adds_the_load_deflection() -> No
 
 
 def test_feedforward_shrinks_the_tracking_error_on_the_same_servo_model() -> None:
-    params = GaitParams(num_steps=6)
+    params = GaitParams(num_steps=6, **OPEN_LOOP)
     open_loop = simulate(plan(params)).verdict
     fed = simulate(plan(dataclasses.replace(params, feedforward="on"))).verdict
     assert open_loop.walked and fed.walked
@@ -239,9 +244,10 @@ def test_feedforward_shrinks_the_tracking_error_on_the_same_servo_model() -> Non
 
 
 def test_balance_feedback_survives_a_forward_push_the_open_loop_does_not() -> None:
-    """1.2 N·s forward mid-walk: the feed-forward alone falls, with the gyro feedback it walks."""
-    params = GaitParams(num_steps=8, feedforward="on")
-    push = ModelVariant(push=Push(0.5, (12.0, 0.0, 0.0), 0.1), name="push forward 1.2 N·s")
+    """0.8 N·s forward mid-walk: the default gait with the feed-forward alone falls (it does from 0.6 N·s
+    on), with the IMU feedback it walks (it does from 0.5 to 1.0 N·s)."""
+    params = GaitParams(num_steps=8, balance="off")
+    push = ModelVariant(push=Push(0.5, (8.0, 0.0, 0.0), 0.1), name="push forward 0.8 N·s")
     open_loop = simulate(plan(params), push).verdict
     closed = simulate(plan(dataclasses.replace(params, balance="on")), push).verdict
     assert open_loop.fell
@@ -302,7 +308,7 @@ def test_a_closed_loop_deploy_to_the_physics_emulator_keeps_the_cadence_and_walk
 
 def test_the_controller_arrays_round_trip_through_the_gait_file(tmp_path: Path) -> None:
     gait = plan(GaitParams(num_steps=3, feedforward="on", balance="on"))
-    assert controller_arrays(plan(GaitParams(num_steps=3))) is None  # nothing to save in open loop
+    assert controller_arrays(plan(GaitParams(num_steps=3, **OPEN_LOOP))) is None  # nothing to save
     arrays = controller_arrays(gait)
     assert arrays is not None
     gait.save(tmp_path / "closed.npz", controller_arrays=arrays)

@@ -1,6 +1,8 @@
 """``gait-tuner optimize``: constraints exclude what falls, workers share one storage, a kill -9 loses at
 most the running trial, bad search spaces are one line. Tiny budgets on short walks (num_steps 3–4)."""
 
+import dataclasses
+import math
 import os
 import signal
 import subprocess
@@ -23,10 +25,27 @@ from tuner.optimize import (
     storage_url,
 )
 
-SHORT = GaitParams(num_steps=4)
-"""The default gait on a 4-step walk: it walks the nominal run but falls to the mid-walk lateral push."""
+SHORT = GaitParams(
+    num_steps=4,
+    stride_length=0.09,
+    step_period=0.9,
+    init_period=0.8,
+    first_step_period=0.8,
+    zmp_offset=0.023,
+    body_pitch=math.radians(19.0),
+    com_offset=0.001,
+    knee_flexion=math.radians(50.0),
+    ground_clearance=0.022,
+    swing_fraction=0.25,
+    double_support_ratio=0.13,
+    swing_profile="thesis",
+    feedforward="off",
+    balance="off",
+)
+"""The former default gait (open loop) on a 4-step walk: it walks the nominal run but falls to the
+mid-walk lateral push."""
 FAST = {"stride_length": 0.1, "step_period": 0.75}
-"""Faster than the default, within the speed limit, and (on the 4-step walk) walks every run of SET."""
+"""Faster than SHORT, within the speed limit, and (on the 4-step walk) walks every run of SET."""
 SET = 4
 """The tests' perturbation set: nominal, the two pushes and one draw (a tiny, fast study)."""
 
@@ -85,7 +104,7 @@ def test_constraints_exclude_a_faster_candidate_that_does_not_walk_every_run(tmp
     )
     judge = CandidateJudge("speed", spec.evaluator())
     fragile = judge(SHORT)
-    fast = judge(GaitParams(num_steps=4, **FAST))
+    fast = judge(dataclasses.replace(SHORT, **FAST))
     assert fast.feasible and fast.walked == fast.total == SET
     assert not fragile.feasible and fragile.stage == "set" and fragile.constraints[0] >= 1
     assert fragile.value > 0  # it walks the nominal run: only the constraint excludes it
@@ -94,7 +113,7 @@ def test_constraints_exclude_a_faster_candidate_that_does_not_walk_every_run(tmp
     assert again.evaluation is not None and again.evaluation.robustness is not None
     assert again.evaluation.robustness.total == 2 and again.evaluation.robustness.skipped == SET - 2
 
-    study = create_study(spec)  # enqueues the start (the default)
+    study = create_study(spec)  # enqueues the start (SHORT)
     study.enqueue_trial(FAST)
     optimize(spec, n_trials=2, timeout=None, record=tmp_path / "trials.rrd")
     trials = study.get_trials()

@@ -123,14 +123,9 @@ def test_worst_case_is_the_earliest_fall() -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(
-    strict=True,
-    reason="issue 9: on the profile's real ranges the default gait walks 16 of 18; a new default gait "
-    "is due (not retuned by hand here) — remove this mark when it walks every run",
-)
 def test_the_default_gait_walks_in_every_perturbation_run() -> None:
-    """Issue 3, item 6: ≥ 20 steps forward, stops and stands — on every variant (issue 9 widened the
-    set to the profile's real ranges; a new default gait is due)."""
+    """Issue 3, item 6: ≥ 20 steps forward, stops and stands — on every variant of the set drawn from
+    the profile's real ranges (issue 9), with the default's feed-forward and balance feedback (issue 10)."""
     gait = plan(GaitParams())
     assert gait.params.num_steps >= 20
     report = evaluate_robustness(gait)

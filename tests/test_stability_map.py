@@ -28,7 +28,8 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
 
 
 def test_axes_default_to_the_current_value_plus_minus_30_percent_within_the_field_range():
-    assert axis_values("stride_length", GaitParams(), 3) == pytest.approx((0.063, 0.09, 0.117))
+    here = GaitParams(stride_length=0.09)
+    assert axis_values("stride_length", here, 3) == pytest.approx((0.063, 0.09, 0.117))
     assert axis_values("body_pitch", GaitParams(), 2, (0.0, 0.1)) == (0.0, 0.1)
     assert axis_values("num_steps", GaitParams(), 3, (2, 3)) == (2.0, 3.0)  # an int axis has no repeats
     for bad in (("timing", 3, None), ("stride_length", 1, None), ("stride_length", 3, (0.1, 0.05))):

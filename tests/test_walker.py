@@ -283,7 +283,9 @@ def test_default_plan_stays_within_the_servo_speed_limit():
 
     speeds = peak(GaitParams())
     assert speeds.max() <= limit, dict(zip(darwin.JOINT_NAMES, speeds.round(2), strict=True))
-    assert speeds.argmax() in (darwin.JOINT_INDEX["l_knee"], darwin.JOINT_INDEX["r_knee"])
+    # The fastest joint is a swing leg's sagittal one, which the default's "servo" swing times near the limit.
+    sagittal = {f"{s}_{j}" for s in "lr" for j in ("hip_pitch", "knee", "ankle_pitch")}
+    assert darwin.JOINT_NAMES[speeds.argmax()] in sagittal and speeds.max() > 0.8 * limit
     assert peak(thesis_params()).max() > limit
 
 

@@ -1,10 +1,12 @@
 """Every walking-controller parameter of the thesis in one frozen dataclass (SI units, angles in rad).
 
-The defaults are a gait that walks on our MuJoCo model in every run of the perturbation set;
+The defaults are a gait that walks on our MuJoCo model in every run of the perturbation set, with
+the per-tick controller's feed-forward and balance feedback on (tuner/control.py);
 :meth:`GaitParams.thesis_best_trial` is the thesis' best trial (Table 4.2, test 15; DESIGN.md §3)
-and :data:`THESIS_BEST_TRIAL` lists where the two differ. Both apply the errata: the first half step
-lasts 0.8 s like T0 (errata 13), z_c is the pendulum height h_p at θkf = 40° (errata 2), and the
-swing parameters c_g and α, which the thesis never gives, are sane starts (errata 5).
+and :data:`THESIS_BEST_TRIAL` lists where the two differ. Both apply the errata: z_c is the pendulum
+height h_p at θkf = 40° (errata 2); in the thesis trial the first half step lasts 0.8 s like T0
+(errata 13) and the swing parameters c_g and α, which the thesis never gives, are sane starts
+(errata 5).
 
 Each field carries ``metadata = {"doc", "unit", "range"}`` so the CLI and the UI can build their
 inputs from :func:`dataclasses.fields`; string fields carry ``"choices"`` instead of a numeric range
@@ -50,7 +52,7 @@ class GaitParams:
     """The parameters of one gait; change one with :func:`dataclasses.replace` (validated again)."""
 
     stride_length: float = _num(
-        0.09,
+        0.18,
         "Stride length S_x: how far the swing foot moves forward per step (thesis S_i,x; walking speed "
         "is S_x/(2T)); m",
         "m",
@@ -65,9 +67,9 @@ class GaitParams:
         -0.04,
         0.04,
     )
-    step_period: float = _num(0.9, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
+    step_period: float = _num(0.43, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
     init_period: float = _num(
-        0.8,
+        0.58,
         "Initialisation period T0: double support that shifts the ZMP onto the left foot (S0); s",
         "s",
         0.2,
@@ -77,7 +79,7 @@ class GaitParams:
         0.5, "First step S1 as a fraction of the stride (thesis S1 = f_l/2 = half a stride); 1", "1", 0.0, 1.0
     )
     first_step_period: float = _num(
-        0.8, "Period of the first (half) step S1 (errata 13: 0.8 s in the trials); s", "s", 0.25, 2.0
+        0.69, "Period of the first (half) step S1 (errata 13: 0.8 s in the trials); s", "s", 0.25, 2.0
     )
     num_steps: int = _num(
         20,
@@ -87,28 +89,28 @@ class GaitParams:
         1000,
     )
     zmp_offset: float = _num(
-        0.023,
+        0.021,
         "ZMP reference offset δ towards the outer side of the stance foot (Eq. 3.5); m",
         "m",
         -0.02,
         0.03,
     )
     body_pitch: float = _num(
-        19.0 * _DEG,
+        15.7 * _DEG,
         "Desired body pitch θbp_d, positive leans forward (Eq. 3.42); rad",
         "rad",
         -20 * _DEG,
         30 * _DEG,
     )
     com_offset: float = _num(
-        0.001,
+        -0.002,
         "CoM offset ν added to the CoM trajectory in y, positive = left (Eq. 3.45); m",
         "m",
         -0.03,
         0.03,
     )
     knee_flexion: float = _num(
-        50.0 * _DEG, "Desired stance knee flexion θkf (Eq. 3.44); rad", "rad", 5 * _DEG, 80 * _DEG
+        53.3 * _DEG, "Desired stance knee flexion θkf (Eq. 3.44); rad", "rad", 5 * _DEG, 80 * _DEG
     )
     knee_gain: float = _num(
         0.10, "Knee flexion gain K_kf, per 8 ms tick (Eq. 3.44; 0.1 ≈ 76 ms time constant); 1", "1", 0.0, 1.0
@@ -117,14 +119,14 @@ class GaitParams:
         0.05, "Body pitch gain K_bp, per tick (Eq. 3.43; 0.05 ≈ 156 ms time constant); 1", "1", 0.0, 1.0
     )
     ground_clearance: float = _num(
-        0.022,
+        0.015,
         "Ground clearance c_g: swing ankle height in midswing (§2.3; not given in the thesis); m",
         "m",
         0.0,
         0.08,
     )
     swing_fraction: float = _num(
-        0.25,
+        0.185,
         "Swing fraction α: share of single support spent in initial and in terminal swing (§2.3); 1",
         "1",
         0.05,
@@ -153,14 +155,14 @@ class GaitParams:
         ("zmp", "fixed"),
     )
     double_support_ratio: float = _num(
-        0.13,
+        0.085,
         "Share of each step in double support when timing='fixed' (half before, half after); 1",
         "1",
         0.0,
         0.9,
     )
     swing_profile: str = _choice(
-        "thesis",
+        "servo",
         "Swing path: 'thesis' = the three-part ellipse path (§2.3), 'smooth' = minimum-jerk, zero speed at "
         "lift-off and touch-down, 'servo' = the thesis path re-timed so every joint stays within 0.9 × the "
         "MX-28 no-load speed (what cannot is listed as a violation)",
@@ -176,33 +178,34 @@ class GaitParams:
 
     # --- the per-tick controller (tuner/control.py): feed-forward and IMU balance feedback -------
     feedforward: str = _choice(
-        "off",
+        "on",
         "Compliance + lag feed-forward: 'on' adds to each servo goal the deflection its planned load "
         "will cause (inverse-dynamics torque / the profile's stiffness), sent the profile's bus delay early",
         ("off", "on"),
     )
     feedforward_gain: float = _num(
-        1.0,
+        0.95,
         "Share of the planned load deflection added to the goals when feedforward = 'on'; 1",
         "1",
         0.0,
         1.5,
     )
     balance: str = _choice(
-        "off",
+        "on",
         "IMU balance feedback: 'on' corrects the support legs' ankle (and hip) pitch and roll every tick "
         "from the gyro and the accelerometer's tilt, against what the plan makes the IMU read",
         ("off", "on"),
     )
     balance_tilt_gain: float = _num(
-        0.0,
-        "Ankle correction per radian of torso tilt away from what the plan makes the accelerometer read; 1",
+        0.6,
+        "Ankle correction per radian of torso tilt error (gyro integrated, held to the accelerometer's tilt "
+        "at low frequency) against the plan's; 1",
         "1",
         0.0,
         3.0,
     )
     balance_rate_gain: float = _num(
-        0.05, "Ankle correction per rad/s of torso angular rate (gyro); s", "s", 0.0, 0.5
+        0.08, "Ankle correction per rad/s of torso angular rate (gyro); s", "s", 0.0, 0.5
     )
     balance_hip_gain: float = _num(
         0.0, "Stance hip correction per rad/s of torso angular rate (gyro); s", "s", 0.0, 0.5
@@ -338,13 +341,22 @@ THESIS_BEST_TRIAL: dict[str, Any] = {
     "com_offset": 0.005,
     "knee_flexion": 40.0 * _DEG,
     "ground_clearance": 0.025,
+    "swing_fraction": 0.25,
+    "init_period": 0.8,
+    "first_step_period": 0.8,
     "timing": "zmp",
     "double_support_ratio": 0.25,
     "hip_yaw": "zero",
+    "swing_profile": "thesis",
+    "feedforward": "off",
+    "balance": "off",
 }
-"""Where the defaults differ from the thesis' best trial. On our MuJoCo model that trial walks 0 of
-9 perturbed runs (the swing foot drags; soft servos fall backward), so the defaults are the set that
-walks 9 of 9 with every planned joint speed within 0.9 × the MX-28 no-load speed, the limit of the
-deploy path (a seeded search, now optimize): slower steps (T = 0.9 s), a more bent knee (θkf = 50°)
-and a lower swing (c_g = 0.022 m) keep the swing knee at ≤ 4.8 rad/s (the thesis trial plans 9.1 rad/s
-at lift-off)."""
+"""Where the defaults differ from the thesis' best trial. On our MuJoCo model that trial, open loop as
+printed, walks 3 of the 18 runs of the perturbation set (soft or CoM-shifted robots fall backward; it
+plans a swing knee of 9.1 rad/s, above what an MX-28 can do); with the feed-forward and the balance
+feedback at the defaults' gains it walks all 18. The defaults are what ``gait-tuner optimize`` found
+fastest while walking all 18 runs with every planned joint within 0.9 × the MX-28 no-load speed (the
+deploy limit; README, "The default gait"): the servo-timed swing, the controller on, a longer stride
+at a shorter period (S_x = 0.18 m, T = 0.43 s: 0.21 m/s), a short double support (8.5 % of T),
+a low, quick swing (c_g = 15 mm, α = 0.185), a more bent knee (θkf = 53.3°), a shorter start
+(T0 = 0.58 s, S1 0.69 s), and the hip yaw used to keep the torso square to the stance foot."""

@@ -16,7 +16,9 @@ import numpy as np
 from tuner import gaitfile
 from tuner.errors import FileFormatError, TunerError
 from tuner.gait.params import GaitParams
-from tuner.gaitfile import FORMAT, ROBUSTNESS_KEY, VERDICT_KEY, VERSION
+from tuner.gaitfile import CONTROLLER_ARRAYS, FORMAT, ROBUSTNESS_KEY, VERDICT_KEY, VERSION
+
+_CONTROLLER_KEYS = frozenset(spec.name for spec in CONTROLLER_ARRAYS)
 
 __all__ = ["FORMAT", "ROBUSTNESS_KEY", "VERDICT_KEY", "VERSION", "Gait", "ReachViolation"]
 
@@ -144,6 +146,6 @@ class Gait:
             violations = tuple(ReachViolation(**v) for v in saved.violations)
         except (TypeError, ValueError, TunerError) as exc:
             raise FileFormatError(f"cannot read gait {path}: {exc}") from exc
-        return cls(
-            params=params, violations=violations, reach_margin=float(saved.reach_margin), **saved.arrays
-        )
+        # The controller's arrays (a closed-loop gait's, gaitfile.CONTROLLER_ARRAYS) are not the plan's.
+        arrays = {k: v for k, v in saved.arrays.items() if k not in _CONTROLLER_KEYS}
+        return cls(params=params, violations=violations, reach_margin=float(saved.reach_margin), **arrays)
