@@ -103,7 +103,7 @@ class GaitParams:
         30 * _DEG,
     )
     com_offset: float = _num(
-        -0.002,
+        -0.003,
         "CoM offset ν added to the CoM trajectory in y, positive = left (Eq. 3.45); m",
         "m",
         -0.03,
