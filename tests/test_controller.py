@@ -17,6 +17,7 @@ from tuner.control import (
     ANKLE_ROLL,
     GOAL_SPEED_LIMIT,
     MAX_CORRECTION_STEP,
+    TILT_FUSION_TIME,
     TORSO_PITCH_PER_JOINT,
     TORSO_ROLL_PER_JOINT,
     Controller,
@@ -38,6 +39,8 @@ from tuner.sim.run import _bodies_on_unmoved_torso, controller_arrays, controlle
 
 N = 50
 LEG = slice(6, 18)
+OPEN_LOOP = {"feedforward": "off", "balance": "off"}
+"""GaitParams fields that turn the default gait's controller off."""
 SETTINGS = ControllerSettings(
     balance=True, tilt_gain=0.5, rate_gain=0.05, hip_gain=0.02, limit=0.2, cutoff=50.0
 )
@@ -52,10 +55,10 @@ def _mirror(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _controller(stance: int, settings: ControllerSettings = SETTINGS) -> Controller:
-    q = np.zeros((N, darwin.NUM_JOINTS))
-    plan_ = ControllerPlan(torque=np.zeros((N, darwin.NUM_JOINTS)), imu=np.zeros((N, 4)))
-    return Controller(q, np.full(N, stance), np.zeros(N, dtype=bool), settings, plan=plan_)
+def _controller(stance: int, settings: ControllerSettings = SETTINGS, n: int = N) -> Controller:
+    q = np.zeros((n, darwin.NUM_JOINTS))
+    plan_ = ControllerPlan(torque=np.zeros((n, darwin.NUM_JOINTS)), imu=np.zeros((n, 4)))
+    return Controller(q, np.full(n, stance), np.zeros(n, dtype=bool), settings, plan=plan_)
 
 
 def _leaning(
@@ -134,6 +137,43 @@ def test_the_feedback_is_mirror_symmetric(stance: int) -> None:
     np.testing.assert_allclose(mirrored_correction, _mirror(correction), atol=1e-12)
 
 
+def _tilt_only(n: int = N) -> Controller:
+    """A left-stance controller whose only term is the tilt (gain 1, no rate term, no low-pass)."""
+    settings = ControllerSettings(balance=True, tilt_gain=1.0, limit=1.0, cutoff=1e6)
+    return _controller(1, settings, n)
+
+
+def _tilt_correction(ctrl: Controller, readings: list[ImuReading]) -> float:
+    """The stance (left) ankle's pitch correction after the readings, as torso pitch (forward +)."""
+    col = ANKLE_PITCH[0]
+    return [TORSO_PITCH_PER_JOINT[col] * ctrl.correct(k, r)[col] for k, r in enumerate(readings)][-1]
+
+
+def test_the_tilt_follows_the_gyro_at_once() -> None:
+    """A torso pitching forward at 0.5 rad/s for 0.16 s with the accelerometer still reading upright
+    (it lags): the tilt error is the integrated rate, ≈ 0.08 rad, and is corrected backward."""
+    ticks = 20
+    back = _tilt_correction(_tilt_only(), [_leaning(rate_pitch=0.5) for _ in range(ticks)])
+    assert back == pytest.approx(-0.5 * ticks * darwin.CONTROL_PERIOD, rel=0.15)
+
+
+def test_the_tilt_settles_on_the_accelerometer_and_ignores_its_sway() -> None:
+    """A still lean the gyro never saw (it started before) is taken from the accelerometer within a few
+    fusion times; an accelerometer swinging at 1 Hz with a still gyro (a torso rocked by its
+    acceleration, not tilted) moves the tilt error by a fifth of its swing at most."""
+    dt = darwin.CONTROL_PERIOD
+    ticks = round(4 * TILT_FUSION_TIME / dt)
+    ctrl = _tilt_only(ticks + 1)
+    ctrl.correct(0, _leaning())
+    settled = _tilt_correction(ctrl, [_leaning(pitch=0.05) for _ in range(ticks)])
+    assert settled == pytest.approx(-0.05, rel=0.05)
+    swing = [_leaning(pitch=0.05 * math.sin(2 * math.pi * k * dt)) for k in range(ticks)]
+    ctrl = _tilt_only(ticks)
+    col = ANKLE_PITCH[0]
+    response = [ctrl.correct(k, r)[col] for k, r in enumerate(swing)]
+    assert np.abs(response[len(response) // 2 :]).max() < 0.2 * 0.05
+
+
 def test_corrections_are_clipped_and_rate_limited() -> None:
     settings = dataclasses.replace(SETTINGS, tilt_gain=3.0, limit=0.05)
     ctrl = _controller(1, settings)
@@ -158,15 +198,18 @@ def test_feedback_needs_a_plan_and_feedforward_a_stiffness() -> None:
         Controller(q, np.ones(N), np.zeros(N, dtype=bool), ControllerSettings(feedforward=True), plan=plan_)
 
 
-def test_settings_from_params_default_to_the_open_loop() -> None:
-    assert ControllerSettings.from_params(GaitParams().to_dict()) == ControllerSettings()
+def test_settings_from_params_off_or_missing_are_the_open_loop() -> None:
+    """A gait saved before the controller fields, or with them off, is replayed as planned; the
+    default gait runs both layers with its own gains."""
+    assert ControllerSettings.from_params(GaitParams(**OPEN_LOOP).to_dict()) == ControllerSettings()
     assert ControllerSettings.from_params({}) == ControllerSettings()
-    on = ControllerSettings.from_params(GaitParams(feedforward="on", balance="on").to_dict())
+    on = ControllerSettings.from_params(GaitParams().to_dict())
     assert on.feedforward and on.balance and on.rate_gain == GaitParams().balance_rate_gain
+    assert on.tilt_gain == GaitParams().balance_tilt_gain
 
 
 def test_the_open_loop_is_the_saved_gait_exactly() -> None:
-    gait = plan(GaitParams(num_steps=4))
+    gait = plan(GaitParams(num_steps=4, **OPEN_LOOP))
     ctrl = controller_for(gait, ModelVariant())
     assert not ctrl.feedback and ctrl.plan is None
     assert ctrl.goals is gait.q or np.array_equal(ctrl.goals, gait.q)
@@ -190,7 +233,7 @@ def test_feedforward_leads_by_the_bus_delay_and_adds_the_load_deflection() -> No
 
 
 def test_feedforward_shrinks_the_tracking_error_on_the_same_servo_model() -> None:
-    params = GaitParams(num_steps=6)
+    params = GaitParams(num_steps=6, **OPEN_LOOP)
     open_loop = simulate(plan(params)).verdict
     fed = simulate(plan(dataclasses.replace(params, feedforward="on"))).verdict
     assert open_loop.walked and fed.walked
@@ -201,9 +244,10 @@ def test_feedforward_shrinks_the_tracking_error_on_the_same_servo_model() -> Non
 
 
 def test_balance_feedback_survives_a_forward_push_the_open_loop_does_not() -> None:
-    """1.2 N·s forward mid-walk: the feed-forward alone falls, with the gyro feedback it walks."""
-    params = GaitParams(num_steps=8, feedforward="on")
-    push = ModelVariant(push=Push(0.5, (12.0, 0.0, 0.0), 0.1), name="push forward 1.2 N·s")
+    """0.8 N·s forward mid-walk: the default gait with the feed-forward alone falls (it does from 0.6 N·s
+    on), with the IMU feedback it walks (it does from 0.5 to 1.0 N·s)."""
+    params = GaitParams(num_steps=8, balance="off")
+    push = ModelVariant(push=Push(0.5, (8.0, 0.0, 0.0), 0.1), name="push forward 0.8 N·s")
     open_loop = simulate(plan(params), push).verdict
     closed = simulate(plan(dataclasses.replace(params, balance="on")), push).verdict
     assert open_loop.fell
@@ -264,7 +308,7 @@ def test_a_closed_loop_deploy_to_the_physics_emulator_keeps_the_cadence_and_walk
 
 def test_the_controller_arrays_round_trip_through_the_gait_file(tmp_path: Path) -> None:
     gait = plan(GaitParams(num_steps=3, feedforward="on", balance="on"))
-    assert controller_arrays(plan(GaitParams(num_steps=3))) is None  # nothing to save in open loop
+    assert controller_arrays(plan(GaitParams(num_steps=3, **OPEN_LOOP))) is None  # nothing to save
     arrays = controller_arrays(gait)
     assert arrays is not None
     gait.save(tmp_path / "closed.npz", controller_arrays=arrays)
