@@ -46,10 +46,12 @@ def hidden_profile() -> RobotProfile:
     return scaled_profile(RobotProfile.default(), HIDDEN, "hidden robot (test_identify)")
 
 
-def test_the_hang_pose_is_the_walk_ready_keyframe() -> None:
+def test_the_hang_pose_is_near_the_walk_ready_keyframe() -> None:
+    """Gravity loads the pitch joints as when walking: within 0.1 rad of the default gait's first pose
+    (the excitation pose is fixed, knees 50°; the default's first pose moves with the default)."""
     model = load_model()
     key = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_KEY, darwin.WALK_READY_KEY)
-    np.testing.assert_allclose(HANG_POSE, model.key_qpos[key][joint_qpos_adr(model)], atol=0.01)
+    np.testing.assert_allclose(HANG_POSE, model.key_qpos[key][joint_qpos_adr(model)], atol=0.1)
 
 
 def test_the_excitation_passes_every_deploy_check_and_moves_each_group_in_turn() -> None:

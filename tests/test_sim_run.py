@@ -12,7 +12,8 @@ import pytest
 import sim_gaits
 
 from tuner import darwin
-from tuner.gait import ReachViolation
+from tuner.gait import GaitParams, ReachViolation, plan
+from tuner.gait.params import THESIS_BEST_TRIAL
 from tuner.sim.contact import signed_distance_to_polygon
 from tuner.sim.metrics import AFTER_FALL, FALL_TILT, NotAGaitError
 from tuner.sim.model import BODY_NAMES
@@ -136,8 +137,11 @@ def test_standing_flat_keeps_both_zmp_margins_wide_and_never_on_an_edge(stand) -
     assert v.cop_edge_fraction == 0.0
 
 
-def test_the_default_gait_rolls_on_its_sole_edges_part_of_the_time() -> None:
-    v = simulate(sim_gaits.default_gait()).verdict
+def test_the_thesis_trial_rolls_on_its_sole_edges_part_of_the_time() -> None:
+    """Open loop the thesis' best trial rolls over a sole edge on ~12 % of its ticks (the default gait,
+    with balance feedback, on none in the nominal run): a fraction strictly between 0 and 1."""
+    params = GaitParams.from_dict({**GaitParams().to_dict(), **THESIS_BEST_TRIAL})
+    v = simulate(plan(params)).verdict
     assert 0.0 < v.cop_edge_fraction < 1.0
     d = v.to_dict()
     json.dumps(d, allow_nan=False)
@@ -240,7 +244,7 @@ def test_an_open_loop_run_skips_the_sensors_and_is_the_same_run(monkeypatch) -> 
     from tuner.sim import run
     from tuner.sim.robustness import perturbation_set
 
-    gait = plan(dataclasses.replace(GaitParams(), num_steps=2))
+    gait = plan(dataclasses.replace(GaitParams(), num_steps=2, feedforward="off", balance="off"))
     variants = perturbation_set()[1], perturbation_set()[5]
     assert not run.controller_for(gait, variants[0]).feedback
     sensorless = [simulate(gait, v) for v in variants]

@@ -1203,7 +1203,7 @@ def test_the_verdict_colours_rows_against_its_thresholds_flags_planned_overloads
 def test_history_labels_say_what_changed_in_display_units():
     specs = {s.name: s for s in panels.control_specs(GaitParams, panels.load_help())}
     after = dataclasses.replace(DEFAULT, stride_length=0.119)
-    assert panels.change_label(specs, DEFAULT, after).startswith("Stride length S_x 90→119 mm")
+    assert panels.change_label(specs, DEFAULT, after).startswith("Stride length S_x 180→119 mm")
     assert panels.change_label(specs, DEFAULT, DEFAULT) == ""
     many = dataclasses.replace(after, step_period=1.0, zmp_offset=0.02)
     assert panels.change_label(specs, DEFAULT, many).endswith("+1 more")

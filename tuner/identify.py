@@ -84,9 +84,10 @@ _LEGS = {
     "l_ankle_pitch": -0.436,
 }
 HANG_POSE = np.array([{**darwin.WALK_POSE_UPPER_BODY, **_LEGS}.get(n, 0.0) for n in darwin.JOINT_NAMES])
-"""(20,) the pose the hung robot is excited around, servo angles; rad. The ``walk_ready`` keyframe
-(the default gait's first pose: knees bent 50°, feet level, arms and head as the framework walks), so
-gravity loads the pitch joints as when walking and the limbs stay well apart."""
+"""(20,) the pose the hung robot is excited around, servo angles; rad. Knees bent 50°, feet level,
+arms and head as the framework walks: within 0.1 rad of the ``walk_ready`` keyframe (the default
+gait's first pose), so gravity loads the pitch joints as when walking and the limbs stay well apart;
+fixed, so an identification run does not change with the default gait."""
 
 STEP_AMPLITUDE = 0.1
 """Size of each step from :data:`HANG_POSE` (under the P term's saturation: 0.1 rad × 12.6 N·m/rad

@@ -69,7 +69,7 @@ class GaitParams:
     )
     step_period: float = _num(0.43, "Step period T of every full step (thesis T); s", "s", 0.25, 2.0)
     init_period: float = _num(
-        0.58,
+        0.576,
         "Initialisation period T0: double support that shifts the ZMP onto the left foot (S0); s",
         "s",
         0.2,
@@ -359,4 +359,4 @@ fastest while walking all 18 runs with every planned joint within 0.9 × the MX-
 deploy limit; README, "The default gait"): the servo-timed swing, the controller on, a longer stride
 at a shorter period (S_x = 0.18 m, T = 0.43 s: 0.21 m/s), a short double support (8.5 % of T),
 a low, quick swing (c_g = 15 mm, α = 0.185), a more bent knee (θkf = 53.3°), a shorter start
-(T0 = 0.58 s, S1 0.69 s), and the hip yaw used to keep the torso square to the stance foot."""
+(T0 = 0.576 s, S1 0.69 s), and the hip yaw used to keep the torso square to the stance foot."""

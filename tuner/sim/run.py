@@ -318,6 +318,8 @@ def simulate(
     data.ctrl[:] = commands[0]
     mujoco.mj_forward(model, data)
     mujoco.mj_step(model, data, nstep=max(1, round(SETTLE_TIME / step)))
+    if closed_loop:
+        imu.read(data)  # the first goal's reading: the settled robot's, not a level one
 
     nb = model.nbody - 1
     clock = np.zeros(k_max)
@@ -504,7 +506,8 @@ class _ImuSensor:
         self._accel = _sensor_slice(model, darwin.ACCEL_SENSOR)
         self._rng = np.random.default_rng(IMU_NOISE_SEED)
         self.reading = ImuReading.upright()
-        """The reading the next goal is computed from (the previous tick's)."""
+        """The reading the next goal is computed from (the previous tick's; :meth:`read` it from the
+        settled robot before the first goal, as deploy reads the CM-730 before it sends one)."""
         self._pending: deque[np.ndarray] = deque()
         self._delay = delay_ticks
 
@@ -514,6 +517,11 @@ class _ImuSensor:
         pending.append(darwin.ticks_to_angle(darwin.angle_to_ticks(goal)))
         # The first goal is held until the bus delivers the next (as servo_commands does).
         acting = pending.popleft() if len(pending) > self._delay else pending[0]
+        self.read(data)
+        return acting
+
+    def read(self, data: mujoco.MjData) -> None:
+        """Take the IMU's present reading (counts, noise) as the one the next goal is computed from."""
         sensors = data.sensordata
         noise = self._rng.normal(0.0, IMU_NOISE_COUNTS, 6)
         gyro_counts = gyro_dps_to_counts(np.degrees(sensors[self._gyro]) + noise[:3] / GYRO_COUNTS_PER_DPS)
@@ -523,7 +531,6 @@ class _ImuSensor:
         self.reading = ImuReading(
             np.radians(gyro_counts_to_dps(gyro_counts)), accel_counts_to_g(accel_counts)
         )
-        return acting
 
 
 def _sensor_slice(model: mujoco.MjModel, name: str) -> slice:
