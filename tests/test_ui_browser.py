@@ -558,14 +558,14 @@ def _deploy_from_the_page(pg, tuner):
 def test_deploy_panel_connect_confirm_and_stop(page, tuner):
     """Last (after the screenshot): connect to the emulator, Deploy → confirm → STOP → "stopped".
 
-    The deployed walk lasts over 20 s, so the stream is surely still running when STOP is clicked:
-    the module's 8-step walk (about 10 s with the ramp) could end while a page busy with software
+    The deployed walk lasts over 15 s, so the stream is surely still running when STOP is clicked:
+    the module's 8-step walk (about 6 s with the ramp) could end while a page busy with software
     WebGL kept the button from settling, and a click on a finished stream meets a disabled button.
     STOP is clicked once the stream runs, without waiting for the button to stop moving. The
     perturbation set of the new walk finishes first, so its CPU load cannot make the emulator late."""
     from tuner.robot.emulator import Emulator
 
-    long_walk = dataclasses.replace(tuner.current.params, num_steps=20)
+    long_walk = dataclasses.replace(tuner.current.params, num_steps=36)  # ~17 s at T = 0.43 s
     tuner.submit(ui_app.Request(long_walk))
     assert _wait(lambda: tuner.current.params == long_walk, 60) and tuner.wait_idle(120)
     assert tuner.current.verdict.walked, "the walk must walk to be deployable"
