@@ -740,9 +740,13 @@ def test_a_fall_is_marked_on_the_timeline_and_the_charts_which_end_with_the_simu
     tab = open_tab(app)
     try:
         assert app.wait_idle(20)
-        assert wait_for(lambda: tab.plots.fall_time == pytest.approx(0.5) and tab.scrubber._marks)
-        marks = {m.label: m.value for m in tab.scrubber._marks}
-        assert marks["fell 0.5 s"] == pytest.approx(0.5), marks
+
+        # The plan is shown first (its marks have no fall); wait for the simulated trial's marks.
+        def marks() -> dict[str, float]:
+            return {m.label: m.value for m in tab.scrubber._marks or ()}
+
+        assert wait_for(lambda: tab.plots.fall_time == pytest.approx(0.5) and "fell 0.5 s" in marks())
+        assert marks()["fell 0.5 s"] == pytest.approx(0.5), marks()
         t = tab.plots.zmp["x"].data[0]
         assert t[-1] <= 0.55 < app.current.gait.t[-1], "the charts stop where the simulation stopped"
         for chart in (tab.plots.zmp["x"], tab.plots.zmp["y"], tab.plots.com, tab.plots.joint):
