@@ -74,6 +74,17 @@ TORSO_ROLL_PER_JOINT = {
     HIP_ROLL[_R]: 1.0,
 }
 """Torso roll (lean right +) per +1 rad of the joint with that leg's foot held flat; rad/rad."""
+_CORRECTED = np.array([*ANKLE_PITCH, *ANKLE_ROLL, *HIP_PITCH, *HIP_ROLL])
+"""Columns the balance feedback corrects (left, right of each: ankle pitch, ankle roll, hip pitch, roll)."""
+_CORRECTED_SIDE = np.array([_L, _R] * 4)
+"""The leg (0 left, 1 right) of each of :data:`_CORRECTED`: its correction acts while that foot supports."""
+_CORRECTED_TORSO_PER_RAD = np.array(
+    [TORSO_PITCH_PER_JOINT[j] for j in _CORRECTED[:2]]
+    + [TORSO_ROLL_PER_JOINT[j] for j in _CORRECTED[2:4]]
+    + [TORSO_PITCH_PER_JOINT[j] for j in _CORRECTED[4:6]]
+    + [TORSO_ROLL_PER_JOINT[j] for j in _CORRECTED[6:]]
+)
+"""Torso rotation per +1 rad of each of :data:`_CORRECTED`, its foot held flat; rad/rad."""
 
 MAX_CORRECTION_STEP = 0.01
 """Largest change of a balance correction from one tick to the next (1.25 rad/s at 8 ms: a fifth
@@ -128,6 +139,11 @@ class ImuReading(NamedTuple):
     def upright(cls) -> ImuReading:
         """The reading of a robot standing still and level."""
         return cls(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+
+    @classmethod
+    def lost(cls) -> ImuReading:
+        """No reading (NaN): the balance feedback corrects nothing from it."""
+        return cls(np.full(3, math.nan), np.full(3, math.nan))
 
 
 def tilt_from_accel(accel: np.ndarray) -> np.ndarray:
@@ -240,7 +256,12 @@ class Controller:
         """(n, 20) the goals without feedback (the plan, with the feed-forward when on); rad."""
         stance = np.asarray(stance)
         both = np.asarray(double_support, dtype=bool) | (stance == 0)
-        self._support = np.stack([both | (stance > 0), both | (stance < 0)], axis=1).astype(float)
+        support = np.stack([both | (stance > 0), both | (stance < 0)], axis=1).astype(float)
+        # Per tick, the torso rotation per rad of each corrected joint (:data:`_CORRECTED`), zero for a
+        # swing leg's; and the plan's IMU row: Python floats, since :meth:`correct` runs every tick of
+        # every simulated run and numpy's per-call overhead on 4-vectors would dominate it.
+        self._gains = (support[:, _CORRECTED_SIDE] * _CORRECTED_TORSO_PER_RAD).tolist()
+        self._plan_imu = None if plan is None else np.asarray(plan.imu, dtype=float).tolist()
         self._alpha = 1.0 - math.exp(-2.0 * math.pi * settings.cutoff * dt)
         self.reset()
 
@@ -273,9 +294,9 @@ class Controller:
 
     def reset(self) -> None:
         """Forget the filter state and corrections (before a new walk)."""
-        self._filtered: np.ndarray | None = None
-        self._tilt: np.ndarray | None = None
-        self._correction = np.zeros(NUM_JOINTS)
+        self._filtered: tuple[float, float, float, float] | None = None
+        self._tilt: tuple[float, float] | None = None
+        self._correction = [0.0] * len(_CORRECTED)
 
     def step(self, k: int, reading: ImuReading) -> np.ndarray:
         """(20,) goals of tick ``k`` (clipped to the walk's last row) from the latest IMU reading; rad."""
@@ -286,41 +307,60 @@ class Controller:
 
     def correct(self, k: int, reading: ImuReading) -> np.ndarray:
         """(20,) the balance correction of tick ``k`` (updates the filter); rad."""
-        s, plan = self.settings, self.plan
-        assert plan is not None  # checked in __init__ when balance is on
-        gyro = np.asarray(reading.gyro, dtype=float)
-        measured = np.array([*tilt_from_accel(reading.accel), gyro[1], gyro[0]])
-        if not np.all(np.isfinite(measured)):
-            measured = plan.imu[k]  # a lost reading corrects nothing (deploy stops on silence)
-        error = measured - plan.imu[k]
+        s, plan_imu = self.settings, self._plan_imu
+        assert plan_imu is not None  # checked in __init__ when balance is on
+        plan = plan_imu[k]
+        ax, ay, az = (float(a) for a in reading.accel)
+        rate_roll, rate_pitch = float(reading.gyro[0]), float(reading.gyro[1])
+        measured = (math.atan2(-ax, az), math.atan2(ay, az), rate_pitch, rate_roll)  # as tilt_from_accel
+        if all(math.isfinite(m) for m in measured):
+            e_tilt_p, e_tilt_r, e_rate_p, e_rate_r = (m - p for m, p in zip(measured, plan, strict=True))
+        else:  # a lost reading corrects nothing (deploy stops on silence)
+            e_tilt_p = e_tilt_r = e_rate_p = e_rate_r = 0.0
         # The tilt error: the gyro's rate error integrated, pulled towards the accelerometer's.
         if self._tilt is None:
-            self._tilt = error[:2].copy()
+            tilt_p, tilt_r = e_tilt_p, e_tilt_r
         else:
-            self._tilt = self._tilt + self.dt * error[2:]
-            self._tilt = self._tilt + (self.dt / TILT_FUSION_TIME) * (error[:2] - self._tilt)
-        error = np.concatenate([self._tilt, error[2:]])
+            dt, pull = self.dt, self.dt / TILT_FUSION_TIME
+            tilt_p, tilt_r = self._tilt
+            tilt_p, tilt_r = tilt_p + dt * e_rate_p, tilt_r + dt * e_rate_r
+            tilt_p, tilt_r = tilt_p + pull * (e_tilt_p - tilt_p), tilt_r + pull * (e_tilt_r - tilt_r)
+        self._tilt = (tilt_p, tilt_r)
+        error = (tilt_p, tilt_r, e_rate_p, e_rate_r)
         if self._filtered is None:
             self._filtered = error
         else:
-            self._filtered = self._filtered + self._alpha * (error - self._filtered)
+            alpha = self._alpha
+            f0, f1, f2, f3 = self._filtered
+            self._filtered = (
+                f0 + alpha * (tilt_p - f0),
+                f1 + alpha * (tilt_r - f1),
+                f2 + alpha * (e_rate_p - f2),
+                f3 + alpha * (e_rate_r - f3),
+            )
         e_pitch, e_roll, w_pitch, w_roll = self._filtered
-        # The torso rotation that undoes the error (the ankle strategy) and the hip's rate damping.
-        ankle = -np.array(
-            [s.tilt_gain * e_pitch + s.rate_gain * w_pitch, s.tilt_gain * e_roll + s.rate_gain * w_roll]
+        # The torso rotation that undoes the error (the ankle strategy) and the hip's rate damping,
+        # in the order of _CORRECTED: ankle pitch, ankle roll, hip pitch, hip roll (left, right each).
+        ankle_pitch = -(s.tilt_gain * e_pitch + s.rate_gain * w_pitch)
+        ankle_roll = -(s.tilt_gain * e_roll + s.rate_gain * w_roll)
+        hip_pitch, hip_roll = -s.hip_gain * w_pitch, -s.hip_gain * w_roll
+        rotation = (
+            ankle_pitch,
+            ankle_pitch,
+            ankle_roll,
+            ankle_roll,
+            hip_pitch,
+            hip_pitch,
+            hip_roll,
+            hip_roll,
         )
-        hip = -s.hip_gain * np.array([w_pitch, w_roll])
-        target = np.zeros(NUM_JOINTS)
-        for side in (_L, _R):
-            w = self._support[k, side]
-            target[ANKLE_PITCH[side]] = w * TORSO_PITCH_PER_JOINT[ANKLE_PITCH[side]] * ankle[0]
-            target[ANKLE_ROLL[side]] = w * TORSO_ROLL_PER_JOINT[ANKLE_ROLL[side]] * ankle[1]
-            target[HIP_PITCH[side]] = w * TORSO_PITCH_PER_JOINT[HIP_PITCH[side]] * hip[0]
-            target[HIP_ROLL[side]] = w * TORSO_ROLL_PER_JOINT[HIP_ROLL[side]] * hip[1]
-        target = np.clip(target, -s.limit, s.limit)
-        step = np.clip(target - self._correction, -MAX_CORRECTION_STEP, MAX_CORRECTION_STEP)
-        self._correction = self._correction + step
-        return self._correction.copy()
+        limit, correction = s.limit, self._correction
+        for i, (gain, wanted) in enumerate(zip(self._gains[k], rotation, strict=True)):
+            target = min(max(gain * wanted, -limit), limit)
+            correction[i] += min(max(target - correction[i], -MAX_CORRECTION_STEP), MAX_CORRECTION_STEP)
+        out = np.zeros(NUM_JOINTS)
+        out[_CORRECTED] = correction
+        return out
 
 
 def build_controller(

@@ -451,7 +451,7 @@ class Deployment:
             with self._lock:
                 self._rec.sensors[-1] = (*reading.accel, *reading.gyro, reading.voltage)
         else:
-            self._imu = _LOST_READING
+            self._imu = ImuReading.lost()
         if received[1:]:
             states = [ServoState.from_bytes(data) for data in received[1:]]
             with self._lock:
@@ -500,7 +500,6 @@ class Deployment:
         return None
 
 
-_LOST_READING = ImuReading(np.full(3, math.nan), np.full(3, math.nan))
 """What the controller is given when the CM-730's reading was lost (it then corrects nothing)."""
 
 

@@ -43,14 +43,7 @@ from tuner.control import (
     tilt_from_accel,
 )
 from tuner.profile import RobotProfile
-from tuner.robot.devices import (
-    ACCEL_COUNTS_PER_G,
-    GYRO_COUNTS_PER_DPS,
-    accel_counts_to_g,
-    accel_g_to_counts,
-    gyro_counts_to_dps,
-    gyro_dps_to_counts,
-)
+from tuner.robot.devices import ACCEL_COUNTS_PER_G, GYRO_COUNTS_PER_DPS, SENSOR_CENTRE
 from tuner.sim import contact
 from tuner.sim.metrics import (
     AFTER_FALL,
@@ -311,7 +304,7 @@ def simulate(
     closed_loop = controller.feedback
     model, fcm = (robot.model if closed_loop else robot.open_loop_model), robot.fcm
     if closed_loop:
-        imu = _ImuSensor(model, variant.delay_ticks)
+        imu = _ImuSensor(model, variant.delay_ticks, k_max + 1)
 
     data = mujoco.MjData(model)
     data.qpos[:] = _initial_qpos(robot, gait)
@@ -445,13 +438,22 @@ def controller_for(gait: Gait, variant: ModelVariant) -> Controller:
 
     It knows only what the robot's owner knows: the profile's nominal stiffness and bus delay, and
     the plan computed on the nominal robot (:func:`controller_plan`), not the variant's perturbation.
+    So it is the same for every variant of a profile: built once per gait (its fed-forward goals cost
+    ~10 ms) and handed out as a fresh copy (:meth:`~tuner.control.Controller.reset`).
     """
+    controller = copy.copy(_controller(gait, variant.profile))
+    controller.reset()
+    return controller
+
+
+@functools.lru_cache(maxsize=8)
+def _controller(gait: Gait, profile: RobotProfile) -> Controller:
     params = gait.params.to_dict()
     settings = ControllerSettings.from_params(params)
     needs_plan = settings.feedforward or settings.balance
     arrays = {"q": gait.q, "stance": gait.stance, "double_support": gait.double_support}
-    plan = controller_plan(gait, variant.profile) if needs_plan else None
-    return build_controller(arrays, params, variant.profile, plan)
+    plan = controller_plan(gait, profile) if needs_plan else None
+    return build_controller(arrays, params, profile, plan)
 
 
 def controller_arrays(gait: Gait, profile: RobotProfile | None = None) -> dict[str, np.ndarray] | None:
@@ -499,12 +501,20 @@ def controller_plan(gait: Gait, profile: RobotProfile | None = None) -> Controll
 class _ImuSensor:
     """The CM-730 as the closed loop sees it in simulation: the IMU site's gyro and accelerometer in
     the CM-730's 10-bit counts with noise (:data:`IMU_NOISE_COUNTS`), read one tick before the goal it
-    feeds is sent, and the goals quantised and delayed by the bus as :func:`servo_commands` does."""
+    feeds is sent, and the goals quantised and delayed by the bus as :func:`servo_commands` does.
 
-    def __init__(self, model: mujoco.MjModel, delay_ticks: int) -> None:
+    ``ticks``: how many readings a run takes at most (the noise of all of them is drawn at once, the
+    same numbers as one draw per reading). A reading is converted with Python floats, the arithmetic
+    of :mod:`tuner.robot.devices`' converters, element for element: it runs every tick of every run.
+    """
+
+    def __init__(self, model: mujoco.MjModel, delay_ticks: int, ticks: int) -> None:
         self._gyro = _sensor_slice(model, darwin.GYRO_SENSOR)
         self._accel = _sensor_slice(model, darwin.ACCEL_SENSOR)
-        self._rng = np.random.default_rng(IMU_NOISE_SEED)
+        noise = np.random.default_rng(IMU_NOISE_SEED).normal(0.0, IMU_NOISE_COUNTS, (ticks, 6))
+        self._noise = np.column_stack([noise[:, :3] / GYRO_COUNTS_PER_DPS, noise[:, 3:] / ACCEL_COUNTS_PER_G])
+        self._noise = self._noise.tolist()  # counts, as °/s and g
+        self._reads = 0
         self.reading = ImuReading.upright()
         """The reading the next goal is computed from (the previous tick's; :meth:`read` it from the
         settled robot before the first goal, as deploy reads the CM-730 before it sends one)."""
@@ -514,7 +524,13 @@ class _ImuSensor:
     def command(self, goal: np.ndarray, data: mujoco.MjData) -> np.ndarray:
         """What the servos act on this tick, given this tick's ``goal``; then read the IMU for the next."""
         pending = self._pending
-        pending.append(darwin.ticks_to_angle(darwin.angle_to_ticks(goal)))
+        # darwin.ticks_to_angle(darwin.angle_to_ticks(goal)) without the integer round trip: the same
+        # float operations in the same order, in one buffer (this runs every tick).
+        ticks = np.divide(goal, darwin.RAD_PER_TICK)
+        np.add(ticks, darwin.TICK_CENTRE, out=ticks)
+        np.rint(ticks, out=ticks)
+        np.subtract(ticks, darwin.TICK_CENTRE, out=ticks)
+        pending.append(np.multiply(ticks, darwin.RAD_PER_TICK, out=ticks))
         # The first goal is held until the bus delivers the next (as servo_commands does).
         acting = pending.popleft() if len(pending) > self._delay else pending[0]
         self.read(data)
@@ -523,14 +539,30 @@ class _ImuSensor:
     def read(self, data: mujoco.MjData) -> None:
         """Take the IMU's present reading (counts, noise) as the one the next goal is computed from."""
         sensors = data.sensordata
-        noise = self._rng.normal(0.0, IMU_NOISE_COUNTS, 6)
-        gyro_counts = gyro_dps_to_counts(np.degrees(sensors[self._gyro]) + noise[:3] / GYRO_COUNTS_PER_DPS)
-        accel_counts = accel_g_to_counts(
-            sensors[self._accel] / darwin.GRAVITY + noise[3:] / ACCEL_COUNTS_PER_G
-        )
+        values = sensors[self._gyro].tolist() + sensors[self._accel].tolist()  # rad/s x y z, m/s² x y z
+        noise = self._noise[self._reads]
+        self._reads += 1
+        if not math.isfinite(sum(values)):  # a NaN or an infinity anywhere
+            self.reading = ImuReading.lost()  # a reading the controller ignores, as deploy's lost one
+            return
+        gyro = [
+            _counts(math.degrees(v) + n, GYRO_COUNTS_PER_DPS)
+            for v, n in zip(values[:3], noise[:3], strict=True)
+        ]
+        accel = [
+            _counts(v / darwin.GRAVITY + n, ACCEL_COUNTS_PER_G)
+            for v, n in zip(values[3:], noise[3:], strict=True)
+        ]
         self.reading = ImuReading(
-            np.radians(gyro_counts_to_dps(gyro_counts)), accel_counts_to_g(accel_counts)
+            np.array([math.radians((c - SENSOR_CENTRE) / GYRO_COUNTS_PER_DPS) for c in gyro]),
+            np.array([(c - SENSOR_CENTRE) / ACCEL_COUNTS_PER_G for c in accel]),
         )
+
+
+def _counts(value: float, counts_per_unit: float) -> int:
+    """A CM-730 10-bit reading of ``value`` (°/s or g): :func:`~tuner.robot.devices.gyro_dps_to_counts`
+    and :func:`~tuner.robot.devices.accel_g_to_counts` on one Python float (round half to even)."""
+    return min(max(round(SENSOR_CENTRE + value * counts_per_unit), 0), 1023)
 
 
 def _sensor_slice(model: mujoco.MjModel, name: str) -> slice:
