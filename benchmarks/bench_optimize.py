@@ -20,6 +20,10 @@ of its day (:data:`OLD_PHYSICS_STEP`, 2 ms) through a forked pool; when ``simula
 bit (``benchmarks/bench_physics_step.py`` compares the steps' verdicts over gaits × the set). The
 machine is shared: wall times, with the load average printed.
 
+``--old-tool`` also runs the search tool itself as it was when issue 11 was filed (:data:`OLD_TOOL_COMMIT`,
+from git history: its own simulation, model and 9-run set), the literal "today's search tool" of the
+target, and prints the optimiser's rate against it.
+
 ``--mix N`` also compares both ways on N seeded candidates of ``docs/space.toml`` (what a search
 meets: most fail at the plan checks or in the first runs).
 
@@ -27,7 +31,7 @@ By default both ways judge every run of the set whatever the verdicts — the co
 walks them all, which no candidate on the 18-run set does yet (:data:`FULL_SET`); ``--early`` keeps
 each way's early stops (the old screen, the optimiser's first failure).
 
-Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--early] [--mix 8]``
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--early] [--old-tool] [--mix 8]``
 """
 
 from __future__ import annotations
@@ -37,7 +41,9 @@ import json
 import multiprocessing
 import os
 import resource
+import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 from typing import Any
@@ -144,6 +150,45 @@ def mix(n: int) -> list[GaitParams]:
     return [dataclasses.replace(GaitParams(), **d) for d in draws]
 
 
+OLD_TOOL_COMMIT = "3fc0fda54d6c9c087881035b65ade4b1fac36ea9"
+"""The first wave's main, when issue 11 was filed: its ``tools/search_default_gait.py`` is "today's
+search tool" of the issue's target, with its own simulation, model and 9-run perturbation set."""
+_OLD_TOOL_DRIVER = """
+import json, sys, time
+sys.path.insert(0, "tools")
+import search_default_gait as tool
+base = {k: v for k, v in tool.PROPOSAL.items() if k != "timing"}
+jobs = [base, {**base, "stride_length": 0.095}, {**base, "step_period": 0.85}]
+tool.evaluate(base)  # warm up: model load, caches
+start = time.perf_counter()
+notes = [tool.evaluate(job)[1] for job in jobs]
+print(json.dumps({"seconds": (time.perf_counter() - start) / len(jobs), "notes": notes}))
+"""
+
+
+def old_tool_rate() -> tuple[float, list[str]]:
+    """(evaluations per wall minute, its notes) of the search tool at :data:`OLD_TOOL_COMMIT`, run from
+    a copy of that commit (``git archive``) in a child process: its proposal and two neighbours, each
+    screened on 3 runs and then judged on its 9-run set (all three pass the screen), one at a time
+    with its forked pool — the tool as it ran."""
+    root = Path(__file__).resolve().parents[1]
+    with tempfile.TemporaryDirectory(prefix="old-search-tool-") as tmp:
+        archive = subprocess.run(
+            ["git", "-C", str(root), "archive", OLD_TOOL_COMMIT], check=True, capture_output=True
+        ).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
+        out = subprocess.run(
+            [sys.executable, "-c", _OLD_TOOL_DRIVER],
+            cwd=tmp,
+            env={**os.environ, "PYTHONPATH": tmp},
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout
+    result = json.loads(out.strip().splitlines()[-1])
+    return 60.0 / result["seconds"], result["notes"]
+
+
 def _cpu() -> float:
     """CPU seconds of this process and of every child it has waited for (pool workers included)."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -222,6 +267,16 @@ def main() -> None:
         f"load {os.getloadavg()[0]:.1f}"
     )
     _compare(jobs, old_verdicts, new_verdicts)
+    if "--old-tool" in sys.argv[1:]:
+        tool_rate, notes = old_tool_rate()
+        print(f"the search tool as it was (commit {OLD_TOOL_COMMIT[:7]}: its 9-run set, its simulation):")
+        for note in notes:
+            print(f"  {note[:90]}")
+        print(
+            f"  {tool_rate:5.1f} evaluations/min; the optimiser's {new_rate:.1f} on the 18-run set is "
+            f"{new_rate / tool_rate:.2f}× (target ≥ 3×), {2 * new_rate / tool_rate:.2f}× per run of a set; "
+            f"load {os.getloadavg()[0]:.1f}"
+        )
     n_mix = int(sys.argv[sys.argv.index("--mix") + 1]) if "--mix" in sys.argv else 0
     if n_mix:
         print(f"search mix: {n_mix} seeded candidates from docs/space.toml (most fail early)")

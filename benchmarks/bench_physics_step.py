@@ -1,19 +1,21 @@
-"""Does the physics step change verdicts? Gaits × the 18-run perturbation set at 1, 2 and 4 ms.
+"""Does the physics step change verdicts? Gaits × the 18-run perturbation set at 1, 2, 8/3 and 4 ms.
 
-Why: a 4 ms step (two physics steps per 8 ms control tick instead of four) halves the cost of every
-run (issue 9 "Speed", issue 11 item 4), but a verdict near the edge of stability is chaotic, so the
-question is not "is every verdict the same" but "does 4 ms flip more runs than the integration
-noise already does": the 1 ms runs are the reference for that noise (2 ms vs 1 ms is what the
-previous default step already disagreed with a finer integration).
+Why: a longer step — 8/3 ms (three physics steps per 8 ms control tick instead of four; the default
+since issue 9's speed work) or 4 ms (two) — makes every run cheaper (issue 9 "Speed", issue 11 item 4),
+but a verdict near the edge of stability is chaotic, so the question is not "is every verdict the
+same" but "does the step flip more runs than the integration noise already does": the 1 ms runs (a
+finer integration) and the 0.1 mm torso-CoM shift are the references for that noise.
 
-For each gait (a grid of stride × period around the default, the default and the thesis' best trial)
+For each gait (the default, the thesis' best trial open loop and with feed-forward + balance, a grid
+of stride × period around the default, and one-parameter changes that put the default at the edge)
 and each variant of :func:`~tuner.sim.robustness.perturbation_set` it runs ``simulate`` at each step
 and prints, per gait, walked k of N at each step and the runs whose walked/fell differ from 2 ms; then
 over all runs: the walked/fell agreement and the distance differences (median and largest, of the
 runs that walked at both steps) and of the largest sideways deviation from the planned path (what the
 corridor rule judges; of the runs upright at both) of each against 2 ms, and the CPU cost ratio.
 
-Run: ``PYTHONPATH=. nice -n 10 python benchmarks/bench_physics_step.py [--quick]`` (``--quick``: 4 gaits).
+Run: ``PYTHONPATH=. nice -n 10 python benchmarks/bench_physics_step.py [--quick | --edge]`` (``--quick``:
+4 gaits; ``--edge``: only the edge gaits).
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from tuner.gait import GaitParams, plan
 from tuner.sim import run
 from tuner.sim.robustness import PoolRunner, perturbation_set, run_variants
 
-STEPS = (0.002, 0.004, 0.001, "chaos")
+STEPS = (0.002, 0.008 / 3, 0.004, 0.001, "chaos")
 """Physics steps compared (s), the reference (the previous default) first; "chaos" is the reference
 step on every variant with its torso CoM 0.1 mm further forward (1 % of the profile's ±10 mm range):
 how many verdicts a change far below any model uncertainty flips (the verdict's own noise)."""
@@ -37,10 +39,23 @@ CHAOS_SHIFT = 1e-4
 """Torso CoM shift of the "chaos" runs; m."""
 GRID: list[dict[str, Any]] = [
     {"stride_length": stride, "step_period": period}
-    for stride in (0.07, 0.09, 0.11, 0.13)
-    for period in (0.6, 0.75, 0.9)
+    for stride in (0.12, 0.15, 0.18, 0.2)
+    for period in (0.4, 0.43, 0.5)
 ]
-"""Gaits around the default (0.09 m × 0.9 s), towards faster walks, where verdicts start to fail."""
+"""Gaits around the default (0.18 m × 0.43 s), shorter, longer, faster and slower, where verdicts start
+to fail (the other parameters the default's: feed-forward and balance on)."""
+EDGE: list[dict[str, Any]] = [
+    {"balance": "off"},
+    {"feedforward": "off"},
+    {"balance_tilt_gain": 0.3},
+    {"zmp_offset": 0.012},
+    {"zmp_offset": 0.03},
+    {"body_pitch": 0.2},
+    {"com_offset": 0.006},
+    {"ground_clearance": 0.01},
+]
+"""Changes of one default parameter that bring the default to the edge: some runs of the set fall
+(where a longer step could flip a verdict, unlike in the middle of the stable region)."""
 
 
 def _cpu() -> float:
@@ -69,15 +84,20 @@ def _runs(params: GaitParams, step: float | str) -> tuple[list[tuple[bool, bool,
 
 
 def _label(step: float | str) -> str:
-    return f"2 ms, CoM +{1e3 * CHAOS_SHIFT:g} mm" if step == "chaos" else f"{1000 * step:g} ms"
+    return f"2 ms, CoM +{1e3 * CHAOS_SHIFT:g} mm" if step == "chaos" else f"{1000 * step:.3g} ms"
 
 
 def main() -> None:
-    gaits = [("default", GaitParams()), ("thesis best", GaitParams.thesis_best_trial())]
+    thesis = GaitParams.thesis_best_trial()
+    gaits = [("default", GaitParams()), ("thesis best", thesis)]
+    gaits += [("thesis ff+balance", dataclasses.replace(thesis, feedforward="on", balance="on"))]
     gaits += [(f"{g['stride_length']:.2f} m × {g['step_period']:.2f} s", GaitParams(**g)) for g in GRID]
+    gaits += [(", ".join(f"{k} {v}" for k, v in g.items()), GaitParams(**g)) for g in EDGE]
     gaits = [(name, dataclasses.replace(p)) for name, p in gaits]
     if "--quick" in sys.argv[1:]:
         gaits = gaits[:4]
+    elif "--edge" in sys.argv[1:]:
+        gaits = gaits[-len(EDGE) :]
     outcomes: dict[float | str, list[tuple[bool, bool, float, float]]] = {s: [] for s in STEPS}
     cpu: dict[float | str, float] = dict.fromkeys(STEPS, 0.0)
     for name, params in gaits:

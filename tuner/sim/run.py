@@ -4,21 +4,20 @@ The robot is placed on the floor in the gait's first pose (soles flat, torso tur
 forward kinematics so the soles touch z = 0, the ankles where the plan put them) and settles for
 :data:`SETTLE_TIME` holding that pose. Then, every control tick (the gait's sample time, 8 ms as on
 the CM-730): read the measurements, write the tick's joint targets to the position servos, and step
-the physics ``nstep`` times (:data:`PHYSICS_STEP`, 2 ms, or the longest shorter step that divides the
+the physics ``nstep`` times (:data:`PHYSICS_STEP`, 8/3 ms, or the longest shorter step that divides the
 sample time, :func:`physics_step`: the targets are a zero-order hold, DESIGN.md §5), so the simulated
 time is the planned time for every sample time. A gait :func:`~tuner.sim.metrics.check_gait` refuses
-is not simulated. After the
-gait, the last pose is held for :data:`HOLD_TIME` so "stops and stands" can be judged; a run stops
-:data:`AFTER_FALL` after a fall.
+is not simulated. After the gait, the last pose is held for :data:`HOLD_TIME` so "stops and stands"
+can be judged; a run stops :data:`AFTER_FALL` after a fall.
 
 Measured once per control tick, not per physics step: the servos only see a new target per tick.
-The per-tick Python work is only copies into preallocated arrays (the contacts too, read out after
-the run by :class:`~tuner.sim.contact.ContactLog`); everything derived (CoP, support polygons,
-ZMP, the verdict) is computed afterwards over all ticks at once, so the measurements cost about a
-tenth of the physics and the planned motion's inverse dynamics as much again
-(``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM, contacts,
-torques) are those MuJoCo computed at the last physics step of the tick, i.e. one physics step
-(2 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
+The per-tick Python work is copies into preallocated arrays (the contacts too, read out after the
+run by :class:`~tuner.sim.contact.ContactLog`) and, in closed loop, the controller and the simulated
+IMU on Python floats; everything derived (CoP, support polygons, ZMP, the verdict) is computed
+afterwards over all ticks at once. That Python is still about a third of a closed-loop run, the
+physics the rest (``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM,
+contacts, torques) are those MuJoCo computed at the last physics step of the tick, i.e. one physics step
+(8/3 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
 """
 
 from __future__ import annotations
@@ -81,14 +80,14 @@ IMU_NOISE_COUNTS = 1.0
 still robot only when the counts' standard deviation is below 2 (bus facts, MotionManager); counts."""
 IMU_NOISE_SEED = 0
 """Seed of the IMU noise: every run of a gait on a variant is the same run."""
-PHYSICS_STEP = 0.002
+PHYSICS_STEP = 0.008 / 3
 """Longest physics step of a simulated walk (:func:`physics_step` picks the longest that divides the
-control tick: four per 8 ms tick); s. The model's own step. A 4 ms step would halve every run, but
-it is not verdict-neutral: over 14 gaits × the 18-run set it flipped 3 of 252 walked verdicts (all at
-the corridor threshold), and on the fast closed-loop default gait it turns a walk into a fall
-(draw 3 of the set falls left at 4 ms; it walks at 1 and 2 ms and under ±1 mm torso-CoM and ±0.01
-friction changes at 2 ms). ``benchmarks/bench_physics_step.py`` measures it; the model card
-("Speed") has the table."""
+control tick: three per 8 ms tick); s. A third shorter run than at the model's 2 ms (the physics
+emulator and identification step at 2 ms, as the servos' real time does not matter to a verdict).
+Verdict-neutral within the verdict's own noise (``benchmarks/bench_physics_step.py``, the model card's
+"Speed"): over 23 gaits × the 18-run set it changed fewer walked/fell verdicts against 2 ms than a
+1 ms step does, all on gaits at the edge whose verdicts a 0.1 mm torso-CoM shift flips too; 4 ms moves
+distances twice as far and leaves the contacts' 10 ms time constant only 2.5 steps."""
 
 
 @dataclass(frozen=True, eq=False)
