@@ -317,34 +317,63 @@ def test_download_the_parameters_as_toml(page, tuner, tmp_path):
     assert GaitParams.from_toml(path.read_bytes()) == tuner.current.params
 
 
-@pytest.mark.xfail(
-    strict=False,
-    reason="open (issue 12): with the new fast default the reference curve is drawn (seen in a "
-    "screenshot) but fewer than 200 orange pixels are counted on the ZMP x chart; not yet understood",
-)
 def test_a_pinned_reference_is_drawn_dashed_orange_on_the_charts(page, tab, tuner):
-    """Pin the trial on screen, run another: the ZMP x chart shows the reference's curve in orange."""
+    """Pin the trial on screen, run another that walks less far (stride 0.06 m), then one that falls:
+    the ZMP x chart shows the whole reference curve in orange — across the time axis, unclipped by
+    the value range (it once ranged on the charted trial alone: the farther-walking reference ran off
+    the top) — and the time axis runs on past the fall to the reference's end.
+
+    Counted are pixels within the colour tolerance (antialiased edges are paler): the whole 2 px
+    dashed curve on the 442x191 px canvas has about 300, nothing pinned 0; the clipped curve spanned
+    48 % of the plot's width, the whole one over 99 %."""
     from PIL import Image
 
     from tuner.ui import plots
 
     orange = np.array([int(plots.REFERENCE_COLOUR[i : i + 2], 16) for i in (1, 3, 5)])
 
-    def orange_pixels() -> int:
-        chart = page.locator(".uplot", has_text="ZMP x [mm]").locator("canvas").first
-        image = np.asarray(Image.open(io.BytesIO(chart.screenshot())).convert("RGB")).astype(int)
-        return int((np.abs(image - orange).sum(axis=2) < 60).sum())
+    def orange_pixels() -> tuple[int, float]:
+        """Orange pixels on the ZMP x chart, and the share of the plot area's width they span."""
+        chart = page.locator(".uplot", has_text="ZMP x [mm]")
+        canvas, over = chart.locator("canvas").first, chart.locator(".u-over").first
+        image = np.asarray(Image.open(io.BytesIO(canvas.screenshot())).convert("RGB")).astype(int)
+        near = np.abs(image - orange).sum(axis=2) < 60
+        columns = np.nonzero(near.any(axis=0))[0]
+        if not len(columns):
+            return 0, 0.0
+        box, area = canvas.bounding_box(), over.bounding_box()
+        scale = image.shape[1] / box["width"]
+        return int(near.sum()), (columns[-1] - columns[0]) / scale / area["width"]
+
+    def whole_curve() -> bool:
+        count, span = orange_pixels()
+        return count > 200 and span > 0.9
 
     assert tuner.wait_idle(60)
     before = tuner.current.params
-    assert orange_pixels() < 20, "nothing pinned: no reference curve"
+    assert orange_pixels()[0] < 20, "nothing pinned: no reference curve"
     page.get_by_role("button", name=ui_app.PIN).click()
     assert _wait(lambda: tuner.reference is not None, 10)
-    changed = dataclasses.replace(before, stride_length=0.06)
-    tuner.submit(ui_app.Request(changed))
+    reference = tuner.reference
+    reference_end = min(reference.gait.t[-1], reference.result.t[-1])
     try:
-        assert _wait(lambda: tab.plots._trial is not None and tab.plots._trial[0].params == changed, 60)
-        assert _wait(lambda: orange_pixels() > 200, 10), "the pinned trial's curve is not drawn"
+        for changed in (
+            dataclasses.replace(before, stride_length=0.06),
+            dataclasses.replace(before, zmp_offset=-0.02),  # falls at about 1.5 s
+        ):
+            tuner.submit(ui_app.Request(changed))
+            assert _wait(  # the simulated trial's charts (the plan's come first)
+                lambda c=changed: (
+                    (shown := tab.plots._trial) is not None and shown[0].params == c and shown[1] is not None
+                ),
+                60,
+            )
+            assert tab.plots._t[-1] == pytest.approx(reference_end, abs=0.05), (
+                "the time axis holds the reference"
+            )
+            assert _wait(whole_curve, 10), f"the pinned trial's curve is not drawn whole: {orange_pixels()}"
+        fell = tab.plots.fall_time
+        assert fell is not None and fell < reference_end - 1.0, "the second trial fell well before the end"
     finally:
         tuner.pin(None)
         tuner.controls.show(before)

@@ -1334,7 +1334,8 @@ def test_a_pinned_reference_is_overlaid_on_every_chart_until_unpinned(server, tm
             (tab.plots.com, 4),
             (tab.plots.joint, 3),
         ):
-            assert np.isnan(chart.data[k]).all(), "unpinned: no reference curve"
+            # a curve in the auto range is sent with one finite sample (it draws no line)
+            assert np.isfinite(chart.data[k]).sum() <= 1, "unpinned: no reference curve"
         assert app.pin_button.label == ui_app.PIN
     finally:
         app.close()

@@ -8,7 +8,9 @@ of pressure measured from the simulated contact forces (Eq. 1.1) — inside the 
 polygon's bounds, so a CoP leaving the band is a fall in the making. Double support is shaded.
 
 A trial pinned as the reference (Trials → Pin) is overlaid dashed orange on every chart: its measured
-CoP on the ZMP charts, its CoM y, its joint angle, sampled at the charted trial's times.
+CoP on the ZMP charts, its CoM y, its joint angle. The charts' ranges hold all of it — the value range
+(a reference that walked farther is not clipped) and the time range (a reference that outlasted the
+charted trial, e.g. one that fell, continues past that trial's end).
 
 viser exposes no uPlot cursor API, so the playback time is drawn as a "now" series: a spike on a
 hidden 0..1 scale at the sample nearest the replay time, re-sent a few times a second while playing.
@@ -56,11 +58,9 @@ def _value_axis(scale: str = "y", side: Literal[1, 3] = 3) -> uplot.Axis:
 
 
 def _reference_series(label: str) -> uplot.Series:
-    """The pinned trial's curve: dashed orange, and left out of the axis range (while nothing is
-    pinned it is all NaN, which would blank uPlot's auto range for every curve on the chart)."""
-    s = _series(label, REFERENCE_COLOUR, 1.5, REFERENCE_DASH)
-    s["auto"] = False  # type: ignore[typeddict-unknown-key]
-    return s
+    """The pinned trial's curve: dashed orange, in the axis' auto range like the trial's own curves
+    (while nothing is pinned it is all NaN: ``_drawable`` keeps that from blanking the range)."""
+    return _series(label, REFERENCE_COLOUR, 2.0, REFERENCE_DASH)
 
 
 def _series(
@@ -108,6 +108,13 @@ def _drawable(chart: viser.GuiUplotHandle, data: tuple[np.ndarray, ...]) -> tupl
         out[k] = out[k].copy()
         out[k][0] = others[0][0] if others else 0.0
     return tuple(out)
+
+
+def _charted(values: Any, n: int, stride: int, length: int, fill: float = np.nan) -> np.ndarray:
+    """A curve sampled at the gait's times as charted: its first ``n`` samples, every ``stride``-th,
+    then ``fill`` up to ``length`` samples (the time axis runs on to the end of a longer reference)."""
+    own = np.asarray(values, float)[:n:stride]
+    return np.concatenate([own, np.full((length - len(own), *own.shape[1:]), fill)])
 
 
 def _resample(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
@@ -221,8 +228,16 @@ class Plots:
             if self._trial is not None:
                 self._set_trial(*self._trial[:2])
 
+    def _reference_end(self) -> float:
+        """Where the pinned reference's own charts would end (its plan's end, or its simulation's if
+        that ended first: a fall); -inf if nothing is pinned; s."""
+        if self._reference is None:
+            return -np.inf
+        gait, result = self._reference
+        return float(gait.t[-1] if result is None else min(gait.t[-1], result.t[-1]))
+
     def _reference_curves(self, t: np.ndarray) -> dict[str, np.ndarray]:
-        """The reference's curves on the charted trial's samples ``t`` (NaN where it has none)."""
+        """The reference's curves on the charts' samples ``t`` (NaN where it has none)."""
         none = np.full(len(t), np.nan)
         if self._reference is None:
             return {"zmp_x": none, "zmp_y": none, "com": none, "joint": none}
@@ -249,11 +264,17 @@ class Plots:
         # the charts end where the simulation ended (a fall at 3.7 s: no 20 s axis of planned curves)
         n = len(t_gait) if result is None else int(np.searchsorted(t_gait, float(result.t[-1]), "right"))
         n = max(n, 2)
-        stride = max(1, int(np.ceil(n / MAX_POINTS)))
-        t = t_gait[:n:stride]
-        ds = (np.asarray(gait.double_support, bool) | (np.asarray(gait.stance) == 0))[:n:stride].astype(float)
+        # the time axis runs on, at the same spacing, to the end of a reference that lasted longer
+        dt = float(t_gait[1] - t_gait[0])
+        longer = max(0.0, self._reference_end() - float(t_gait[n - 1]))
+        stride = max(1, int(np.ceil((n + longer / dt) / MAX_POINTS)))
+        t_own = t_gait[:n:stride]
+        more = int((self._reference_end() - t_own[-1]) / (dt * stride) + 1e-9) if longer else 0
+        t = np.concatenate([t_own, t_own[-1] + dt * stride * np.arange(1, more + 1)])
+        ds = _charted(
+            np.asarray(gait.double_support, bool) | (np.asarray(gait.stance) == 0), n, stride, len(t), 0.0
+        )
         mm = 1000.0
-        plan_bounds = planned_support_bounds(gait)[:n:stride]
         if result is not None:
             t_sim = np.asarray(result.t, float)
             bounds = np.column_stack([_resample(t_sim, b, t) for b in measured_support_bounds(result).T])
@@ -269,11 +290,11 @@ class Plots:
             com_y_sim = _resample(t_sim, com_sim[:, 1], t)
             com_z_sim = _resample(t_sim, com_sim[:, 2], t)
         else:
-            bounds = plan_bounds
+            bounds = _charted(planned_support_bounds(gait), n, stride, len(t))
             cop_xy = [np.full(len(t), np.nan)] * 2
             com_y_sim = com_z_sim = np.full(len(t), np.nan)
-        zmp_ref = np.asarray(gait.zmp_ref, float)[:n:stride]
-        zmp_plan = np.asarray(gait.zmp_plan, float)[:n:stride]
+        zmp_ref = _charted(gait.zmp_ref, n, stride, len(t))
+        zmp_plan = _charted(gait.zmp_plan, n, stride, len(t))
         verdict = getattr(result, "verdict", None)
         fell = np.full(len(t), -1.0)
         self.fall_time = None
@@ -294,7 +315,7 @@ class Plots:
                 ds,
                 fell,
             )
-        com_plan = np.asarray(gait.com, float)[:n:stride]
+        com_plan = _charted(gait.com, n, stride, len(t))
         self._base["com"] = (
             t,
             com_plan[:, 1] * mm,
@@ -316,7 +337,7 @@ class Plots:
         gait, result, n, stride = self._trial
         j = darwin.JOINT_INDEX[self.joint_dropdown.value]
         t = self._t
-        commanded = np.degrees(np.asarray(gait.q, float)[:n:stride, j])
+        commanded = np.degrees(_charted(np.asarray(gait.q, float)[:, j], n, stride, len(t)))
         if result is not None:
             simulated = np.degrees(
                 _resample(np.asarray(result.t, float), np.asarray(result.q, float)[:, j], t)
