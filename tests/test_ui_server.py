@@ -762,6 +762,35 @@ def test_a_fall_is_marked_on_the_timeline_and_the_charts_which_end_with_the_simu
         app.close()
 
 
+def unsimulated(gait: Gait, _variant: object = None) -> FakeResult:
+    """What simulate returns for a gait it cannot build: the standing first pose, one sample."""
+    result = fake_simulate(gait)
+    arrays = {
+        f.name: getattr(result, f.name)[:1]
+        for f in dataclasses.fields(result)
+        if f.name not in ("gait", "verdict")
+    }
+    return dataclasses.replace(result, **arrays, verdict=make_verdict(0.0, walked=False))
+
+
+def test_a_gait_that_is_not_simulated_charts_its_whole_plan(server, tmp_path, open_tab):
+    """Not simulated (not buildable: one standing sample): the charts show the plan over its time, not
+    a two-sample axis on which the playback and fall spikes become diagonal lines."""
+    pipeline = Counting().pipeline()
+    pipeline.evaluator.simulate = unsimulated
+    app = ui_app.TunerApp(server, tmp_path / "gaits", None, pipeline=pipeline)
+    tab = open_tab(app)
+    try:
+        assert app.wait_idle(20)
+        assert wait_for(lambda: app.current.result is not None and len(tab.plots.zmp["x"].data[0]) > 50)
+        t = tab.plots.zmp["x"].data[0]
+        assert t[-1] == pytest.approx(app.current.gait.t[-1], abs=0.01)
+        cop_x = tab.plots.zmp["x"].data[5]
+        assert np.isfinite(cop_x).sum() <= 1, "nothing measured: no CoP curve (one placeholder sample)"
+    finally:
+        app.close()
+
+
 def test_play_pause_and_the_presenter_cadence(server, tmp_path, open_tab):
     counting = Counting()
     app = make_app(server, tmp_path, counting)

@@ -261,8 +261,10 @@ class Plots:
 
     def _set_trial(self, gait, result) -> None:
         t_gait = np.asarray(gait.t, float)
-        # the charts end where the simulation ended (a fall at 3.7 s: no 20 s axis of planned curves)
-        n = len(t_gait) if result is None else int(np.searchsorted(t_gait, float(result.t[-1]), "right"))
+        # the charts end where the simulation ended (a fall at 3.7 s: no 20 s axis of planned curves);
+        # a gait that was not simulated (not buildable: one standing sample) shows its whole plan
+        simulated = result is not None and len(result.t) > 1
+        n = int(np.searchsorted(t_gait, float(result.t[-1]), "right")) if simulated else len(t_gait)
         n = max(n, 2)
         # the time axis runs on, at the same spacing, to the end of a reference that lasted longer
         dt = float(t_gait[1] - t_gait[0])
@@ -275,7 +277,7 @@ class Plots:
             np.asarray(gait.double_support, bool) | (np.asarray(gait.stance) == 0), n, stride, len(t), 0.0
         )
         mm = 1000.0
-        if result is not None:
+        if simulated:
             t_sim = np.asarray(result.t, float)
             bounds = np.column_stack([_resample(t_sim, b, t) for b in measured_support_bounds(result).T])
             cop = np.asarray(result.cop, float)
