@@ -1144,9 +1144,11 @@ def test_replay_source_speed_reset_and_joint_chart(server, tmp_path, open_tab):
     app = make_app(server, tmp_path, counting)
     tab = open_tab(app)
     try:
-        assert wait_for(lambda: tab.plots._trial is not None and tab.replay.source == "simulated")
+        assert wait_for(
+            lambda: tab.plots._trial is not None and getattr(tab.replay, "source", None) == "simulated"
+        )
         tab.source.value = "planned (kinematic)"
-        assert wait_for(lambda: tab.replay.source == "planned")
+        assert wait_for(lambda: getattr(tab.replay, "source", None) == "planned")
         tab.speed.value = "2×"
         assert tab.clock.speed == 2.0
         tab.loop.value = False
@@ -1198,7 +1200,7 @@ def test_an_unbuildable_gait_is_a_clear_verdict_and_replays_without_errors(serve
         assert wait_for(lambda: tab.replay is not None, timeout=10)
         tab.seek(0.5)
         tab.source.value = "planned (kinematic)"
-        assert wait_for(lambda: tab.replay.source == "planned")
+        assert wait_for(lambda: getattr(tab.replay, "source", None) == "planned")
         time.sleep(0.3)
         assert not app.presenter.errors, list(app.presenter.errors)
         assert "Trial #1 failed" not in app.message.content
