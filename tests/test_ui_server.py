@@ -425,6 +425,7 @@ def test_sliders_show_degrees_and_millimetres_but_hand_back_si(server, tmp_path)
         h = app.controls.handles
         assert h["body_pitch"].value == pytest.approx(np.degrees(DEFAULT.body_pitch))
         assert h["stride_length"].value == pytest.approx(DEFAULT.stride_length * 1000)
+        assert h["balance_limit"].value == 6.0  # the box shows 6.0, not 6.000000000000001 (rad → deg)
         h["body_pitch"].value = 12.0
         assert wait_for(
             lambda: (

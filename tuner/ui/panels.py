@@ -131,8 +131,10 @@ class ControlSpec:
             return si_value
         if self.kind == "log10":
             return math.log10(si_value)
-        value = si_value * self.unit.factor
-        return round(value) if isinstance(si_value, int) and not isinstance(si_value, bool) else value
+        if isinstance(si_value, int) and not isinstance(si_value, bool):
+            return round(si_value * self.unit.factor)
+        # 9 decimals: 6° shows as 6.0, not 6.000000000000001 (rad → deg); to_si rounds finer anyway
+        return round(si_value * self.unit.factor, 9)
 
     def to_si(self, shown, is_int: bool):
         if self.kind in ("dropdown", "checkbox"):
