@@ -6,7 +6,7 @@ the same targets (no measurements) — both on one core; the median CPU time of 
 the browser tuner's budget (:data:`SIMULATE_BUDGET`), with the part of it spent inside ``mj_step``
 (interleaved runs); then the wall time of the 18-run perturbation set (``evaluate_robustness``) using
 both cores, and of its 17 perturbed runs with the nominal already simulated (the UI's case) through
-each runner: threads, a forked pool, the web server's low-priority child process; and the cost of
+each runner: threads, a forked pool, the web server's low-priority children; and the cost of
 the MX-28 servo model (issue 9) as a ratio to a bare position servo.
 The machine is shared: the one-core figures use this process's CPU time
 (``time.process_time``), so other processes distort the ratio less; the two-core figure is wall time
@@ -52,14 +52,14 @@ def _best(fn, clock=time.process_time) -> float:
 
 def _cpu(child: ChildProcessRunner) -> float:
     """CPU seconds of this process (all threads), of its waited-for children (pool workers) and of the
-    live robustness child: what the set costs, whichever runner ran it."""
+    live robustness children: what the set costs, whichever runner ran it."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     total = own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
-    proc = child._proc
-    if proc is not None and proc.poll() is None:
-        with open(f"/proc/{proc.pid}/stat") as fh:
-            fields = fh.read().rsplit(")", 1)[1].split()
-        total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    for proc in child._procs:
+        if proc.poll() is None:
+            with open(f"/proc/{proc.pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
     return total
 
 
@@ -172,12 +172,12 @@ def main() -> None:
     rest, peak = variants[1:], nominal.verdict.peak_torque_frac_planned
     child = ChildProcessRunner()
     child.start()
-    run_variants(child, gait, rest[:1], planned_torque_peak=peak)  # imports and model compile
+    run_variants(child, gait, rest[:2], planned_torque_peak=peak)  # every child: imports, model compile
     print(f"  the {len(rest)} other runs with the nominal already simulated (the UI's case):")
     for name, runner in (
         ("threads (ThreadRunner, the default)", ThreadRunner()),
         ("forked pool (PoolRunner)", PoolRunner()),
-        ("the UI's child process, nice 19, threads", child),
+        ("the UI's children, nice 19, one per core", child),
     ):
         timings = []
         for _ in range(REPEATS):

@@ -208,12 +208,13 @@ def test_child_process_runner_matches_in_process_simulation_and_stops_when_cance
         assert run_variants(runner, gait, [variant]) == verdicts, "a fresh child takes over"
     finally:
         runner.close()
-    assert runner._proc is None
+    assert runner._procs == []
 
 
 def test_child_process_runner_answers_a_whole_set_in_order_and_is_killed_when_read_early() -> None:
-    """The child runs a set on its threads and answers in the set's order, each verdict the in-process
-    one; a reader that stops early (the first failure) kills it, and the next set gets a fresh child."""
+    """The children (one per core) run a set dealt round-robin and it is answered in the set's order,
+    each verdict the in-process one; a reader that stops early (the first failure) kills the children
+    still working, and the next set gets fresh ones."""
     from tuner.sim.variant_runner import ChildProcessRunner
 
     gait = sim_gaits.topple(lean_start=0.3, duration=1.5, lean=0.45)
@@ -225,7 +226,7 @@ def test_child_process_runner_answers_a_whole_set_in_order_and_is_killed_when_re
         assert runner.restarts == 0
         first = run_variants(runner, gait, variants, stop_at_first_failure=True)
         assert first == expected[:1] and not first[0].walked
-        assert runner.restarts == 1 and runner._proc is not None and runner._proc.poll() is not None
+        assert runner.restarts == 1 and runner._procs and all(p.poll() is not None for p in runner._procs)
         assert run_variants(runner, gait, variants[2:]) == expected[2:]
     finally:
         runner.close()
@@ -276,27 +277,31 @@ def test_a_killed_parent_leaves_no_child_behind() -> None:
         "gait = plan(GaitParams(num_steps=60))\n"
         "runner = ChildProcessRunner()\n"
         "runner.start()\n"
-        "print(runner._proc.pid, flush=True)\n"
+        "print(*(p.pid for p in runner._procs), flush=True)\n"
         "list(runner.verdicts(gait, list(perturbation_set()[1:]), None, lambda: False))\n"
     )
     env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen([sys.executable, "-c", parent], stdout=subprocess.PIPE, text=True, env=env)
-    child = int(proc.stdout.readline())
+    children = [int(pid) for pid in proc.stdout.readline().split()]
     try:
         deadline = time.monotonic() + 60
-        while _state(child)[1] < 2.0 and time.monotonic() < deadline:  # imported, compiled, simulating
+        # imported, compiled, simulating (each child runs its share of the set)
+        while min(_state(c)[1] for c in children) < 2.0 and time.monotonic() < deadline:
             time.sleep(0.05)
-        state, cpu_at_kill = _state(child)
-        assert state in ("R", "S"), state
-        proc.kill()  # SIGKILL: the parent cannot tell the child anything
+        at_kill = {c: _state(c) for c in children}
+        assert all(state in ("R", "S") for state, _cpu in at_kill.values()), at_kill
+        proc.kill()  # SIGKILL: the parent cannot tell the children anything
         proc.wait()
-        cpu = cpu_at_kill
-        while state not in ("gone", "Z") and time.monotonic() < deadline:
-            time.sleep(0.02)
-            state, used = _state(child)
-            cpu = max(cpu, used)
-        assert state in ("gone", "Z"), "the child outlived its parent"
-        assert cpu - cpu_at_kill < 0.2, f"the orphan simulated on for {cpu - cpu_at_kill:.2f} s of CPU"
+        for child in children:
+            state, cpu_at_kill = at_kill[child]
+            cpu = cpu_at_kill
+            while state not in ("gone", "Z") and time.monotonic() < deadline:
+                time.sleep(0.02)
+                state, used = _state(child)
+                cpu = max(cpu, used)
+            assert state in ("gone", "Z"), "a child outlived its parent"
+            assert cpu - cpu_at_kill < 0.2, f"an orphan simulated on for {cpu - cpu_at_kill:.2f} s of CPU"
     finally:
-        if _state(child)[0] not in ("gone", "Z"):
-            os.kill(child, signal.SIGKILL)
+        for child in children:
+            if _state(child)[0] not in ("gone", "Z"):
+                os.kill(child, signal.SIGKILL)

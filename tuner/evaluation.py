@@ -9,7 +9,7 @@ the second runs:
    nominal model (well under a second);
 2. :meth:`Evaluator.robustness` runs it over the rest of the perturbation set (17 more runs, a few
    seconds) with a :class:`~tuner.sim.robustness.VariantRunner`: threads on every core in the CLI and
-   tools, a low-priority child process (with its own threads) in the web server.
+   tools, low-priority child processes (one per core) in the web server.
 
 :func:`evaluate` runs both. Failures a person caused are part of the result, not exceptions: a
 ``ParameterError`` or a gait that cannot be planned becomes an :class:`Evaluation` whose ``error``

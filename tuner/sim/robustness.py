@@ -7,8 +7,8 @@ gait is only trusted when it walks on every variant of :func:`perturbation_set`.
 comes first; the perturbed runs are run by a :class:`VariantRunner`: :class:`ThreadRunner` spreads them
 over every core with threads of this process (the default: the CLI, tools), :class:`PoolRunner` with
 forked worker processes (or serially, ``PoolRunner(1)``: the optimiser's study workers), and
-:mod:`tuner.sim.variant_runner` in one low-priority child process (the web server), which runs a
-:class:`ThreadRunner` itself. :mod:`tuner.evaluation` stages the two.
+:mod:`tuner.sim.variant_runner` in low-priority child processes, one per core, each running its share
+serially (the web server). :mod:`tuner.evaluation` stages the two.
 """
 
 from __future__ import annotations
@@ -220,7 +220,7 @@ class VariantRunner(Protocol):
 
     Three implementations: :class:`ThreadRunner` (threads of this process: the CLI, tools),
     :class:`PoolRunner` (this process or forked workers) and
-    :class:`tuner.sim.variant_runner.ChildProcessRunner` (a low-priority child: the web server).
+    :class:`tuner.sim.variant_runner.ChildProcessRunner` (low-priority children: the web server).
     """
 
     def verdicts(

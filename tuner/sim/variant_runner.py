@@ -1,17 +1,21 @@
-"""The perturbation set of a trial, simulated in one low-priority child process.
+"""The perturbation set of a trial, simulated in low-priority child processes, one per core.
 
-Why a child process: the nominal trial must come back within half a second of a slider release,
+Why child processes: the nominal trial must come back within half a second of a slider release,
 while the perturbation set (17 more simulations of the same walk, DESIGN.md §5) takes a few seconds.
-In a thread of the server process the two would share one interpreter lock and one core; in a child
-process niced to the lowest priority the robustness runs only on CPU time nothing else wants.
+In threads of the server process the two would share one interpreter lock; in children niced to the
+lowest priority the robustness runs only on CPU time nothing else wants. One child per core, each
+running its share of the set serially: a run's per-tick Python (the controller, the measurements)
+holds the interpreter lock about a third of the time, so two threads of one process wait on each
+other (~20 % more CPU and a third more wall time than two processes, ``benchmarks/bench_sim.py``).
 
-The child is a fresh ``python -m tuner.sim.variant_runner`` (not a fork: forking a process that runs
-a web server's threads can deadlock; not multiprocessing's spawn either, which re-imports the
-parent's ``__main__`` script). It is kept for the session so its imports and model compile are paid
-once. A set is sent as one pickled ``(gait, variants, planned torque peak)`` frame; the child runs it
-on every core (:class:`~tuner.sim.robustness.ThreadRunner`) and answers each variant, in order, as
-its run ends. When a newer trial supersedes the set (or its reader stops early), the child is killed
-at once — freeing the CPU for the new nominal trial — and a new one is started with the next set.
+A child is a fresh ``python -m tuner.sim.variant_runner`` (not a fork: forking a process that runs a
+web server's threads can deadlock; not multiprocessing's spawn either, which re-imports the parent's
+``__main__`` script). The children are kept for the session so their imports and model compile are
+paid once. A set is dealt round-robin (variant ``j`` to child ``j mod n``), each share sent as one
+pickled ``(gait, variants, planned torque peak)`` frame; each child answers its variants in order as
+their runs end, and the parent hands the verdicts on in the set's order. When a newer trial supersedes
+the set (or its reader stops early), the children still working on it are killed at once — freeing
+the CPU for the new nominal trial — and fresh ones are started with the next set.
 """
 
 from __future__ import annotations
@@ -28,7 +32,7 @@ from collections.abc import Generator, Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from tuner.sim.robustness import POLL, Cancelled
+from tuner.sim.robustness import POLL, Cancelled, _check_workers
 
 if TYPE_CHECKING:
     from tuner.gait import Gait
@@ -65,27 +69,33 @@ def _read(stream: IO[bytes]) -> Any:
 
 
 class ChildProcessRunner:
-    """A :class:`~tuner.sim.robustness.VariantRunner` in a low-priority child process, killed if cancelled."""
+    """A :class:`~tuner.sim.robustness.VariantRunner` in low-priority child processes (``processes``;
+    None for one per core), the ones still working killed if cancelled."""
 
-    def __init__(self) -> None:
+    def __init__(self, processes: int | None = None) -> None:
+        _check_workers("processes", processes)
+        self._processes = processes
         self._lock = threading.Lock()
-        self._proc: subprocess.Popen[bytes] | None = None
+        self._procs: list[subprocess.Popen[bytes]] = []
         self.restarts = 0
-        """Children killed because their work was superseded; count."""
+        """Sets whose children were killed because their work was superseded; count."""
 
     def start(self) -> None:
-        """Start the child now (imports and model compile take about a second, at the lowest priority)."""
+        """Start the children now (imports and model compile take about a second, at the lowest priority)."""
         with self._lock:
-            if self._proc is None or self._proc.poll() is not None:
-                root = str(Path(__file__).resolve().parents[2])
-                path = os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))
-                env = {**os.environ, "PYTHONPATH": path}
-                self._proc = subprocess.Popen(
-                    [sys.executable, "-m", "tuner.sim.variant_runner"],
-                    stdin=subprocess.PIPE,
-                    stdout=subprocess.PIPE,
-                    env=env,
-                    bufsize=0,
+            self._procs = [proc for proc in self._procs if proc.poll() is None]
+            root = str(Path(__file__).resolve().parents[2])
+            path = os.pathsep.join(filter(None, (root, os.environ.get("PYTHONPATH"))))
+            env = {**os.environ, "PYTHONPATH": path}
+            while len(self._procs) < (self._processes or os.cpu_count() or 1):
+                self._procs.append(
+                    subprocess.Popen(
+                        [sys.executable, "-m", "tuner.sim.variant_runner"],
+                        stdin=subprocess.PIPE,
+                        stdout=subprocess.PIPE,
+                        env=env,
+                        bufsize=0,
+                    )
                 )
 
     def verdicts(
@@ -98,43 +108,60 @@ class ChildProcessRunner:
         if not variants or cancelled():
             return
         self.start()
-        proc = self._proc
-        assert proc is not None and proc.stdin is not None and proc.stdout is not None
-        answered = 0  # the set is finished when every variant is answered or the child reported an error
+        with self._lock:
+            procs = self._procs[: len(variants)]
+        shares = [range(i, len(variants), len(procs)) for i in range(len(procs))]
+        answered = [0] * len(procs)  # a child's share is done when all of it is answered, or it erred
+        finished: dict[int, Verdict] = {}  # verdicts that came before an earlier variant's
+        handed_on = 0
+        replies: list[IO[bytes]] = []
         try:
-            _write(proc.stdin, (gait, tuple(variants), planned_torque_peak))
-            while answered < len(variants):
-                while not select.select([proc.stdout], [], [], POLL)[0]:
-                    if cancelled():
-                        return
-                    if proc.poll() is not None:
-                        break
-                status, value = _read(proc.stdout)
-                if status != "ok":
-                    answered = len(variants)  # the child stops a set at its first error
-                    raise RobustnessChildError(value)
-                answered += 1
-                yield value
+            for proc, share in zip(procs, shares, strict=True):
+                assert proc.stdin is not None and proc.stdout is not None
+                _write(proc.stdin, (gait, tuple(variants[j] for j in share), planned_torque_peak))
+                replies.append(proc.stdout)
+            while handed_on < len(variants):
+                # a dead child's pipe reads as its end (EOFError below)
+                working = {replies[i]: i for i in range(len(procs)) if answered[i] < len(shares[i])}
+                for stdout in select.select(list(working), [], [], POLL)[0]:
+                    i = working[stdout]
+                    status, value = _read(stdout)
+                    if status != "ok":
+                        answered[i] = len(shares[i])  # a child stops its share at its first error
+                        raise RobustnessChildError(value)
+                    finished[shares[i][answered[i]]] = value
+                    answered[i] += 1
+                while handed_on in finished:
+                    yield finished.pop(handed_on)
+                    handed_on += 1
+                if cancelled():
+                    return
         except (OSError, EOFError, pickle.UnpicklingError) as exc:
             raise RobustnessChildError(f"the robustness process died ({exc})") from exc
         finally:
-            if answered < len(variants):  # cancelled, closed early or dead: its replies are unwanted
-                self._kill(proc)
+            # cancelled, closed early or dead: the replies still to come are unwanted
+            busy = [proc for i, proc in enumerate(procs) if answered[i] < len(shares[i])]
+            if busy:
+                self._kill(busy)
 
-    def _kill(self, proc: subprocess.Popen[bytes]) -> None:
-        """Kill a child whose work was superseded; the next run starts a fresh one (not now: the new
+    def _kill(self, procs: list[subprocess.Popen[bytes]]) -> None:
+        """Kill children whose work was superseded; the next set starts fresh ones (not now: the new
         nominal trial is being computed and should have the CPU)."""
-        proc.kill()
-        proc.wait()
+        for proc in procs:
+            proc.kill()
+        for proc in procs:
+            proc.wait()
         self.restarts += 1
 
     def close(self) -> None:
-        """Stop the child (a running simulation is abandoned)."""
+        """Stop the children (a running simulation is abandoned)."""
         with self._lock:
-            proc, self._proc = self._proc, None
-        if proc is not None and proc.poll() is None:
-            assert proc.stdin is not None
-            proc.stdin.close()
+            procs, self._procs = self._procs, []
+        for proc in procs:
+            if proc.poll() is None:
+                assert proc.stdin is not None
+                proc.stdin.close()
+        for proc in procs:
             try:
                 proc.wait(2.0)
             except subprocess.TimeoutExpired:
@@ -158,11 +185,11 @@ def _child() -> None:
     """The child: read (gait, variants, planned torque peak) frames; answer each variant, in order, with
     ("ok", verdict), or ("error", text) and no more for that set.
 
-    The runs go to a :class:`~tuner.sim.robustness.ThreadRunner` (one thread per core: ``mj_step``
-    releases the interpreter lock). It ignores Ctrl-C (the terminal sends it to the whole process
-    group) and exits when the parent closes the pipe — or dies, which closes it too: at once, even in
-    the middle of a simulation (:func:`_exit_when_orphaned`), so a ``kill -9`` of the server leaves no
-    child behind.
+    The runs go one after another (:class:`~tuner.sim.robustness.ThreadRunner` with one thread: the
+    parallelism is the parent's, one child per core). It ignores Ctrl-C (the terminal sends it to the
+    whole process group) and exits when the parent closes the pipe — or dies, which closes it too: at
+    once, even in the middle of a simulation (:func:`_exit_when_orphaned`), so a ``kill -9`` of the
+    server leaves no child behind.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     os.nice(19)  # before any thread starts: on Linux each thread inherits its creator's nice value
@@ -175,7 +202,7 @@ def _child() -> None:
     stdout = os.fdopen(os.dup(1), "wb")
     os.dup2(2, 1)  # anything printed in here goes to stderr, never into the reply pipe
     load_model(ModelVariant())
-    runner = ThreadRunner()
+    runner = ThreadRunner(1)
     while True:
         try:
             gait, variants, planned_torque_peak = _read(stdin)

@@ -7,7 +7,7 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
   simulates (:meth:`tuner.evaluation.Evaluator.nominal`), logs the trial to the session recording and
   waits until it is in the file (so the trial on screen survives a crash), shows the verdict,
   publishes the trial to the presenter and hands it to the robustness worker, which runs the
-  perturbation set (:meth:`~tuner.evaluation.Evaluator.robustness`) in a low-priority child process
+  perturbation set (:meth:`~tuner.evaluation.Evaluator.robustness`) in low-priority child processes
   (:mod:`tuner.sim.variant_runner`; stopped when superseded) and adds the report to the trial's entry
   in the recording when the set finished — so every shown trial is recorded once, in order.
 * Between planning and simulating, the nominal worker publishes the plan alone (a trial numbered 0:
@@ -91,7 +91,7 @@ def _logo_data_url() -> str:
 class Pipeline:
     """What the tuner evaluates and draws with (tuner.evaluation and tuner.sim; fast fakes in tests).
 
-    The perturbation set runs in a low-priority child process (:mod:`tuner.sim.variant_runner`), not in
+    The perturbation set runs in low-priority child processes (:mod:`tuner.sim.variant_runner`), not in
     forked workers: forking a process that runs a web server's threads is unsafe, a pool cannot be
     stopped when the user moves on, and it would take every core from the next nominal trial.
     """
