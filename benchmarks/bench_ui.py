@@ -63,6 +63,10 @@ OBSERVER = """() => {
     if ((text || "").includes("planning…")) window.__busy.push(performance.now());
     if ((text || "").includes("plan shown")) window.__plan.push(performance.now());
   };
+  window.__frames = [];
+  new PerformanceObserver((list) => {
+    for (const e of list.getEntries()) window.__frames.push([e.startTime, e.duration]);
+  }).observe({type: "longtask"});
   note(document.body.innerText);
   document.addEventListener("keydown", () => { window.__keydown = performance.now(); }, true);
   new MutationObserver((records) => {
@@ -87,12 +91,37 @@ def stride_thumb(page):
     return page.locator(f'[id="{target}"] [role=slider]')
 
 
+def page_minus_server_clock(page) -> float:
+    """The page's wall clock (performance.timeOrigin + now) minus the server's time.time(); s. Both
+    read the system clock, so this is ~0; measured (the reading bracketed the tightest of 10 times,
+    the error is half that round trip) rather than assumed."""
+    samples = []
+    for _ in range(10):
+        before = time.time()
+        page_now = page.evaluate("performance.timeOrigin + performance.now()") / 1000.0
+        after = time.time()
+        samples.append((after - before, page_now - (before + after) / 2))
+    return min(samples)[1]
+
+
 def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool) -> dict[str, list]:
     """Latencies (s): from the press (playwright) and from the page's keydown event to the verdict,
     the part of the latter that is not planning + simulation (event to server, transfer, render),
-    from the keydown to the plan shown (the first visible change) and to the strip's "planning…"."""
-    out: dict[str, list] = {"press": [], "verdict": [], "overhead": [], "plan": [], "ack": []}
+    from the keydown to the plan shown (the first visible change), to the strip's "planning…" and to
+    the server's slider callback (page and server clocks compared); and the renderer's frames (long
+    tasks on its main thread) between the keydown and the plan shown, ms."""
+    out: dict[str, list] = {
+        "press": [],
+        "verdict": [],
+        "overhead": [],
+        "plan": [],
+        "ack": [],
+        "server": [],
+        "frame_ms": [],
+    }
     thumb = stride_thumb(page)
+    received: list[float] = []
+    app.controls.handles["stride_length"].on_update(lambda _e: received.append(time.time()))
     for k in range(presses):
         if wait_robustness:
             app.wait_idle(120)
@@ -100,16 +129,24 @@ def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool)
             app.worker.wait_idle(60)
             time.sleep(0.3)  # the previous trial's perturbation set is now running
         expected = app.history.snapshot()[-1].index + 1
+        offset = page_minus_server_clock(page)
+        received.clear()
         thumb.focus()
         t0 = page.evaluate("performance.now()")
         thumb.press("ArrowRight" if k % 2 == 0 else "ArrowLeft")
         page.wait_for_function(f"window.__verdicts.some(v => v[0] >= {expected})", timeout=30000, polling=20)
         t1 = page.evaluate(f"window.__verdicts.find(v => v[0] >= {expected})[1]")
-        keydown = page.evaluate("window.__keydown")
+        keydown, origin = page.evaluate("[window.__keydown, performance.timeOrigin]")
+        if received:
+            out["server"].append(received[0] + offset - (origin + keydown) / 1000.0)
         for key, name in (("ack", "__busy"), ("plan", "__plan")):
             seen = page.evaluate(f"window.{name}.find(t => t >= {keydown})")
             if seen is not None and seen <= t1:
                 out[key].append((seen - keydown) / 1000.0)
+        until = keydown + 1000.0 * out["plan"][-1] if out["plan"] else t1
+        out["frame_ms"] += page.evaluate(
+            f"window.__frames.filter(f => f[0] + f[1] >= {keydown} && f[0] <= {until}).map(f => f[1])"
+        )
         out["press"].append((t1 - t0) / 1000.0)
         out["verdict"].append((t1 - keydown) / 1000.0)
         trial = app.history.get(expected)
@@ -159,8 +196,11 @@ def main() -> None:
                 _report(f"keydown -> plan shown, the first visible change ({label})", lat["plan"], 0.2)
                 _report(f"keydown -> verdict shown ({label})", lat["verdict"], 0.6)
                 print(f"  plan+simulate+kinematic playback median {sim:.3f} s")
+                _report("  keydown -> server runs the slider callback (clocks compared)", lat["server"], None)
                 if lat["ack"]:
-                    _report("  keydown -> strip says planning… (server got the key)", lat["ack"], None)
+                    _report("  keydown -> strip says planning… in the page", lat["ack"], None)
+                frames = [ms / 1000.0 for ms in lat["frame_ms"]]
+                _report("  renderer main thread: long tasks from keydown to plan shown", frames, None)
                 _report(
                     "  verdict, not plan+simulate (key to server, transfer, render)", lat["overhead"], None
                 )

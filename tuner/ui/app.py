@@ -501,6 +501,9 @@ class TunerApp:
         else:
             self.status.content = "Up to date."
             self.strip.set_work(None)
+        # out now, not at the end of viser's 1/60 s batching window: the strip's "planning…" is the
+        # page's first sign that the change arrived (benchmarks/bench_ui.py)
+        self.server.flush()
 
     def _robot_changed(self, robot: RobotLine | None) -> None:
         self.strip.set_robot(robot)
@@ -667,6 +670,9 @@ class TunerApp:
         if trial.index == 0 and not same_gait and self.worker.busy:  # after the plan's data: seen first
             self.status.content = "Plan shown; simulating…"
             self.strip.set_work("plan shown · simulating…")
+            for tab in self.presenter.tabs:  # the first visible change goes out now: each tab's plan
+                tab.client.flush()  # scene and charts, then the strip (viser batches for 1/60 s)
+            self.server.flush()
 
     def _install(self, tab: Tab) -> None:
         """Presenter thread: show the installed trial in ``tab`` (a new tab, or its source changed)."""
