@@ -10,18 +10,25 @@
    (issue 12, item 9). Also keydown -> the first visible change: the new plan's pose and ZMP/CoM
    charts, which go out before the simulation runs; the page sees them when the status strip says
    "plan shown" (sent right after the plan's scene and chart data, so it is drawn by then); target
-   <= 0.2 s. And keydown -> the strip's "planning…" (the server got the change).
+   <= 0.2 s. And where the first 0.2 s goes: keydown -> the server's slider callback (the page's
+   performance.timeOrigin + now() against the server's time.time(): both read the system clock; the
+   offset is measured, ~0), keydown -> the strip's "planning…" in the page (often never drawn: the
+   page applies it together with "plan shown"), and the renderer's long tasks meanwhile.
 2. Playback cadence: pose frames the presenter sent per second while replaying at 1x real time, the
    jitter of their intervals (viser then coalesces updates to <= 60 messages/s per client).
    Target: >= 30 pose updates/s without stutter.
 
-Measured 2026-12-17 on 2 cores that were *not* idle (load average 8-10 from other jobs; simulating the
-default walk took 0.9-1.5 s instead of ~0.55 s idle), app idle / perturbation set running, medians of 9:
-keydown -> plan shown 0.31 / 0.23 s (before the plan stage: the plan only came with the verdict,
-1.35 / 2.83 s); keydown -> verdict 1.33 / 1.16 s, of which plan + kinematic playback + simulation
-1.26 / 1.05 s. The server's answer to a key (the strip's "planning…") alone took ~0.2 s on that load.
-Idle, planning (20-50 ms) + the kinematic playback (~30 ms) + the simulation (~0.55 s) put the verdict
-near 0.7 s: the 0.6 s target needs a faster nominal simulation.
+Measured 2026-12-17 23:30 UTC on 2 shared cores, load average 4.4-5.8 (not idle), app idle /
+perturbation set running, medians of 9: keydown -> plan shown 0.22 / 0.24 s; keydown -> verdict
+0.66 / 1.14 s, of which plan + kinematic playback + simulation 0.58 / 0.99 s. The server has the key
+28 / 43 ms after the keydown and sends "planning…" ~2 ms later, the plan ~50 ms after that (it is
+flushed, not held for viser's 1/60 s batching window: ~16 ms each before). The rest of the first
+0.2 s is the page: its main thread runs back-to-back long tasks of 85 ms (median), the software
+WebGL frames (a Chromium trace puts ~80 % of the main thread in Commit -> GLES2::ReadPixels: the
+software compositor reads the SwiftShader canvas back every frame), so the worker's messages wait one
+to three frames and viser applies scene batches at the next frame only. A GPU draws such a frame in
+milliseconds; here it is a property of the machine, not of the tuner or of a viser setting.
+Before (same day, load 5.6): plan shown 0.29 / 0.19 s, verdict 0.82 / 0.73 s: within the noise.
 
 Run: PYTHONPATH=. .venv/bin/python benchmarks/bench_ui.py [--presses 9]
 """
@@ -150,6 +157,7 @@ def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool)
         out["press"].append((t1 - t0) / 1000.0)
         out["verdict"].append((t1 - keydown) / 1000.0)
         trial = app.history.get(expected)
+        assert trial is not None, f"trial #{expected} was shown but is not in the history"
         out["overhead"].append(out["verdict"][-1] - trial.plan_seconds - trial.sim_seconds)
     return out
 
@@ -176,6 +184,7 @@ def main() -> None:
     try:
         app.wait_idle(120)
         first = app.history.snapshot()[0]
+        assert first.gait is not None, f"the default walk failed: {first.error}"
         print(
             f"default walk: {len(first.gait.t)} samples, {first.gait.duration:.2f} s; "
             f"plan {first.plan_seconds * 1000:.0f} ms, simulate+playback {first.sim_seconds * 1000:.0f} ms "
