@@ -870,6 +870,36 @@ def test_the_plan_and_its_playback_are_shown_before_the_simulation_ends(server, 
         app.close()
 
 
+def test_the_strip_keeps_plan_shown_while_the_cancelled_perturbation_set_stops(server, tmp_path):
+    """A change during the perturbation set cancels it, but its variant in flight ends later, while
+    the new trial simulates: the strip must not go back from "plan shown" to "planning…"."""
+    counting = Counting()
+    app = make_app(server, tmp_path, counting)
+
+    def work() -> str | None:
+        content = app.strip.content
+        return "plan shown" if "plan shown" in content else "planning…" if "planning…" in content else None
+
+    try:
+        counting.sim_delay = 0.3
+        app.controls.handles["stride_length"].value = 70.0
+        assert wait_for(lambda: app.current.index == 2 and counting.robust >= 1, 10), "no perturbation set"
+        started = counting.robust
+        assert wait_for(lambda: counting.robust > started, 5)  # a variant has just started: 0.3 s left
+        app.controls.handles["stride_length"].value = 60.0
+        seen: list[str] = []
+        deadline = time.monotonic() + 5
+        while app.current.index < 3 and time.monotonic() < deadline:
+            now = work()
+            if now is not None and (not seen or seen[-1] != now):
+                seen.append(now)
+            time.sleep(0.005)
+        assert app.current.index == 3, "the new trial was not shown"
+        assert "plan shown" in seen and seen[seen.index("plan shown") :] == ["plan shown"], seen
+    finally:
+        app.close()
+
+
 def test_planned_support_polygon_and_bounds_agree():
     gait = fake_plan(GaitParams())
     bounds = playback.planned_support_bounds(gait)

@@ -489,10 +489,12 @@ class TunerApp:
 
     def _busy_changed(self, _busy: bool) -> None:
         nominal, robust = self.worker.busy, self.robust_worker.busy
-        self.presenter.hold = nominal
+        was_nominal, self.presenter.hold = self.presenter.hold, nominal
         self.progress.visible = nominal or robust
         self.progress.color = "blue" if nominal else "gray"
         if nominal:
+            if was_nominal:  # the cancelled perturbation set stopping: "plan shown · simulating…" stays
+                return
             self.status.content = "Planning…"
             self.strip.set_work("planning…")
         elif robust:
