@@ -18,17 +18,18 @@
    jitter of their intervals (viser then coalesces updates to <= 60 messages/s per client).
    Target: >= 30 pose updates/s without stutter.
 
-Measured 2026-12-17 23:30 UTC on 2 shared cores, load average 4.4-5.8 (not idle), app idle /
-perturbation set running, medians of 9: keydown -> plan shown 0.22 / 0.24 s; keydown -> verdict
-0.66 / 1.14 s, of which plan + kinematic playback + simulation 0.58 / 0.99 s. The server has the key
-28 / 43 ms after the keydown and sends "planning…" ~2 ms later, the plan ~50 ms after that (it is
-flushed, not held for viser's 1/60 s batching window: ~16 ms each before). The rest of the first
-0.2 s is the page: its main thread runs back-to-back long tasks of 85 ms (median), the software
-WebGL frames (a Chromium trace puts ~80 % of the main thread in Commit -> GLES2::ReadPixels: the
-software compositor reads the SwiftShader canvas back every frame), so the worker's messages wait one
-to three frames and viser applies scene batches at the next frame only. A GPU draws such a frame in
-milliseconds; here it is a property of the machine, not of the tuner or of a viser setting.
-Before (same day, load 5.6): plan shown 0.29 / 0.19 s, verdict 0.82 / 0.73 s: within the noise.
+Measured 2026-12-17 23:42 UTC on 2 shared cores, load average 2.3 at the start, 5.2 at the end (the
+benchmark itself keeps ~2 busy), app idle / perturbation set running, medians of 9: keydown -> plan
+shown 0.26 / 0.20 s; keydown -> verdict 0.68 / 0.68 s, of which plan + kinematic playback +
+simulation 0.61 / 0.60 s. The server runs the slider callback 29 / 43 ms after the keydown; it sends
+"planning…" ~3 ms and the plan ~50 ms later (both flushed, no longer held up to 1/60 s in viser's
+batching window). The rest of the first 0.2 s is the page: its main thread runs back-to-back long
+tasks of ~90 ms (median), the software WebGL frames (a Chromium trace puts ~80 % of the main thread in
+Commit -> GLES2::ReadPixels: the software compositor reads the SwiftShader canvas back every frame),
+so the websocket worker's messages wait one to three frames, and viser applies a batch that touches
+the scene only at the next frame. A GPU draws such a frame in milliseconds: this part belongs to the
+machine, not to the tuner or to a viser setting. The code before the flushes, run right after at load
+5.2-6.3: plan shown 0.23 / 0.21 s, verdict 0.71 / 0.73 s — the ~16 ms saved is inside the noise.
 
 Run: PYTHONPATH=. .venv/bin/python benchmarks/bench_ui.py [--presses 9]
 """
