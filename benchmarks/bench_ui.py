@@ -10,18 +10,26 @@
    (issue 12, item 9). Also keydown -> the first visible change: the new plan's pose and ZMP/CoM
    charts, which go out before the simulation runs; the page sees them when the status strip says
    "plan shown" (sent right after the plan's scene and chart data, so it is drawn by then); target
-   <= 0.2 s. And keydown -> the strip's "planning…" (the server got the change).
+   <= 0.2 s. And where the first 0.2 s goes: keydown -> the server's slider callback (the page's
+   performance.timeOrigin + now() against the server's time.time(): both read the system clock; the
+   offset is measured, ~0), keydown -> the strip's "planning…" in the page (often never drawn: the
+   page applies it together with "plan shown"), and the renderer's long tasks meanwhile.
 2. Playback cadence: pose frames the presenter sent per second while replaying at 1x real time, the
    jitter of their intervals (viser then coalesces updates to <= 60 messages/s per client).
    Target: >= 30 pose updates/s without stutter.
 
-Measured 2026-12-17 on 2 cores that were *not* idle (load average 8-10 from other jobs; simulating the
-default walk took 0.9-1.5 s instead of ~0.55 s idle), app idle / perturbation set running, medians of 9:
-keydown -> plan shown 0.31 / 0.23 s (before the plan stage: the plan only came with the verdict,
-1.35 / 2.83 s); keydown -> verdict 1.33 / 1.16 s, of which plan + kinematic playback + simulation
-1.26 / 1.05 s. The server's answer to a key (the strip's "planning…") alone took ~0.2 s on that load.
-Idle, planning (20-50 ms) + the kinematic playback (~30 ms) + the simulation (~0.55 s) put the verdict
-near 0.7 s: the 0.6 s target needs a faster nominal simulation.
+Measured 2026-12-17 23:42 UTC on 2 shared cores, load average 2.3 at the start, 5.2 at the end (the
+benchmark itself keeps ~2 busy), app idle / perturbation set running, medians of 9: keydown -> plan
+shown 0.26 / 0.20 s; keydown -> verdict 0.68 / 0.68 s, of which plan + kinematic playback +
+simulation 0.61 / 0.60 s. The server runs the slider callback 29 / 43 ms after the keydown; it sends
+"planning…" ~3 ms and the plan ~50 ms later (both flushed, no longer held up to 1/60 s in viser's
+batching window). The rest of the first 0.2 s is the page: its main thread runs back-to-back long
+tasks of ~90 ms (median), the software WebGL frames (a Chromium trace puts ~80 % of the main thread in
+Commit -> GLES2::ReadPixels: the software compositor reads the SwiftShader canvas back every frame),
+so the websocket worker's messages wait one to three frames, and viser applies a batch that touches
+the scene only at the next frame. A GPU draws such a frame in milliseconds: this part belongs to the
+machine, not to the tuner or to a viser setting. The code before the flushes, run right after at load
+5.2-6.3: plan shown 0.23 / 0.21 s, verdict 0.71 / 0.73 s — the ~16 ms saved is inside the noise.
 
 Run: PYTHONPATH=. .venv/bin/python benchmarks/bench_ui.py [--presses 9]
 """
@@ -63,6 +71,10 @@ OBSERVER = """() => {
     if ((text || "").includes("planning…")) window.__busy.push(performance.now());
     if ((text || "").includes("plan shown")) window.__plan.push(performance.now());
   };
+  window.__frames = [];
+  new PerformanceObserver((list) => {
+    for (const e of list.getEntries()) window.__frames.push([e.startTime, e.duration]);
+  }).observe({type: "longtask"});
   note(document.body.innerText);
   document.addEventListener("keydown", () => { window.__keydown = performance.now(); }, true);
   new MutationObserver((records) => {
@@ -87,12 +99,37 @@ def stride_thumb(page):
     return page.locator(f'[id="{target}"] [role=slider]')
 
 
+def page_minus_server_clock(page) -> float:
+    """The page's wall clock (performance.timeOrigin + now) minus the server's time.time(); s. Both
+    read the system clock, so this is ~0; measured (the reading bracketed the tightest of 10 times,
+    the error is half that round trip) rather than assumed."""
+    samples = []
+    for _ in range(10):
+        before = time.time()
+        page_now = page.evaluate("performance.timeOrigin + performance.now()") / 1000.0
+        after = time.time()
+        samples.append((after - before, page_now - (before + after) / 2))
+    return min(samples)[1]
+
+
 def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool) -> dict[str, list]:
     """Latencies (s): from the press (playwright) and from the page's keydown event to the verdict,
     the part of the latter that is not planning + simulation (event to server, transfer, render),
-    from the keydown to the plan shown (the first visible change) and to the strip's "planning…"."""
-    out: dict[str, list] = {"press": [], "verdict": [], "overhead": [], "plan": [], "ack": []}
+    from the keydown to the plan shown (the first visible change), to the strip's "planning…" and to
+    the server's slider callback (page and server clocks compared); and the renderer's frames (long
+    tasks on its main thread) between the keydown and the plan shown, ms."""
+    out: dict[str, list] = {
+        "press": [],
+        "verdict": [],
+        "overhead": [],
+        "plan": [],
+        "ack": [],
+        "server": [],
+        "frame_ms": [],
+    }
     thumb = stride_thumb(page)
+    received: list[float] = []
+    app.controls.handles["stride_length"].on_update(lambda _e: received.append(time.time()))
     for k in range(presses):
         if wait_robustness:
             app.wait_idle(120)
@@ -100,19 +137,28 @@ def release_to_verdict(page, app: TunerApp, presses: int, wait_robustness: bool)
             app.worker.wait_idle(60)
             time.sleep(0.3)  # the previous trial's perturbation set is now running
         expected = app.history.snapshot()[-1].index + 1
+        offset = page_minus_server_clock(page)
+        received.clear()
         thumb.focus()
         t0 = page.evaluate("performance.now()")
         thumb.press("ArrowRight" if k % 2 == 0 else "ArrowLeft")
         page.wait_for_function(f"window.__verdicts.some(v => v[0] >= {expected})", timeout=30000, polling=20)
         t1 = page.evaluate(f"window.__verdicts.find(v => v[0] >= {expected})[1]")
-        keydown = page.evaluate("window.__keydown")
+        keydown, origin = page.evaluate("[window.__keydown, performance.timeOrigin]")
+        if received:
+            out["server"].append(received[0] + offset - (origin + keydown) / 1000.0)
         for key, name in (("ack", "__busy"), ("plan", "__plan")):
             seen = page.evaluate(f"window.{name}.find(t => t >= {keydown})")
             if seen is not None and seen <= t1:
                 out[key].append((seen - keydown) / 1000.0)
+        until = keydown + 1000.0 * out["plan"][-1] if out["plan"] else t1
+        out["frame_ms"] += page.evaluate(
+            f"window.__frames.filter(f => f[0] + f[1] >= {keydown} && f[0] <= {until}).map(f => f[1])"
+        )
         out["press"].append((t1 - t0) / 1000.0)
         out["verdict"].append((t1 - keydown) / 1000.0)
         trial = app.history.get(expected)
+        assert trial is not None, f"trial #{expected} was shown but is not in the history"
         out["overhead"].append(out["verdict"][-1] - trial.plan_seconds - trial.sim_seconds)
     return out
 
@@ -139,6 +185,7 @@ def main() -> None:
     try:
         app.wait_idle(120)
         first = app.history.snapshot()[0]
+        assert first.gait is not None, f"the default walk failed: {first.error}"
         print(
             f"default walk: {len(first.gait.t)} samples, {first.gait.duration:.2f} s; "
             f"plan {first.plan_seconds * 1000:.0f} ms, simulate+playback {first.sim_seconds * 1000:.0f} ms "
@@ -159,8 +206,11 @@ def main() -> None:
                 _report(f"keydown -> plan shown, the first visible change ({label})", lat["plan"], 0.2)
                 _report(f"keydown -> verdict shown ({label})", lat["verdict"], 0.6)
                 print(f"  plan+simulate+kinematic playback median {sim:.3f} s")
+                _report("  keydown -> server runs the slider callback (clocks compared)", lat["server"], None)
                 if lat["ack"]:
-                    _report("  keydown -> strip says planning… (server got the key)", lat["ack"], None)
+                    _report("  keydown -> strip says planning… in the page", lat["ack"], None)
+                frames = [ms / 1000.0 for ms in lat["frame_ms"]]
+                _report("  renderer main thread: long tasks from keydown to plan shown", frames, None)
                 _report(
                     "  verdict, not plan+simulate (key to server, transfer, render)", lat["overhead"], None
                 )
