@@ -309,12 +309,13 @@ class Controller:
         """(20,) the balance correction of tick ``k`` (updates the filter); rad."""
         s, plan_imu = self.settings, self._plan_imu
         assert plan_imu is not None  # checked in __init__ when balance is on
-        plan = plan_imu[k]
-        ax, ay, az = (float(a) for a in reading.accel)
-        rate_roll, rate_pitch = float(reading.gyro[0]), float(reading.gyro[1])
-        measured = (math.atan2(-ax, az), math.atan2(ay, az), rate_pitch, rate_roll)  # as tilt_from_accel
-        if all(math.isfinite(m) for m in measured):
-            e_tilt_p, e_tilt_r, e_rate_p, e_rate_r = (m - p for m, p in zip(measured, plan, strict=True))
+        plan_tilt_p, plan_tilt_r, plan_rate_p, plan_rate_r = plan_imu[k]
+        ax, ay, az = np.asarray(reading.accel, dtype=float).tolist()
+        rate_roll, rate_pitch, _yaw = np.asarray(reading.gyro, dtype=float).tolist()
+        measured_p, measured_r = math.atan2(-ax, az), math.atan2(ay, az)  # as tilt_from_accel
+        if math.isfinite(measured_p + measured_r + rate_pitch + rate_roll):  # no NaN, no infinity
+            e_tilt_p, e_tilt_r = measured_p - plan_tilt_p, measured_r - plan_tilt_r
+            e_rate_p, e_rate_r = rate_pitch - plan_rate_p, rate_roll - plan_rate_r
         else:  # a lost reading corrects nothing (deploy stops on silence)
             e_tilt_p = e_tilt_r = e_rate_p = e_rate_r = 0.0
         # The tilt error: the gyro's rate error integrated, pulled towards the accelerometer's.
@@ -354,10 +355,14 @@ class Controller:
             hip_roll,
             hip_roll,
         )
-        limit, correction = s.limit, self._correction
-        for i, (gain, wanted) in enumerate(zip(self._gains[k], rotation, strict=True)):
-            target = min(max(gain * wanted, -limit), limit)
-            correction[i] += min(max(target - correction[i], -MAX_CORRECTION_STEP), MAX_CORRECTION_STEP)
+        limit, step_limit, correction = s.limit, MAX_CORRECTION_STEP, []
+        for gain, wanted, previous in zip(self._gains[k], rotation, self._correction, strict=True):
+            target = gain * wanted  # clipped to ±limit, then approached by at most ±step_limit
+            target = limit if target > limit else -limit if target < -limit else target
+            step = target - previous
+            step = step_limit if step > step_limit else -step_limit if step < -step_limit else step
+            correction.append(previous + step)
+        self._correction = correction
         out = np.zeros(NUM_JOINTS)
         out[_CORRECTED] = correction
         return out

@@ -544,24 +544,19 @@ class _ImuSensor:
         if not math.isfinite(sum(values)):  # a NaN or an infinity anywhere
             self.reading = ImuReading.lost()  # a reading the controller ignores, as deploy's lost one
             return
-        gyro = [
-            _counts(math.degrees(v) + n, GYRO_COUNTS_PER_DPS)
-            for v, n in zip(values[:3], noise[:3], strict=True)
+        # the counts of devices.gyro_dps_to_counts / accel_g_to_counts (round half to even, 10 bits)
+        g, a, centre = GYRO_COUNTS_PER_DPS, ACCEL_COUNTS_PER_G, SENSOR_CENTRE
+        counts = [
+            round(centre + (math.degrees(v) + n) * g) for v, n in zip(values[:3], noise[:3], strict=True)
         ]
-        accel = [
-            _counts(v / darwin.GRAVITY + n, ACCEL_COUNTS_PER_G)
-            for v, n in zip(values[3:], noise[3:], strict=True)
+        counts += [
+            round(centre + (v / darwin.GRAVITY + n) * a) for v, n in zip(values[3:], noise[3:], strict=True)
         ]
+        counts = [0 if c < 0 else 1023 if c > 1023 else c for c in counts]
         self.reading = ImuReading(
-            np.array([math.radians((c - SENSOR_CENTRE) / GYRO_COUNTS_PER_DPS) for c in gyro]),
-            np.array([(c - SENSOR_CENTRE) / ACCEL_COUNTS_PER_G for c in accel]),
+            np.array([math.radians((c - centre) / g) for c in counts[:3]]),
+            np.array([(c - centre) / a for c in counts[3:]]),
         )
-
-
-def _counts(value: float, counts_per_unit: float) -> int:
-    """A CM-730 10-bit reading of ``value`` (°/s or g): :func:`~tuner.robot.devices.gyro_dps_to_counts`
-    and :func:`~tuner.robot.devices.accel_g_to_counts` on one Python float (round half to even)."""
-    return min(max(round(SENSOR_CENTRE + value * counts_per_unit), 0), 1023)
 
 
 def _sensor_slice(model: mujoco.MjModel, name: str) -> slice:
