@@ -189,6 +189,16 @@ def old_tool_rate() -> tuple[float, list[str]]:
     return 60.0 / result["seconds"], result["notes"]
 
 
+def warm_models() -> None:
+    """Compile every variant's model at both ways' physics steps before timing (the forked workers
+    inherit them): a study worker of ``optimize`` runs hundreds of candidates on its compiled models,
+    and the old tool's forked pools inherited its process's; a few candidates would otherwise be
+    charged for the ~0.5 s of compiling the set once per worker."""
+    for variant in perturbation_set():
+        run.robot_for(variant)  # the model's own 2 ms step: the old way's runs
+        run.stepped_robot(variant, 0.008)  # simulate's step (run.PHYSICS_STEP)
+
+
 def _cpu() -> float:
     """CPU seconds of this process and of every child it has waited for (pool workers included)."""
     own, children = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
@@ -255,6 +265,7 @@ def main() -> None:
     jobs = [dataclasses.replace(GaitParams(), **c) for c in CANDIDATES]
     cores = os.cpu_count() or 1
     print(f"{len(jobs)} candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
+    warm_models()
     print(breakdown(jobs[0]))
     old_rate, old_cpu, old_verdicts = _rate(old_score, jobs, 1)
     _line("old search (screen 3 + set 17, forked pool)", old_rate, old_cpu)
