@@ -786,8 +786,9 @@ def test_a_gait_that_is_not_simulated_charts_its_whole_plan(server, tmp_path, op
         assert wait_for(lambda: app.current.result is not None and len(tab.plots.zmp["x"].data[0]) > 50)
         t = tab.plots.zmp["x"].data[0]
         assert t[-1] == pytest.approx(app.current.gait.t[-1], abs=0.01)
-        cop_x = tab.plots.zmp["x"].data[5]
+        cop_x, joint_simulated = tab.plots.zmp["x"].data[5], tab.plots.joint.data[2]
         assert np.isfinite(cop_x).sum() <= 1, "nothing measured: no CoP curve (one placeholder sample)"
+        assert np.isfinite(joint_simulated).sum() <= 1, "nor a simulated joint angle"
     finally:
         app.close()
 

@@ -500,9 +500,6 @@ class Deployment:
         return None
 
 
-"""What the controller is given when the CM-730's reading was lost (it then corrects nothing)."""
-
-
 def _controller_rows(controller: Controller, checked: CheckedGait, config: DeployConfig) -> np.ndarray:
     """The controller's open-loop goals as goal ticks (offsets included), or DeployRefused."""
     if controller.n != len(checked.goals):

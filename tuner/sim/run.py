@@ -14,8 +14,8 @@ Measured once per control tick, not per physics step: the servos only see a new 
 The per-tick Python work is copies into preallocated arrays (the contacts too, read out after the
 run by :class:`~tuner.sim.contact.ContactLog`) and, in closed loop, the controller and the simulated
 IMU on Python floats; everything derived (CoP, support polygons, ZMP, the verdict) is computed
-afterwards over all ticks at once. That Python is still about a third of a closed-loop run, the
-physics the rest (``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM,
+afterwards over all ticks at once. That Python is still about 40 % of a closed-loop run, the physics
+the rest (``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM,
 contacts, torques) are those MuJoCo computed at the last physics step of the tick, i.e. one physics step
 (8/3 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
 """
@@ -82,12 +82,12 @@ IMU_NOISE_SEED = 0
 """Seed of the IMU noise: every run of a gait on a variant is the same run."""
 PHYSICS_STEP = 0.008 / 3
 """Longest physics step of a simulated walk (:func:`physics_step` picks the longest that divides the
-control tick: three per 8 ms tick); s. A third shorter run than at the model's 2 ms (the physics
-emulator and identification step at 2 ms, as the servos' real time does not matter to a verdict).
-Verdict-neutral within the verdict's own noise (``benchmarks/bench_physics_step.py``, the model card's
-"Speed"): over 23 gaits × the 18-run set it changed fewer walked/fell verdicts against 2 ms than a
-1 ms step does, all on gaits at the edge whose verdicts a 0.1 mm torso-CoM shift flips too; 4 ms moves
-distances twice as far and leaves the contacts' 10 ms time constant only 2.5 steps."""
+control tick: three per 8 ms tick); s. A quarter fewer steps than at the model's own 2 ms, which the
+physics emulator and identification keep. Verdict-neutral within the verdict's own noise
+(``benchmarks/bench_physics_step.py``, the model card's "Speed"): over 23 gaits × the 18-run set it
+changes about as many walked/fell verdicts against 2 ms as a 1 ms step does, all on two gaits at the
+edge; 4 ms moves distances three times as far and leaves the contacts' 10 ms time constant only 2.5
+steps."""
 
 
 @dataclass(frozen=True, eq=False)
