@@ -52,6 +52,8 @@ def test_a_background_study_shows_best_so_far_and_loads_it_into_the_sliders(chro
         tuner._on_controls({**tuner.controls.values(), "zmp_offset": 0.022})  # manual trials go on
         assert tuner.wait_idle(120) and tuner.current.index > before
         page.get_by_text(re.compile(r"Best so far: trial \d+")).first.wait_for(timeout=300000)
+        # the best can still change while the study runs: load it once the study is over
+        page.get_by_text(re.compile(r"Study finished: 3 trials")).first.wait_for(timeout=300000)
         best = tuner.autotune.best
         assert best is not None and best.num_steps == 3
         page.get_by_role("button", name="Load best into the sliders").click()
@@ -61,5 +63,4 @@ def test_a_background_study_shows_best_so_far_and_loads_it_into_the_sliders(chro
         assert tuner.current.params == best
         assert tuner.wait_idle(60)
         assert tuner.controls.values()["stride_length"] == pytest.approx(best.stride_length, abs=1e-3)
-        page.get_by_text(re.compile(r"Study finished: 3 trials")).first.wait_for(timeout=300000)
         browser.close()
