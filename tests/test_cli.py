@@ -263,7 +263,7 @@ def test_an_output_error_names_the_users_path_not_the_temporary(capsys):
 
 def test_sigterm_ends_a_command_quietly(tmp_path):
     run = subprocess.Popen(
-        [sys.executable, "-m", "tuner", "simulate", "--num-steps", "200"],
+        [sys.executable, "-m", "tuner", "simulate", "--num-steps", "1000"],  # still simulating at 3 s
         cwd=tmp_path,
         env=ENV,
         stdout=subprocess.PIPE,
