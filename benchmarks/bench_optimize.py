@@ -173,9 +173,12 @@ def old_tool_rate() -> tuple[float, list[str]]:
     with its forked pool — the tool as it ran."""
     root = Path(__file__).resolve().parents[1]
     with tempfile.TemporaryDirectory(prefix="old-search-tool-") as tmp:
-        archive = subprocess.run(
-            ["git", "-C", str(root), "archive", OLD_TOOL_COMMIT], check=True, capture_output=True
-        ).stdout
+        got = subprocess.run(["git", "-C", str(root), "archive", OLD_TOOL_COMMIT], capture_output=True)
+        if got.returncode:
+            raise SystemExit(
+                f"--old-tool needs a git checkout with commit {OLD_TOOL_COMMIT[:7]}: {got.stderr!r}"
+            )
+        archive = got.stdout
         subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
         out = subprocess.run(
             [sys.executable, "-c", _OLD_TOOL_DRIVER],

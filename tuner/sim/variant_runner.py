@@ -6,7 +6,8 @@ In threads of the server process the two would share one interpreter lock; in ch
 lowest priority the robustness runs only on CPU time nothing else wants. One child per core, each
 running its share of the set serially: a run's per-tick Python (the controller, the measurements)
 holds the interpreter lock about a third of the time, so two threads of one process wait on each
-other (~20 % more CPU and a third more wall time than two processes, ``benchmarks/bench_sim.py``).
+other (``benchmarks/bench_sim.py``, idle: 2.09–2.12 s wall for the 17 runs on two threads, 1.95–2.03 s
+on two processes; on a loaded machine the threads' CPU grows more: 22 % over a serial loop at load 5).
 
 A child is a fresh ``python -m tuner.sim.variant_runner`` (not a fork: forking a process that runs a
 web server's threads can deadlock; not multiprocessing's spawn either, which re-imports the parent's
