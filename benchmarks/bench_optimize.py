@@ -175,9 +175,8 @@ def old_tool_rate() -> tuple[float, list[str]]:
     with tempfile.TemporaryDirectory(prefix="old-search-tool-") as tmp:
         got = subprocess.run(["git", "-C", str(root), "archive", OLD_TOOL_COMMIT], capture_output=True)
         if got.returncode:
-            raise SystemExit(
-                f"--old-tool needs a git checkout with commit {OLD_TOOL_COMMIT[:7]}: {got.stderr!r}"
-            )
+            why = got.stderr.decode().strip()
+            raise SystemExit(f"--old-tool needs a git checkout with commit {OLD_TOOL_COMMIT[:7]}: {why}")
         archive = got.stdout
         subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True)
         out = subprocess.run(
