@@ -24,6 +24,11 @@ machine is shared: wall times, with the load average printed.
 from git history: its own simulation, model and 9-run set), the literal "today's search tool" of the
 target, and prints the optimiser's rate against it.
 
+It also prints the **physics ceiling**: the ``mj_step`` time of one evaluation (measured in the
+1-worker run), and the rate the optimiser would reach if nothing but MuJoCo's step ran and every core
+were busy — the most any Python speed-up can give on this simulation. ``--physics-step S`` runs the
+optimiser's way on another physics step (s; e.g. 0.004), to see what a coarser step would buy.
+
 ``--mix N`` also compares both ways on N seeded candidates of ``docs/space.toml`` (what a search
 meets: most fail at the plan checks or in the first runs).
 
@@ -31,11 +36,12 @@ By default both ways judge every run of the set whatever the verdicts — the co
 walks them all, which no candidate on the 18-run set does yet (:data:`FULL_SET`); ``--early`` keeps
 each way's early stops (the old screen, the optimiser's first failure).
 
-Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--early] [--old-tool] [--mix 8]``
+Run: ``PYTHONPATH=. python benchmarks/bench_optimize.py [--early] [--old-tool] [--mix 8] [--physics-step S]``
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import multiprocessing
@@ -46,8 +52,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
+import mujoco
 import numpy as np
 
 from tuner.darwin import NO_LOAD_SPEED
@@ -218,6 +226,25 @@ def _rate(fn, jobs: list[GaitParams], processes: int) -> tuple[float, float, lis
     return 60.0 * len(jobs) / (time.perf_counter() - start), (_cpu() - cpu) / len(jobs), out
 
 
+@contextlib.contextmanager
+def physics_clock() -> Iterator[list[float]]:
+    """Sum the wall time spent in ``mujoco.mj_step`` (every call, settling included) into the yielded
+    one-element list. ``simulate`` looks ``mj_step`` up when called, so it steps through the wrapper
+    (~0.3 µs per call against ~80 µs of physics per 8 ms tick)."""
+    spent, real = [0.0], mujoco.mj_step
+
+    def timed(*args: Any, **kwargs: Any) -> None:
+        start = time.perf_counter()
+        real(*args, **kwargs)
+        spent[0] += time.perf_counter() - start
+
+    mujoco.mj_step = timed
+    try:
+        yield spent
+    finally:
+        mujoco.mj_step = real
+
+
 def _line(what: str, rate: float, cpu: float) -> None:
     print(f"{what:<44} {rate:5.1f} evaluations/min, {cpu:.1f} CPU s each")
 
@@ -261,18 +288,31 @@ def _compare(jobs: list[GaitParams], old: list[Verdicts], new: list[Verdicts]) -
 def main() -> None:
     global FULL_SET
     FULL_SET = "--early" not in sys.argv[1:]  # read by the forked workers too
+    if "--physics-step" in sys.argv:  # the optimiser's way only: old_score sets its own step
+        run.PHYSICS_STEP = float(sys.argv[sys.argv.index("--physics-step") + 1])
     print(
         "every run of the set judged (a walking candidate's cost)" if FULL_SET else "each way's early stops"
     )
     jobs = [dataclasses.replace(GaitParams(), **c) for c in CANDIDATES]
     cores = os.cpu_count() or 1
-    print(f"{len(jobs)} candidates, 20-step walks, {cores} cores, load {os.getloadavg()[0]:.1f}")
+    print(
+        f"{len(jobs)} candidates, 20-step walks, {cores} cores, optimiser's physics step "
+        f"{run.PHYSICS_STEP * 1e3:.3g} ms, load {os.getloadavg()[0]:.1f}"
+    )
     warm_models()
     print(breakdown(jobs[0]))
     old_rate, old_cpu, old_verdicts = _rate(old_score, jobs, 1)
     _line("old search (screen 3 + set 17, forked pool)", old_rate, old_cpu)
-    one_rate, one_cpu, _ = _rate(new_score, jobs, 1)
+    with physics_clock() as physics:
+        one_rate, one_cpu, _ = _rate(new_score, jobs, 1)
     _line("optimiser, 1 worker process", one_rate, one_cpu)
+    physics_s = physics[0] / len(jobs)
+    ceiling = 60.0 * cores / physics_s
+    print(
+        f"physics ceiling: mj_step {physics_s:.2f} s of the {one_cpu:.2f} CPU s per evaluation "
+        f"({physics_s / one_cpu:.0%}); with no Python at all on {cores} busy cores at most "
+        f"{ceiling:.1f} evaluations/min = {ceiling / old_rate:.2f}× the old search"
+    )
     new_rate, new_cpu, new_verdicts = _rate(new_score, jobs, cores)
     _line(f"optimiser, {cores} worker processes", new_rate, new_cpu)
     print(

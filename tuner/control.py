@@ -127,23 +127,28 @@ def _slew_limited(goals: np.ndarray, max_step: float) -> np.ndarray:
     return out
 
 
+Vector3 = tuple[float, float, float] | np.ndarray
+"""Three floats: a tuple (the simulated IMU builds one every tick of every run, cheaper than an
+array) or a (3,) array (deploy's readings)."""
+
+
 class ImuReading(NamedTuple):
     """One tick's IMU sample, as the CM-730 gives it (converted to SI)."""
 
-    gyro: np.ndarray
-    """(3,) angular rate about the torso's x, y, z; rad/s."""
-    accel: np.ndarray
-    """(3,) specific force along the torso's x, y, z (+1 on z standing upright); g."""
+    gyro: Vector3
+    """Angular rate about the torso's x, y, z; rad/s."""
+    accel: Vector3
+    """Specific force along the torso's x, y, z (+1 on z standing upright); g."""
 
     @classmethod
     def upright(cls) -> ImuReading:
         """The reading of a robot standing still and level."""
-        return cls(np.zeros(3), np.array([0.0, 0.0, 1.0]))
+        return cls((0.0, 0.0, 0.0), (0.0, 0.0, 1.0))
 
     @classmethod
     def lost(cls) -> ImuReading:
         """No reading (NaN): the balance feedback corrects nothing from it."""
-        return cls(np.full(3, math.nan), np.full(3, math.nan))
+        return cls((math.nan,) * 3, (math.nan,) * 3)
 
 
 def tilt_from_accel(accel: np.ndarray) -> np.ndarray:
@@ -310,8 +315,8 @@ class Controller:
         s, plan_imu = self.settings, self._plan_imu
         assert plan_imu is not None  # checked in __init__ when balance is on
         plan_tilt_p, plan_tilt_r, plan_rate_p, plan_rate_r = plan_imu[k]
-        ax, ay, az = np.asarray(reading.accel, dtype=float).tolist()
-        rate_roll, rate_pitch, _yaw = np.asarray(reading.gyro, dtype=float).tolist()
+        ax, ay, az = reading.accel  # floats (or an array's float64s: the same arithmetic)
+        rate_roll, rate_pitch, _yaw = reading.gyro
         measured_p, measured_r = math.atan2(-ax, az), math.atan2(ay, az)  # as tilt_from_accel
         if math.isfinite(measured_p + measured_r + rate_pitch + rate_roll):  # no NaN, no infinity
             e_tilt_p, e_tilt_r = measured_p - plan_tilt_p, measured_r - plan_tilt_r

@@ -508,8 +508,8 @@ class _ImuSensor:
     """
 
     def __init__(self, model: mujoco.MjModel, delay_ticks: int, ticks: int) -> None:
-        self._gyro = _sensor_slice(model, darwin.GYRO_SENSOR)
-        self._accel = _sensor_slice(model, darwin.ACCEL_SENSOR)
+        gyro, accel = _sensor_slice(model, darwin.GYRO_SENSOR), _sensor_slice(model, darwin.ACCEL_SENSOR)
+        self._sensors = np.r_[gyro, accel]  # sensordata indices: gyro x y z (rad/s), accel x y z (m/s²)
         noise = np.random.default_rng(IMU_NOISE_SEED).normal(0.0, IMU_NOISE_COUNTS, (ticks, 6))
         self._noise = np.column_stack([noise[:, :3] / GYRO_COUNTS_PER_DPS, noise[:, 3:] / ACCEL_COUNTS_PER_G])
         self._noise = self._noise.tolist()  # counts, as °/s and g
@@ -537,25 +537,28 @@ class _ImuSensor:
 
     def read(self, data: mujoco.MjData) -> None:
         """Take the IMU's present reading (counts, noise) as the one the next goal is computed from."""
-        sensors = data.sensordata
-        values = sensors[self._gyro].tolist() + sensors[self._accel].tolist()  # rad/s x y z, m/s² x y z
-        noise = self._noise[self._reads]
+        gx, gy, gz, ax, ay, az = data.sensordata[self._sensors].tolist()
+        nx, ny, nz, mx, my, mz = self._noise[self._reads]
         self._reads += 1
-        if not math.isfinite(sum(values)):  # a NaN or an infinity anywhere
+        if not math.isfinite(gx + gy + gz + ax + ay + az):  # a NaN or an infinity anywhere
             self.reading = ImuReading.lost()  # a reading the controller ignores, as deploy's lost one
             return
-        # the counts of devices.gyro_dps_to_counts / accel_g_to_counts (round half to even, 10 bits)
-        g, a, centre = GYRO_COUNTS_PER_DPS, ACCEL_COUNTS_PER_G, SENSOR_CENTRE
-        counts = [
-            round(centre + (math.degrees(v) + n) * g) for v, n in zip(values[:3], noise[:3], strict=True)
-        ]
-        counts += [
-            round(centre + (v / darwin.GRAVITY + n) * a) for v, n in zip(values[3:], noise[3:], strict=True)
-        ]
-        counts = [0 if c < 0 else 1023 if c > 1023 else c for c in counts]
+        # The counts of devices.gyro_dps_to_counts / accel_g_to_counts (round half to even, 10 bits)
+        # and back to SI as devices' converters do, written out: it runs every tick of every run.
+        g, a, c = GYRO_COUNTS_PER_DPS, ACCEL_COUNTS_PER_G, SENSOR_CENTRE
+        grav, deg, rad = darwin.GRAVITY, math.degrees, math.radians
+        counts = (
+            round(c + (deg(gx) + nx) * g),
+            round(c + (deg(gy) + ny) * g),
+            round(c + (deg(gz) + nz) * g),
+            round(c + (ax / grav + mx) * a),
+            round(c + (ay / grav + my) * a),
+            round(c + (az / grav + mz) * a),
+        )
+        kx, ky, kz, lx, ly, lz = (0 if n < 0 else 1023 if n > 1023 else n for n in counts)
         self.reading = ImuReading(
-            np.array([math.radians((c - centre) / g) for c in counts[:3]]),
-            np.array([(c - centre) / a for c in counts[3:]]),
+            (rad((kx - c) / g), rad((ky - c) / g), rad((kz - c) / g)),
+            ((lx - c) / a, (ly - c) / a, (lz - c) / a),
         )
 
 
