@@ -35,6 +35,7 @@ from tuner.sim.robustness import (
     RobustnessReport,
     ThreadRunner,
     VariantRunner,
+    never,
     perturbation_set,
     run_variants,
 )
@@ -86,10 +87,6 @@ class Evaluation:
         return out
 
 
-def _never() -> bool:
-    return False
-
-
 @dataclass
 class Evaluator:
     """The stages of an evaluation. The defaults are the real planner, MuJoCo and the perturbation set;
@@ -123,7 +120,7 @@ class Evaluator:
     ) -> Evaluation:
         """Plan ``candidate`` (a saved Gait is taken as it is) and simulate it on the nominal model;
         ``on_planned(gait)`` runs between the two (the browser shows the plan while it simulates)."""
-        cancelled = cancelled or _never
+        cancelled = cancelled or never
         t0 = time.perf_counter()
         if not isinstance(candidate, GaitParams):
             gait, params = candidate, candidate.params

@@ -209,6 +209,13 @@ class RobustnessReport:
 
 Cancelled = Callable[[], bool]
 """Polled between (and, where a runner can, during) runs: True once the result is no longer wanted."""
+
+
+def never() -> bool:
+    """The :data:`Cancelled` of work that is always wanted."""
+    return False
+
+
 Progress = Callable[[int, int], None]
 """``on_progress(done, total)``: runs finished so far of the runs asked for."""
 POLL = 0.05
@@ -257,7 +264,7 @@ def run_variants(
     the first that did not walk (a prefix of ``variants``). ``planned_torque_peak`` is the nominal
     run's (it hardly depends on the variant, and costs an inverse dynamics pass per run).
     """
-    cancelled = cancelled or _never
+    cancelled = cancelled or never
     verdicts: list[Verdict] = []
     stream = runner.verdicts(gait, variants, planned_torque_peak, cancelled)
     try:
@@ -272,10 +279,6 @@ def run_variants(
     return None if cancelled() else verdicts
 
 
-def _never() -> bool:
-    return False
-
-
 def _verdict(job: tuple[Gait, ModelVariant, float | None]) -> Verdict:
     gait, variant, planned_torque_peak = job
     return simulate(gait, variant, planned_torque_peak=planned_torque_peak).verdict
@@ -286,7 +289,8 @@ def _worker_count(requested: int | None, jobs: int) -> int:
     return min(requested or os.cpu_count() or 1, jobs)
 
 
-def _check_workers(name: str, value: int | None) -> None:
+def check_workers(name: str, value: int | None) -> None:
+    """Refuse a worker count that is not an int >= 1 or None (every core): ``name`` is the field's."""
     if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
         raise ParameterError(name, value, "an int >= 1, or None for every core")
 
@@ -295,8 +299,9 @@ def _check_workers(name: str, value: int | None) -> None:
 class ThreadRunner:
     """Runs the variants in threads of this process, every core by default (the fast path).
 
-    Why threads: ``mujoco.mj_step`` releases the interpreter lock and a run spends ~80 % of its time
-    in it, so two threads keep two cores busy without forking, pickling or loading models again, and
+    Why threads: ``mujoco.mj_step`` releases the interpreter lock and a closed-loop run spends ~60 %
+    of its time in it, so two threads keep two cores mostly busy without forking, pickling or loading
+    models again (the web server uses processes: :mod:`tuner.sim.variant_runner` says why), and
     it is safe in a process that runs other threads (the web server's child, the optimiser). Each
     thread runs :func:`~tuner.sim.run.simulate` itself, so the verdicts are those of a serial loop, bit
     for bit. A cancelled or closed stream hands out no more runs; the runs in flight (at most one per
@@ -307,7 +312,7 @@ class ThreadRunner:
     """Threads; None for every core, 1 to run in the calling thread."""
 
     def __post_init__(self) -> None:
-        _check_workers("threads", self.threads)
+        check_workers("threads", self.threads)
 
     def start(self) -> None:
         """Nothing to start: threads are made per call (~0.1 ms each)."""
@@ -365,7 +370,7 @@ class PoolRunner:
     """Worker processes; None for every core, 1 for none (runs in this process)."""
 
     def __post_init__(self) -> None:
-        _check_workers("workers", self.workers)
+        check_workers("workers", self.workers)
 
     def start(self) -> None:
         """Nothing to start: workers are forked per call."""

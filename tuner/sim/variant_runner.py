@@ -33,7 +33,7 @@ from collections.abc import Generator, Sequence
 from pathlib import Path
 from typing import IO, TYPE_CHECKING, Any
 
-from tuner.sim.robustness import POLL, Cancelled, _check_workers
+from tuner.sim.robustness import POLL, Cancelled, check_workers, never
 
 if TYPE_CHECKING:
     from tuner.gait import Gait
@@ -74,7 +74,7 @@ class ChildProcessRunner:
     None for one per core), the ones still working killed if cancelled."""
 
     def __init__(self, processes: int | None = None) -> None:
-        _check_workers("processes", processes)
+        check_workers("processes", processes)
         self._processes = processes
         self._lock = threading.Lock()
         self._procs: list[subprocess.Popen[bytes]] = []
@@ -209,7 +209,7 @@ def _child() -> None:
             gait, variants, planned_torque_peak = _read(stdin)
         except EOFError:
             return
-        stream = runner.verdicts(gait, variants, planned_torque_peak, _never)
+        stream = runner.verdicts(gait, variants, planned_torque_peak, never)
         done = 0
         try:
             for verdict in stream:
@@ -219,10 +219,6 @@ def _child() -> None:
             _write(stdout, ("error", f"{variants[done].name}: {type(exc).__name__}: {exc}"))
         finally:
             stream.close()
-
-
-def _never() -> bool:
-    return False
 
 
 if __name__ == "__main__":
