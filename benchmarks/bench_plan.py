@@ -50,7 +50,10 @@ def main() -> None:
     for name, p in (
         ("default", params),
         ("thesis trial", GaitParams.thesis_best_trial()),
-        ("default, servo swing + level hips", replace(params, swing_profile="servo", hip_yaw="level")),
+        (
+            "default, thesis swing + zero hip yaw (issue 11's default)",
+            replace(params, swing_profile="thesis", hip_yaw="zero"),
+        ),
     ):
         duration = plan(p).duration
         wall, cpu = _median_time(lambda p=p: plan(p), 30)

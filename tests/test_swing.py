@@ -7,7 +7,16 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tuner.gait.swing import MAX_BOOST, RAMP, path, phase, progress, servo_progress, trapezoid
+from tuner.gait.swing import (
+    MAX_BOOST,
+    RAMP,
+    path,
+    phase,
+    progress,
+    servo_progress,
+    servo_progresses,
+    trapezoid,
+)
 
 
 def swing_path(n, lift, land, foot_ref, stride, clearance, alpha, profile):
@@ -154,3 +163,34 @@ def test_servo_progress_lifts_off_faster_when_the_swing_has_time_to_spare():
     rate = np.diff(spare) * num
     assert 2.5 < rate.max() / rate[num // 2] <= MAX_BOOST * 1.01  # the ramp hides part of the boost
     assert rate.max() <= 10.0
+
+
+def test_servo_progresses_times_each_step_as_it_would_alone():
+    """The batched timing of a walk's steps (one joint_angles call for all) gives each step the same
+    timing, bit for bit, as timing it alone: no point, sum or interpolation crosses a step boundary.
+    The steps differ in length, budget, and in a hip that moves with the sample k (so a point solved
+    with another step's k or id would show); one does not move the joints, one is a single sample."""
+    nums = [40, 1, 57, 30, 64]
+    budgets = [None, 2.0, 10.0, None, 0.5]
+    scale = [1.0, 0.5, 2.0, 0.0, 1.3]  # step 3 does not move the joints
+
+    def one(i):
+        def angles(u, k):
+            return scale[i] * np.stack([1 - (1 - u) ** 3 + 0.002 * k, np.sin(2 * u) - 0.001 * k], axis=1)
+
+        return angles
+
+    def batched(u, step, k):
+        out = np.empty((u.shape[0], 2))
+        for i in np.unique(step):
+            mask = step == i
+            out[mask] = one(i)(u[mask], k[mask])
+        return out
+
+    together = servo_progresses(nums, batched, budgets, alpha=0.3)
+    assert len(together) == len(nums)
+    for i, num in enumerate(nums):
+        alone = servo_progress(num, one(i), budgets[i], alpha=0.3)
+        assert together[i].shape == (num + 1,)
+        np.testing.assert_array_equal(together[i], alone)
+    np.testing.assert_array_equal(together[1], [0.0, 1.0])

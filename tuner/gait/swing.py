@@ -32,7 +32,7 @@ at the same planned speeds, scuffs and falls in simulation). The walker checks t
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -155,30 +155,64 @@ def servo_progress(
     target speed: the foot clears the floor early (a soft, lagging servo lifts later than planned)
     and hovers at c_g in midswing. Without spare time every part moves at the same, lowest speed.
     """
-    if num < 2:
-        return np.linspace(0.0, 1.0, num + 1)
-    grid = np.linspace(0.0, 1.0, 2 * num + 1)
-    du = 0.5 / num
-    samples = np.arange(num + 1)
-    goal = trapezoid(samples / num, ramp)
-    mid = _midswing_share(grid, alpha)
-    u = goal  # first timing: the trapezoid in u itself
+    return servo_progresses([num], lambda u, step, k: joint_angles(u, k), [budget], alpha, ramp)[0]
+
+
+def servo_progresses(
+    nums: Sequence[int],
+    joint_angles: Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray],
+    budgets: Sequence[float | None],
+    alpha: float = 0.25,
+    ramp: float = RAMP,
+) -> list[np.ndarray]:
+    """:func:`servo_progress` of several steps at once, step i swinging over ``nums[i]`` samples with
+    ``budgets[i]``: ``joint_angles(u, step, k)`` solves the points of every step in one call (``step``
+    the step index of each point), since per-call numpy overhead, not per-point work, bounds a plan
+    (issue 11). Each step's result is the one step's of :func:`servo_progress`, bit for bit: the
+    per-point arithmetic runs on the steps' points laid end to end, and each sum, cumulative sum and
+    interpolation runs over one step's points as before."""
+    out = [np.linspace(0.0, 1.0, num + 1) for num in nums]
+    active = [i for i, num in enumerate(nums) if num >= 2]  # steps still being re-timed
+    grids = {i: np.linspace(0.0, 1.0, 2 * nums[i] + 1) for i in active}
+    samples = {i: np.arange(nums[i] + 1) for i in active}
+    goals = {i: trapezoid(samples[i] / nums[i], ramp) for i in active}
+    u = dict(goals)  # first timing: the trapezoid in u itself
     for _ in range(_ITERATIONS):
-        at = np.rint(np.interp(grid, u, samples)).astype(int)
-        ends = np.clip(np.concatenate([grid - 0.5 * du, grid + 0.5 * du]), 0.0, 1.0)
-        q = joint_angles(ends, np.concatenate([at, at]))  # both ends with the same hip
-        rate = np.abs(q[grid.size :] - q[: grid.size]).max(axis=1) / np.maximum(
-            ends[grid.size :] - ends[: grid.size], 1e-12
-        )
-        total, in_mid = np.trapezoid(rate, grid), np.trapezoid(rate * mid, grid)
-        if total <= 1e-12:  # the path does not move the joints: any timing will do
-            return goal
-        boost = 1.0
-        if budget is not None and in_mid > 1e-12:
-            # Peak speed ∝ boost·Λ_w with Λ_w = (total − in_mid)/boost + in_mid: solve peak = target.
-            boost = float(np.clip((budget * (1.0 - ramp) - total + in_mid) / in_mid, 1.0, MAX_BOOST))
-        weighted = rate * (1.0 / boost + (1.0 - 1.0 / boost) * mid)
-        length = np.concatenate([[0.0], np.cumsum(0.5 * (weighted[1:] + weighted[:-1]) * np.diff(grid))])
-        u = np.interp(goal * length[-1], length, grid)
-        u[0], u[-1] = 0.0, 1.0
-    return u
+        if not active:
+            break
+        sizes = np.array([grids[i].size for i in active])
+        grid = np.concatenate([grids[i] for i in active])
+        half_du = np.repeat(0.5 * (0.5 / np.array([nums[i] for i in active], dtype=float)), sizes)
+        at = np.rint(np.concatenate([np.interp(grids[i], u[i], samples[i]) for i in active])).astype(int)
+        lo, hi = np.clip(grid - half_du, 0.0, 1.0), np.clip(grid + half_du, 0.0, 1.0)
+        step = np.repeat(np.array(active), sizes)
+        q = joint_angles(np.concatenate([lo, hi]), np.concatenate([step, step]), np.concatenate([at, at]))
+        rate = np.abs(q[grid.size :] - q[: grid.size]).max(axis=1) / np.maximum(hi - lo, 1e-12)
+        mid = _midswing_share(grid, alpha)
+        # np.trapezoid's terms, d·(y[1:] + y[:-1])/2, over all points (the pairs across two steps unused)
+        d = np.diff(grid)
+        terms = d * (rate[1:] + rate[:-1]) / 2.0
+        terms_mid = d * ((rate * mid)[1:] + (rate * mid)[:-1]) / 2.0
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        total = np.array([terms[a : a + n - 1].sum() for a, n in zip(starts, sizes, strict=True)])
+        in_mid = np.array([terms_mid[a : a + n - 1].sum() for a, n in zip(starts, sizes, strict=True)])
+        budget = np.array([np.nan if budgets[i] is None else budgets[i] for i in active])
+        # Peak speed ∝ boost·Λ_w with Λ_w = (total − in_mid)/boost + in_mid: solve peak = target.
+        with np.errstate(divide="ignore", invalid="ignore"):
+            wanted = np.clip((budget * (1.0 - ramp) - total + in_mid) / in_mid, 1.0, MAX_BOOST)
+        boost = np.where(~np.isnan(budget) & (in_mid > 1e-12), wanted, 1.0)
+        per_point = np.repeat(boost, sizes)
+        weighted = rate * (1.0 / per_point + (1.0 - 1.0 / per_point) * mid)
+        pieces = 0.5 * (weighted[1:] + weighted[:-1]) * d
+        still = []
+        for i, a, n, idle in zip(active, starts, sizes, total <= 1e-12, strict=True):
+            if idle:  # the path does not move the joints: any timing will do
+                out[i] = goals[i]
+                continue
+            length = np.concatenate([[0.0], np.cumsum(pieces[a : a + n - 1])])
+            ui = np.interp(goals[i] * length[-1], length, grids[i])
+            ui[0], ui[-1] = 0.0, 1.0
+            u[i] = out[i] = ui
+            still.append(i)
+        active = still
+    return out

@@ -376,12 +376,17 @@ def _solve_steps(
         lift, land, problem = support_split(step, cart.zmp[lo:hi], p, float(t[lo]))
         if problem is not None:
             violations.append(problem)
-        timing = _servo_progress(step, p, pose, lo + lift, lo + land) if p.swing_profile == "servo" else None
-        u[lo:hi] = swing.progress(hi - lo, lift, land, timing)
         double_support[lo + lift : lo + land] = False
         lifts.append(lift)
         lands.append(land)
         landings.append(np.array([*(step.stance_ankle + step.landing_in_stance), -step.stance, t[lo + land]]))
+    swinging = [i for i, lift in enumerate(lifts) if lift is not None]
+    timings = (
+        _servo_progress(steps, offsets, swinging, lifts, lands, p, pose) if p.swing_profile == "servo" else {}
+    )
+    for i in swinging:
+        lo, hi = int(offsets[i]), int(offsets[i + 1])
+        u[lo:hi] = swing.progress(hi - lo, lifts[i], lands[i], timings.get(i))
     foot_ref = np.array([s.foot_ref for s in steps])[owner]
     stride = np.array([s.stride for s in steps])[owner]
     path = swing.path(u, foot_ref, stride, p.ground_clearance, p.swing_fraction, p.swing_profile)
@@ -418,16 +423,30 @@ def _solve_steps(
     )
 
 
-def _servo_progress(step: Step, p: GaitParams, pose: ik.StancePose, lift: int, land: int) -> np.ndarray:
-    """The "servo" swing timing of a step (:func:`swing.servo_progress`) from its stance pose."""
-    hip, torso = pose.swing_hip[lift : land + 1], pose.torso[lift : land + 1]
+def _servo_progress(
+    steps: list[Step],
+    offsets: np.ndarray,
+    swinging: list[int],
+    lifts: list[int | None],
+    lands: list[int | None],
+    p: GaitParams,
+    pose: ik.StancePose,
+) -> dict[int, np.ndarray]:
+    """The "servo" swing timing (:func:`swing.servo_progresses`) of each swinging step (index → timing)
+    from its stance pose; the swing IK of all of them in one call per re-timing."""
+    first = np.array([int(offsets[i]) + int(lifts[i]) for i in swinging])  # type: ignore[arg-type]
+    nums = [int(lands[i]) - int(lifts[i]) for i in swinging]  # type: ignore[arg-type]
+    foot_ref = np.array([steps[i].foot_ref for i in swinging])
+    stride = np.array([steps[i].stride for i in swinging])
 
-    def angles(u: np.ndarray, k: np.ndarray) -> np.ndarray:
-        target = swing.path(u, step.foot_ref, step.stride, p.ground_clearance, p.swing_fraction, "servo")
-        return ik.swing_leg(target - hip[k], torso[k], p.hip_yaw)[0]
+    def angles(u: np.ndarray, step: np.ndarray, k: np.ndarray) -> np.ndarray:
+        target = swing.path(u, foot_ref[step], stride[step], p.ground_clearance, p.swing_fraction, "servo")
+        row = first[step] + k
+        return ik.swing_leg(target - pose.swing_hip[row], pose.torso[row], p.hip_yaw)[0]
 
-    budget = swing.TARGET_JOINT_SPEED * (land - lift) * p.sample_time
-    return swing.servo_progress(land - lift, angles, budget, p.swing_fraction)
+    budgets = [swing.TARGET_JOINT_SPEED * num * p.sample_time for num in nums]
+    timings = swing.servo_progresses(nums, angles, budgets, p.swing_fraction)
+    return dict(zip(swinging, timings, strict=True))
 
 
 def _speed_violations(
