@@ -228,15 +228,16 @@ def _rate(fn, jobs: list[GaitParams], processes: int) -> tuple[float, float, lis
 
 @contextlib.contextmanager
 def physics_clock() -> Iterator[list[float]]:
-    """Sum the wall time spent in ``mujoco.mj_step`` (every call, settling included) into the yielded
-    one-element list. ``simulate`` looks ``mj_step`` up when called, so it steps through the wrapper
-    (~0.3 µs per call against ~80 µs of physics per 8 ms tick)."""
+    """Sum the CPU time spent in ``mujoco.mj_step`` (every call, settling included; this thread's, so
+    other processes on the cores do not count) into the yielded one-element list. ``simulate`` looks
+    ``mj_step`` up when called, so it steps through the wrapper (~0.5 µs per call against ~80 µs of
+    physics per 8 ms tick)."""
     spent, real = [0.0], mujoco.mj_step
 
     def timed(*args: Any, **kwargs: Any) -> None:
-        start = time.perf_counter()
+        start = time.thread_time()
         real(*args, **kwargs)
-        spent[0] += time.perf_counter() - start
+        spent[0] += time.thread_time() - start
 
     mujoco.mj_step = timed
     try:

@@ -366,6 +366,7 @@ def _solve_steps(
     lands: list[int | None] = []
     landings: list[np.ndarray | None] = []
     violations: list[ReachViolation] = []
+    splits: dict[int, tuple[int, int]] = {}  # swinging step -> (lift, touch-down) sample of the span
     for i, step in enumerate(steps):
         lo, hi = int(offsets[i]), int(offsets[i + 1])
         if not step.swings:
@@ -380,13 +381,11 @@ def _solve_steps(
         lifts.append(lift)
         lands.append(land)
         landings.append(np.array([*(step.stance_ankle + step.landing_in_stance), -step.stance, t[lo + land]]))
-    swinging = [i for i, lift in enumerate(lifts) if lift is not None]
-    timings = (
-        _servo_progress(steps, offsets, swinging, lifts, lands, p, pose) if p.swing_profile == "servo" else {}
-    )
-    for i in swinging:
+        splits[i] = (lo + lift, lo + land)
+    timings = _servo_progress(steps, splits, p, pose) if p.swing_profile == "servo" else {}
+    for i, (lift, land) in splits.items():
         lo, hi = int(offsets[i]), int(offsets[i + 1])
-        u[lo:hi] = swing.progress(hi - lo, lifts[i], lands[i], timings.get(i))
+        u[lo:hi] = swing.progress(hi - lo, lift - lo, land - lo, timings.get(i))
     foot_ref = np.array([s.foot_ref for s in steps])[owner]
     stride = np.array([s.stride for s in steps])[owner]
     path = swing.path(u, foot_ref, stride, p.ground_clearance, p.swing_fraction, p.swing_profile)
@@ -424,18 +423,14 @@ def _solve_steps(
 
 
 def _servo_progress(
-    steps: list[Step],
-    offsets: np.ndarray,
-    swinging: list[int],
-    lifts: list[int | None],
-    lands: list[int | None],
-    p: GaitParams,
-    pose: ik.StancePose,
+    steps: list[Step], splits: dict[int, tuple[int, int]], p: GaitParams, pose: ik.StancePose
 ) -> dict[int, np.ndarray]:
-    """The "servo" swing timing (:func:`swing.servo_progresses`) of each swinging step (index → timing)
-    from its stance pose; the swing IK of all of them in one call per re-timing."""
-    first = np.array([int(offsets[i]) + int(lifts[i]) for i in swinging])  # type: ignore[arg-type]
-    nums = [int(lands[i]) - int(lifts[i]) for i in swinging]  # type: ignore[arg-type]
+    """The "servo" swing timing (:func:`swing.servo_progresses`) of each swinging step (its index in
+    ``steps`` → timing; ``splits`` its lift and touch-down samples) from the stance pose: the swing IK
+    of all the steps in one call per re-timing."""
+    swinging = list(splits)
+    first = np.array([splits[i][0] for i in swinging])
+    nums = [splits[i][1] - splits[i][0] for i in swinging]
     foot_ref = np.array([steps[i].foot_ref for i in swinging])
     stride = np.array([steps[i].stride for i in swinging])
 
@@ -445,8 +440,7 @@ def _servo_progress(
         return ik.swing_leg(target - pose.swing_hip[row], pose.torso[row], p.hip_yaw)[0]
 
     budgets = [swing.TARGET_JOINT_SPEED * num * p.sample_time for num in nums]
-    timings = swing.servo_progresses(nums, angles, budgets, p.swing_fraction)
-    return dict(zip(swinging, timings, strict=True))
+    return dict(zip(swinging, swing.servo_progresses(nums, angles, budgets, p.swing_fraction), strict=True))
 
 
 def _speed_violations(
