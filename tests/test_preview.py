@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+import textwrap
+
 import numpy as np
 import pytest
 
@@ -132,3 +137,28 @@ def test_block_recursion_is_the_sample_by_sample_preview_law(num_samples):
     np.testing.assert_allclose(cart.zmp, zmp, rtol=0, atol=1e-12)
     np.testing.assert_allclose(state.x, x, rtol=0, atol=1e-10)
     np.testing.assert_allclose(state.error_sum, e, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("set_by_user", [None, "2"])
+def test_openblas_runs_single_threaded_unless_the_user_says_otherwise(set_by_user) -> None:
+    """Importing tuner before numpy pins OpenBLAS to one thread (its threads only spin against the
+    simulation's processes; tuner/__init__.py), and a user's OPENBLAS_NUM_THREADS is kept: checked
+    in the library numpy loaded, not only in the environment."""
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if set_by_user is not None:
+        env["OPENBLAS_NUM_THREADS"] = set_by_user
+    probe = textwrap.dedent(
+        """
+        import tuner, numpy, ctypes, glob, os
+        libs = glob.glob(os.path.join(os.path.dirname(numpy.__file__), os.pardir, "numpy.libs", "*openblas*"))
+        lib = ctypes.CDLL(libs[0]) if libs else None
+        names = ("scipy_openblas_get_num_threads64_", "openblas_get_num_threads64_")
+        found = [n for n in names if lib is not None and hasattr(lib, n)]
+        print(os.environ["OPENBLAS_NUM_THREADS"], getattr(lib, found[0])() if found else "n/a")
+        """
+    )
+    out = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    environ, threads = out.stdout.split()
+    assert environ == (set_by_user or "1")
+    if threads != "n/a":  # a numpy built against another BLAS has no OpenBLAS to ask
+        assert int(threads) == min(int(environ), os.cpu_count() or 1)  # OpenBLAS caps it at the cores
