@@ -142,10 +142,15 @@ def _ankle_joints(hip_in_foot: np.ndarray, knee: np.ndarray) -> tuple[np.ndarray
     return -lean - 0.5 * knee, np.arctan2(hip_in_foot[:, 1], hip_in_foot[:, 2])
 
 
-def _hip_joints_zxy(m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Hip yaw, hip roll and the summed pitch β of M = Rz(yaw)·Rx(roll)·Ry(β), (n, 3, 3)."""
-    roll = np.arcsin(np.clip(m[:, 2, 1], -1.0, 1.0))
-    return np.arctan2(-m[:, 0, 1], m[:, 1, 1]), roll, np.arctan2(-m[:, 2, 0], m[:, 2, 2])
+def _hip_joints_zxy(
+    m01: np.ndarray, m11: np.ndarray, m21: np.ndarray, m20: np.ndarray, m22: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hip yaw, hip roll and the summed pitch β of M = Rz(yaw)·Rx(roll)·Ry(β), from the entries of M
+    they depend on, (n,) each. The callers write those entries out rather than forming the (n, 3, 3)
+    products: on the thousands of points the servo timing solves per plan, the products cost more
+    than the rest of the IK (the same arithmetic: the terms they drop are exact zeros)."""
+    roll = np.arcsin(np.clip(m21, -1.0, 1.0))
+    return np.arctan2(-m01, m11), roll, np.arctan2(-m20, m22)
 
 
 def stance_leg(
@@ -168,7 +173,8 @@ def stance_leg(
     if hip_yaw == "level":
         # Torso = Ry(θbp); hip joints from Rz·Rx·Ry(β) = Ry(−θbp)·Rx(−θroll) (foot flat, yaw 0).
         torso = rot_y(body_pitch)
-        yaw, hip_roll, beta = _hip_joints_zxy(rot_y(-body_pitch) @ rot_x(-ankle_roll))
+        cb, sb, ca, sa = np.cos(-body_pitch), np.sin(-body_pitch), np.cos(-ankle_roll), np.sin(-ankle_roll)
+        yaw, hip_roll, beta = _hip_joints_zxy(sb * sa, ca, cb * sa, -sb, cb * ca)  # M = Ry(−θbp)·Rx(−roll)
     else:
         # Torso = Rx(−ankle roll)·Ry(−β)·Rx(−hip roll): choose β, hip roll for roll 0, pitch θbp.
         b = np.arcsin(np.clip(np.sin(body_pitch) / np.cos(ankle_roll), -1.0, 1.0))
@@ -196,7 +202,15 @@ def swing_leg(
     if hip_yaw == "level":
         reach = np.where(dist > 2.0 * A, 2.0 * A / np.maximum(dist, 1e-12), 1.0)[:, None]
         ankle_pitch, ankle_roll = _ankle_joints(-ankle_from_hip * reach, knee)
-        yaw, hip_roll, beta = _hip_joints_zxy(np.transpose(torso, (0, 2, 1)) @ rot_x(-ankle_roll))
+        c, s = np.cos(-ankle_roll), np.sin(-ankle_roll)  # M = Tᵀ·Rx(−ankle roll)
+        ty, tz = torso[:, 1], torso[:, 2]  # rows of T
+        yaw, hip_roll, beta = _hip_joints_zxy(
+            ty[:, 0] * c + tz[:, 0] * s,
+            ty[:, 1] * c + tz[:, 1] * s,
+            ty[:, 2] * c + tz[:, 2] * s,
+            torso[:, 0, 2],
+            tz[:, 2] * c - ty[:, 2] * s,
+        )
         hip_pitch = beta - knee - ankle_pitch
     else:
         d = np.einsum("nji,nj->ni", torso, ankle_from_hip)  # in the torso frame
