@@ -931,6 +931,63 @@ def test_the_strip_keeps_plan_shown_while_the_cancelled_perturbation_set_stops(s
         app.close()
 
 
+def test_a_superseded_perturbation_sets_late_progress_never_reaches_the_strip(server, tmp_path):
+    """A new value supersedes a trial whose perturbation set has a verdict in flight; the runner hands
+    it on after the new trial's "planning…" is shown (as ChildProcessRunner does with a reply already
+    in its pipe): its progress "perturbation set 2/8" must not overwrite "planning…". Deterministic:
+    the runner and the new plan wait on events, nothing on the clock."""
+    counting = Counting()
+    in_flight, hand_on, plan_gate = threading.Event(), threading.Event(), threading.Event()
+    held = {"runner": False, "plan": False}
+
+    class LateRunner:
+        def verdicts(self, g, variants, _planned_torque_peak, cancelled):
+            for k, _variant in enumerate(variants):
+                if k == 1 and held["runner"]:  # the first verdict's progress is on the strip
+                    in_flight.set()
+                    assert hand_on.wait(10)
+                elif cancelled():
+                    return
+                yield fake_simulate(g).verdict
+
+        def start(self) -> None:
+            pass
+
+        def close(self) -> None:
+            pass
+
+    pipeline = counting.pipeline()
+    evaluator = pipeline.evaluator
+    plan = evaluator.plan
+
+    def gated_plan(p):
+        if held["plan"]:
+            assert plan_gate.wait(10)
+        return plan(p)
+
+    pipeline.evaluator = dataclasses.replace(evaluator, plan=gated_plan, runner=LateRunner())
+    app = ui_app.TunerApp(server, tmp_path / "gaits", None, pipeline=pipeline)
+    try:
+        assert app.wait_idle(20)
+        held["runner"] = True
+        app.submit(ui_app.Request(dataclasses.replace(DEFAULT, stride_length=0.07)))
+        assert in_flight.wait(10), "the perturbation set did not start"
+        assert "perturbation set 1/8" in app.strip.content
+        held["plan"] = True
+        app.submit(ui_app.Request(dataclasses.replace(DEFAULT, stride_length=0.06)))
+        assert "planning…" in app.strip.content and app.status.content == "Planning…"
+        hand_on.set()  # the superseded set's second verdict, and its progress, arrive now
+        assert app.robust_worker.wait_idle(10)
+        assert "planning…" in app.strip.content, app.strip.content
+        assert "perturbation set" not in app.strip.content and app.status.content == "Planning…"
+        plan_gate.set()
+        assert wait_for(lambda: app.current.params.stride_length == 0.06, 10) and app.wait_idle(10)
+    finally:
+        hand_on.set()
+        plan_gate.set()
+        app.close()
+
+
 def test_planned_support_polygon_and_bounds_agree():
     gait = fake_plan(GaitParams())
     bounds = playback.planned_support_bounds(gait)

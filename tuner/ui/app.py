@@ -19,7 +19,8 @@ Threads and who owns what (viser runs GUI callbacks on its thread pool):
   deployment from another; the stream itself runs in the Deployment's thread.
 
 * The status strip (:mod:`tuner.ui.strip`) is written by whoever changes what it says (the workers,
-  the deploy monitor); the camera follower (:mod:`tuner.ui.camera`) eases every tab's view in its own
+  the deploy monitor), what is being computed only through :meth:`TunerApp._show_work`, which drops
+  news from superseded work; the camera follower (:mod:`tuner.ui.camera`) eases every tab's view in its own
   thread towards the point the presenter last drew in that tab.
 
 The trial, the verdict, the parameters and the Trials / Deploy folders are server-global (``server.gui``,
@@ -145,6 +146,8 @@ class TunerApp:
         self.reference: Trial | None = None
         """The trial pinned as the plots' reference (Trials → Pin), or None."""
         self._lock = threading.Lock()
+        self._work_lock = threading.Lock()
+        """Serialises the writes of what is being computed (:meth:`_show_work`)."""
         self._help = panels.load_help()
         self._configure_theme()
         self._build_status()
@@ -453,8 +456,12 @@ class TunerApp:
             return None
 
         def progress(k: int, n: int) -> None:
-            self.status.content = f"Running the perturbation set… {k}/{n}"
-            self.strip.set_work(f"perturbation set {k}/{n}", k / n if n else None)
+            self._show_work(
+                f"Running the perturbation set… {k}/{n}",
+                f"perturbation set {k}/{n}",
+                k / n if n else None,
+                current=lambda: not token.stale(),
+            )
 
         try:
             report = self.pipeline.evaluator.robustness(
@@ -495,17 +502,34 @@ class TunerApp:
         if nominal:
             if was_nominal:  # the cancelled perturbation set stopping: "plan shown · simulating…" stays
                 return
-            self.status.content = "Planning…"
-            self.strip.set_work("planning…")
+            self._show_work("Planning…", "planning…")
         elif robust:
-            self.status.content = "Running the perturbation set…"
-            self.strip.set_work("perturbation set…")
+            self._show_work("Running the perturbation set…", "perturbation set…")
         else:
-            self.status.content = "Up to date."
-            self.strip.set_work(None)
+            self._show_work("Up to date.", None)
         # out now, not at the end of viser's 1/60 s batching window: the strip's "planning…" is the
         # page's first sign that the change arrived (benchmarks/bench_ui.py)
         self.server.flush()
+
+    def _show_work(
+        self,
+        status: str,
+        strip: str | None,
+        fraction: float | None = None,
+        *,
+        current: Callable[[], bool] | None = None,
+    ) -> bool:
+        """What is being computed, in the Verdict folder (``status``) and the strip (``strip``, None: up
+        to date; ``fraction`` done): the one place that writes either. News from work that may have
+        been superseded meanwhile comes with ``current``, asked under the lock every writer takes, so
+        it is dropped once stale — a cancelled perturbation set's last progress arriving after the new
+        trial's "planning…" (the cancel comes before that write). False if dropped."""
+        with self._work_lock:
+            if current is not None and not current():
+                return False
+            self.status.content = status
+            self.strip.set_work(strip, fraction)
+            return True
 
     def _robot_changed(self, robot: RobotLine | None) -> None:
         self.strip.set_robot(robot)
@@ -669,9 +693,13 @@ class TunerApp:
             self.scene.set_walk(trial.gait.footprints, trial.gait.com)
         for tab in self.presenter.tabs:
             tab.show(replays, None if same_charts else trial.gait, trial.result, self._reference_curves())
-        if trial.index == 0 and not same_gait and self.worker.busy:  # after the plan's data: seen first
-            self.status.content = "Plan shown; simulating…"
-            self.strip.set_work("plan shown · simulating…")
+        if (  # after the plan's data: seen first; not once the simulation has ended meanwhile
+            trial.index == 0
+            and not same_gait
+            and self._show_work(
+                "Plan shown; simulating…", "plan shown · simulating…", current=lambda: self.worker.busy
+            )
+        ):
             for tab in self.presenter.tabs:  # the first visible change goes out now: each tab's plan
                 tab.client.flush()  # scene and charts, then the strip (viser batches for 1/60 s)
             self.server.flush()
