@@ -275,31 +275,62 @@ def test_garbage_and_out_of_range_numbers_evaluate_nothing_and_box_equals_slider
     assert f"{tuner.controls.handles['stride_length'].value:g}" == shown
 
 
-def test_negative_ticks_keep_their_minus_sign(page, tab, tuner):
-    """ZMP x data down to -1,500 mm (a long backward walk) puts the chart's ticks at -1,000 and below:
-    the value axis is wide enough that no label is clipped at the chart's left edge (the minus sign
-    used to vanish)."""
-    from PIL import Image
+CHART_TEXTS = """() => {
+  // record every text uPlot draws on a chart's canvas with its ink box in canvas pixels (from the
+  // text's own metrics as drawn: font, alignment, baseline, transform), by chart title
+  const proto = CanvasRenderingContext2D.prototype, fill = proto.fillText;
+  const texts = (window.__chartTexts = { byTitle: {}, restore: () => { proto.fillText = fill; } });
+  proto.fillText = function (text, x, y, ...rest) {
+    const chart = this.canvas.closest && this.canvas.closest(".uplot");
+    if (chart) {
+      const m = this.measureText(text), t = this.getTransform();
+      const [u0, v0] = [x - m.actualBoundingBoxLeft, y - m.actualBoundingBoxAscent];
+      const [u1, v1] = [x + m.actualBoundingBoxRight, y + m.actualBoundingBoxDescent];
+      const xs = [t.a * u0 + t.c * v0 + t.e, t.a * u1 + t.c * v1 + t.e];
+      const ys = [t.b * u0 + t.d * v0 + t.f, t.b * u1 + t.d * v1 + t.f];
+      const title = chart.querySelector(".u-title").textContent;
+      (texts.byTitle[title] = texts.byTitle[title] || []).push({ text: String(text),
+        left: Math.min(...xs), right: Math.max(...xs), top: Math.min(...ys), bottom: Math.max(...ys),
+        width: this.canvas.width, height: this.canvas.height });
+    }
+    return fill.call(this, text, x, y, ...rest);
+  };
+}"""
 
-    from tuner.ui import plots
 
+def test_every_tick_label_lies_inside_its_chart(page, tab, tuner):
+    """Every chart's tick labels, as uPlot draws them, lie wholly inside its canvas: with data up to
+    1,800 (ZMP x of a long walk, in mm) the value range ends on a tick, 2,000, whose label sits on the
+    plot area's top edge (its top half was cut off: viser's default top padding is 0), and data down
+    to -9,500 (a long backward walk) gives the widest labels, "-10,000" (a 50 px value axis lost their
+    minus sign at the left edge)."""
+    charts = (tab.plots.zmp["x"], tab.plots.zmp["y"], tab.plots.com, tab.plots.joint)
+    titles = [chart.title for chart in charts]
     tab.set_playing(False)
     time.sleep(0.3)  # the presenter's last cursor update is out; paused, it sends nothing more
-    chart_x = tab.plots.zmp["x"]
-    t = np.linspace(0.0, 10.0, 50)
-    chart_x.data = tuple([t] + [np.linspace(0.0, -1500.0, 50)] * (len(chart_x.data) - 1))  # type: ignore[misc]
+    page.evaluate(CHART_TEXTS)
     try:
-        chart = page.locator(".uplot", has_text="ZMP x [mm]").locator("canvas").first
-        time.sleep(1.0)
-        shot = chart.screenshot(path=str(_artifact("zmp_x_ticks.png")))
-        image = np.asarray(Image.open(io.BytesIO(shot)).convert("L"))
-        scale = image.shape[1] / (chart.bounding_box() or {"width": image.shape[1]})["width"]
-        plot_top = image[: int(image.shape[0] * 0.75)]  # above the time axis' labels
-        edge = plot_top[:, : max(1, int(8 * scale))]
-        assert edge.min() > 160, "a tick label reaches the chart's left edge (clipped)"
-        labels = plot_top[:, int(10 * scale) : int((plots.VALUE_AXIS_SIZE - 16) * scale)]
-        assert labels.min() < 120, "the value axis shows no tick labels at all"
+        for low, high, label in ((0.0, 1800.0, "2,000"), (-9500.0, 0.0, "-10,000")):
+            page.evaluate("() => { window.__chartTexts.byTitle = {}; }")
+            values = np.linspace(low, high, 50)
+            for chart in charts:
+                chart.data = (np.linspace(0.0, 10.0, 50), *[values] * (len(chart.data) - 1))  # type: ignore[misc]
+
+            def drawn(label: str = label) -> list[list[dict]] | None:
+                """Each chart's texts once every chart has drawn the new data (its ``label``)."""
+                texts = page.evaluate("ts => ts.map(t => window.__chartTexts.byTitle[t] || [])", titles)
+                return texts if all(any(b["text"] == label for b in chart) for chart in texts) else None
+
+            assert _wait(drawn, 10), f"not every chart drew the tick label {label}: {drawn()}"
+            for title, boxes in zip(titles, drawn() or [], strict=True):
+                outside = [
+                    b
+                    for b in boxes
+                    if b["left"] < 0 or b["top"] < 0 or b["right"] > b["width"] or b["bottom"] > b["height"]
+                ]
+                assert not outside, f"{title}: tick labels cut off at the chart's edge: {outside}"
     finally:
+        page.evaluate("() => window.__chartTexts.restore()")
         tab.plots.set_trial(tuner.current.gait, tuner.current.result)
         tab.set_playing(True)
 

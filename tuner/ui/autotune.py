@@ -37,6 +37,7 @@ from tuner.optimize import (
     trial_params,
     worker_main,
 )
+from tuner.ui.plots import CHART_PADDING
 
 NICE = 10
 """Priority drop of the study process: the manual trials (and the page) come first."""
@@ -101,6 +102,7 @@ class AutoTunePanel:
                 ),
                 title="Feasible trials: objective vs trial",
                 aspect=1.6,
+                padding=CHART_PADDING,
             )
         self.start_button.on_click(lambda _e: self.start())
         self.stop_button.on_click(lambda _e: self.stop())

@@ -50,6 +50,13 @@ VALUE_AXIS_SIZE = 64.0
 """Width of a value axis (tick labels + gap + ticks); CSS px. uPlot's default (50) clips the left of
 labels like "-1,000" (the minus sign vanished on the ZMP x chart of a long backward walk); 64 holds
 "-10,000" in uPlot's 12 px axis font."""
+CHART_PADDING = (10, 24, 0, 0)
+"""Room around every chart's plot area (top, right, bottom, left); CSS px. uPlot centres a value
+axis' tick label on its tick, so whenever the value range ends on a tick (ZMP x data up to 1,800 mm
+range to 2,000) the top label lies half above the plot area: viser's default top padding of 0 cut
+"2,000" in half at the chart's top edge. 10 px holds the upper half (about 6 px in the 12 px axis
+font); right is viser's 24 (the time axis' last label); the time axis (bottom) and the value axes
+(left, right) hold their own labels."""
 
 
 def _value_axis(scale: str = "y", side: Literal[1, 3] = 3) -> uplot.Axis:
@@ -137,6 +144,7 @@ class Plots:
             scales={"x": _X_SCALE, "y": {"auto": True}, _PHASE: _HIDDEN_SCALE},
             axes=(uplot.Axis(), _value_axis()),
             height=190,
+            padding=CHART_PADDING,
             legend=legend,
         )
         empty1 = np.zeros(2)
@@ -178,6 +186,7 @@ class Plots:
             scales={"x": _X_SCALE, "y": {"auto": True}, "z": {"auto": True}, _PHASE: _HIDDEN_SCALE},
             axes=(uplot.Axis(), _value_axis(), _value_axis("z", side=1)),
             height=190,
+            padding=CHART_PADDING,
             legend=legend,
         )
         self.joint_dropdown = server.gui.add_dropdown(
