@@ -972,7 +972,10 @@ def test_a_superseded_perturbation_sets_late_progress_never_reaches_the_strip(se
         held["runner"] = True
         app.submit(ui_app.Request(dataclasses.replace(DEFAULT, stride_length=0.07)))
         assert in_flight.wait(10), "the perturbation set did not start"
-        assert "perturbation set 1/8" in app.strip.content
+        # the nominal job's idle report is in (it releases the presenter's hold): the next value is
+        # a change from idle to busy, which writes "planning…"
+        assert wait_for(lambda: not app.presenter.hold, 10)
+        assert "perturbation set" in app.strip.content
         held["plan"] = True
         app.submit(ui_app.Request(dataclasses.replace(DEFAULT, stride_length=0.06)))
         assert "planning…" in app.strip.content and app.status.content == "Planning…"

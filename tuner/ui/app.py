@@ -146,8 +146,9 @@ class TunerApp:
         self.reference: Trial | None = None
         """The trial pinned as the plots' reference (Trials → Pin), or None."""
         self._lock = threading.Lock()
-        self._work_lock = threading.Lock()
-        """Serialises the writes of what is being computed (:meth:`_show_work`)."""
+        self._work_lock = threading.RLock()
+        """Serialises the writes of what is being computed (:meth:`_show_work`, and the workers' busy
+        reports, which read the state they write)."""
         self._help = panels.load_help()
         self._configure_theme()
         self._build_status()
@@ -173,6 +174,9 @@ class TunerApp:
         self._replays: dict[str, Replay] = {}
         self._shown: Trial | None = None
         """The trial the presenter installed last (a plan-only trial while simulating)."""
+        self._simulating: tuple[Gait, CancelToken] | None = None
+        """The plan the nominal worker simulates last, and its job's token: the presenter says "plan
+        shown" only for that plan, while that job is current."""
         self.tabs: dict[int, Tab] = {}
         """Every open browser tab's playback, by viser client id."""
         self.worker: LatestWorker[Request, Trial] = LatestWorker(
@@ -386,6 +390,7 @@ class TunerApp:
         def show_plan(gait: Gait) -> None:
             """Between planning and simulating: the plan's charts and footprints go out at once, its
             kinematic playback (tens of ms to compute) right after, both before the simulation."""
+            self._simulating = (gait, token)
             self.presenter.publish(Trial(0, gait.params, gait=gait, source=request.source))
             try:
                 poses = self.pipeline.kinematic_playback(gait)
@@ -495,18 +500,19 @@ class TunerApp:
         self._message(f"**Robustness run of trial #{trial.index} failed:** {type(exc).__name__}: {exc}")
 
     def _busy_changed(self, _busy: bool) -> None:
-        nominal, robust = self.worker.busy, self.robust_worker.busy
-        was_nominal, self.presenter.hold = self.presenter.hold, nominal
-        self.progress.visible = nominal or robust
-        self.progress.color = "blue" if nominal else "gray"
-        if nominal:
-            if was_nominal:  # the cancelled perturbation set stopping: "plan shown · simulating…" stays
-                return
-            self._show_work("Planning…", "planning…")
-        elif robust:
-            self._show_work("Running the perturbation set…", "perturbation set…")
-        else:
-            self._show_work("Up to date.", None)
+        with self._work_lock:  # both workers report: the state read and its lines written as one
+            nominal, robust = self.worker.busy, self.robust_worker.busy
+            was_nominal, self.presenter.hold = self.presenter.hold, nominal
+            self.progress.visible = nominal or robust
+            self.progress.color = "blue" if nominal else "gray"
+            if nominal:
+                if was_nominal:  # the cancelled perturbation set stopping: "plan shown · simulating…" stays
+                    return
+                self._show_work("Planning…", "planning…")
+            elif robust:
+                self._show_work("Running the perturbation set…", "perturbation set…")
+            else:
+                self._show_work("Up to date.", None)
         # out now, not at the end of viser's 1/60 s batching window: the strip's "planning…" is the
         # page's first sign that the change arrived (benchmarks/bench_ui.py)
         self.server.flush()
@@ -693,16 +699,27 @@ class TunerApp:
             self.scene.set_walk(trial.gait.footprints, trial.gait.com)
         for tab in self.presenter.tabs:
             tab.show(replays, None if same_charts else trial.gait, trial.result, self._reference_curves())
-        if (  # after the plan's data: seen first; not once the simulation has ended meanwhile
+        if (  # after the plan's data: seen first
             trial.index == 0
             and not same_gait
             and self._show_work(
-                "Plan shown; simulating…", "plan shown · simulating…", current=lambda: self.worker.busy
+                "Plan shown; simulating…", "plan shown · simulating…", current=lambda: self._simulates(trial)
             )
         ):
             for tab in self.presenter.tabs:  # the first visible change goes out now: each tab's plan
                 tab.client.flush()  # scene and charts, then the strip (viser batches for 1/60 s)
             self.server.flush()
+
+    def _simulates(self, trial: Trial) -> bool:
+        """The nominal worker is simulating ``trial``'s plan: not a superseded job's (its plan-only
+        trial drawn late, after the next value's "planning…"), nor one whose simulation ended."""
+        simulating = self._simulating
+        return (
+            simulating is not None
+            and simulating[0] is trial.gait
+            and not simulating[1].stale()
+            and self.worker.busy
+        )
 
     def _install(self, tab: Tab) -> None:
         """Presenter thread: show the installed trial in ``tab`` (a new tab, or its source changed)."""
