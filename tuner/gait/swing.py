@@ -171,11 +171,17 @@ def servo_progresses(
     (issue 11). Each step's result is the one step's of :func:`servo_progress`, bit for bit: the
     per-point arithmetic runs on the steps' points laid end to end, and each sum, cumulative sum and
     interpolation runs over one step's points as before."""
-    out = [np.linspace(0.0, 1.0, num + 1) for num in nums]
     active = [i for i, num in enumerate(nums) if num >= 2]  # steps still being re-timed
+    out = [np.linspace(0.0, 1.0, num + 1) if num < 2 else np.empty(0) for num in nums]  # filled below
+    if not active:
+        return out
     grids = {i: np.linspace(0.0, 1.0, 2 * nums[i] + 1) for i in active}
     samples = {i: np.arange(nums[i] + 1) for i in active}
-    goals = {i: trapezoid(samples[i] / nums[i], ramp) for i in active}
+    counts = [nums[i] + 1 for i in active]  # the trapezoid of every step in one call, split per step
+    every = trapezoid(
+        np.concatenate(list(samples.values())) / np.repeat([nums[i] for i in active], counts), ramp
+    )
+    goals = dict(zip(active, np.split(every, np.cumsum(counts)[:-1]), strict=True))
     u = dict(goals)  # first timing: the trapezoid in u itself
     for _ in range(_ITERATIONS):
         if not active:
