@@ -26,6 +26,30 @@ if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
 PATIENT = 0.25
 """USB allowance for tests that expect replies: a loaded CI machine may deschedule the emulator; s."""
 
+CHART_TEXTS = """() => {
+  // record every text uPlot draws on a chart's canvas with its ink box in canvas pixels (from the
+  // text's own metrics as drawn: font, alignment, baseline, transform), by chart title
+  const proto = CanvasRenderingContext2D.prototype, fill = proto.fillText;
+  const texts = (window.__chartTexts = { byTitle: {}, restore: () => { proto.fillText = fill; } });
+  proto.fillText = function (text, x, y, ...rest) {
+    const chart = this.canvas.closest && this.canvas.closest(".uplot");
+    if (chart) {
+      const m = this.measureText(text), t = this.getTransform();
+      const [u0, v0] = [x - m.actualBoundingBoxLeft, y - m.actualBoundingBoxAscent];
+      const [u1, v1] = [x + m.actualBoundingBoxRight, y + m.actualBoundingBoxDescent];
+      const xs = [t.a * u0 + t.c * v0 + t.e, t.a * u1 + t.c * v1 + t.e];
+      const ys = [t.b * u0 + t.d * v0 + t.f, t.b * u1 + t.d * v1 + t.f];
+      const title = chart.querySelector(".u-title").textContent;
+      (texts.byTitle[title] = texts.byTitle[title] || []).push({ text: String(text),
+        left: Math.min(...xs), right: Math.max(...xs), top: Math.min(...ys), bottom: Math.max(...ys),
+        width: this.canvas.width, height: this.canvas.height });
+    }
+    return fill.call(this, text, x, y, ...rest);
+  };
+}"""
+"""Page script for the browser tests: records every text uPlot draws on a chart's canvas (its tick
+labels) with its ink box, by chart title, in ``window.__chartTexts.byTitle``."""
+
 
 @pytest.fixture
 def emulator() -> Iterator[Emulator]:

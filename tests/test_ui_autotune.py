@@ -12,11 +12,15 @@ import time
 
 import pytest
 import viser
+from conftest import CHART_TEXTS
 
 from tuner.gait import GaitParams
 from tuner.ui import app as ui_app
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
+
+HISTORY = "Feasible trials: objective vs trial"
+"""The title of the Auto-tune folder's history chart."""
 
 
 @pytest.fixture
@@ -45,6 +49,7 @@ def test_a_background_study_shows_best_so_far_and_loads_it_into_the_sliders(chro
         page = browser.new_page(viewport={"width": 1600, "height": 1400})
         page.goto(f"http://127.0.0.1:{tuner.server.get_port()}/")
         page.wait_for_selector("[role=slider]", timeout=30000)
+        page.evaluate(CHART_TEXTS)  # the history chart's tick labels, as it draws them
         page.get_by_text("Auto-tune", exact=True).click()
         page.get_by_role("button", name="Start study").click()
         page.get_by_text(re.compile("Study (started|running)")).first.wait_for(timeout=30000)
@@ -56,6 +61,8 @@ def test_a_background_study_shows_best_so_far_and_loads_it_into_the_sliders(chro
         page.get_by_text(re.compile(r"Study finished: 3 trials")).first.wait_for(timeout=300000)
         best = tuner.autotune.best
         assert best is not None and best.num_steps == 3
+        tuner.autotune._poller.join(10)  # its last refresh drew the history
+        _check_history(page)
         page.get_by_role("button", name="Load best into the sliders").click()
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline and tuner.current.params != best:
@@ -64,3 +71,34 @@ def test_a_background_study_shows_best_so_far_and_loads_it_into_the_sliders(chro
         assert tuner.wait_idle(60)
         assert tuner.controls.values()["stride_length"] == pytest.approx(best.stride_length, abs=1e-3)
         browser.close()
+
+
+HISTORY_INK = """t => {
+  // how many of the history chart's canvas pixels are in the objective points' blue
+  const chart = [...document.querySelectorAll(".uplot")]
+    .find(c => c.querySelector(".u-title").textContent === t);
+  const canvas = chart.querySelector("canvas");
+  const px = canvas.getContext("2d").getImageData(0, 0, canvas.width, canvas.height).data;
+  let n = 0;
+  for (let i = 0; i < px.length; i += 4) {
+    if (px[i + 2] > 200 && px[i] < 110 && px[i + 1] > 90 && px[i + 1] < 160) n++;
+  }
+  return n;
+}"""
+
+
+def _check_history(page) -> None:
+    """The history chart shows the study's feasible trials as points over a trial axis labelled with
+    trial numbers: uPlot's default x axis is a time scale (":02"), and for a single feasible trial
+    it drew nothing at all."""
+
+    def x_labels() -> list[str]:
+        boxes = page.evaluate("t => window.__chartTexts.byTitle[t] || []", HISTORY)
+        # the bottom axis: below the plot area, right of the value axis' labels
+        return [b["text"] for b in boxes if b["top"] > 0.75 * b["height"] and b["left"] > 0.2 * b["width"]]
+
+    deadline = time.monotonic() + 15  # the last refresh's data is drawn a moment after it is sent
+    while time.monotonic() < deadline and not (x_labels() and page.evaluate(HISTORY_INK, HISTORY) > 10):
+        time.sleep(0.2)
+    assert x_labels() and all(re.fullmatch(r"-?\d+(\.\d+)?", x) for x in x_labels()), x_labels()
+    assert page.evaluate(HISTORY_INK, HISTORY) > 10, "no point drawn on the history chart"

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import viser
+from conftest import CHART_TEXTS
 
 from tuner.gait import GaitParams
 from tuner.ui import app as ui_app
@@ -273,29 +274,6 @@ def test_garbage_and_out_of_range_numbers_evaluate_nothing_and_box_equals_slider
     assert box.input_value() == shown == thumb.get_attribute("aria-valuenow")
     assert tuner.current.index == index and tuner.worker.stats.submitted == evaluated, "nothing was evaluated"
     assert f"{tuner.controls.handles['stride_length'].value:g}" == shown
-
-
-CHART_TEXTS = """() => {
-  // record every text uPlot draws on a chart's canvas with its ink box in canvas pixels (from the
-  // text's own metrics as drawn: font, alignment, baseline, transform), by chart title
-  const proto = CanvasRenderingContext2D.prototype, fill = proto.fillText;
-  const texts = (window.__chartTexts = { byTitle: {}, restore: () => { proto.fillText = fill; } });
-  proto.fillText = function (text, x, y, ...rest) {
-    const chart = this.canvas.closest && this.canvas.closest(".uplot");
-    if (chart) {
-      const m = this.measureText(text), t = this.getTransform();
-      const [u0, v0] = [x - m.actualBoundingBoxLeft, y - m.actualBoundingBoxAscent];
-      const [u1, v1] = [x + m.actualBoundingBoxRight, y + m.actualBoundingBoxDescent];
-      const xs = [t.a * u0 + t.c * v0 + t.e, t.a * u1 + t.c * v1 + t.e];
-      const ys = [t.b * u0 + t.d * v0 + t.f, t.b * u1 + t.d * v1 + t.f];
-      const title = chart.querySelector(".u-title").textContent;
-      (texts.byTitle[title] = texts.byTitle[title] || []).push({ text: String(text),
-        left: Math.min(...xs), right: Math.max(...xs), top: Math.min(...ys), bottom: Math.max(...ys),
-        width: this.canvas.width, height: this.canvas.height });
-    }
-    return fill.call(this, text, x, y, ...rest);
-  };
-}"""
 
 
 def test_every_tick_label_lies_inside_its_chart(page, tab, tuner):

@@ -39,6 +39,8 @@ from tuner.optimize import (
 )
 from tuner.ui.plots import CHART_PADDING
 
+HISTORY_TRIALS = 10
+"""The history chart's trial axis spans at least this many trials (0 … 9), and grows with the study."""
 NICE = 10
 """Priority drop of the study process: the manual trials (and the page) come first."""
 POLL = 1.0
@@ -95,13 +97,14 @@ class AutoTunePanel:
                     uplot.Series(
                         label="objective",
                         stroke="rgba(52,120,246,0.9)",
-                        points=uplot.Series_Points(show=True, size=6),
+                        points=uplot.Series_Points(show=True, size=7, fill="rgba(52,120,246,0.9)"),
                         width=0,
                     ),
                     uplot.Series(label="best so far", stroke="rgba(0,150,60,0.9)", width=2),
                 ),
                 title="Feasible trials: objective vs trial",
                 aspect=1.6,
+                scales=_history_scales(0),
                 padding=CHART_PADDING,
             )
         self.start_button.on_click(lambda _e: self.start())
@@ -216,9 +219,20 @@ class AutoTunePanel:
                 if OBJECTIVES[spec.objective] == "maximize"
                 else np.minimum.accumulate(y)
             )
+            self.history.scales = _history_scales(int(x.max()))
             self.history.data = (x, y, best_so_far)
         return shown
 
     def close(self) -> None:
         self.stop()
         shutil.rmtree(self._dir, ignore_errors=True)
+
+
+def _history_scales(last_trial: int) -> dict[str, Any]:
+    """The history chart's scales: trial numbers on x, from trial 0 to past ``last_trial``. Not uPlot's
+    auto range: its x axis is a time scale by default (trial 2 read ":02"), and the range of one
+    feasible trial is a single value, on which nothing was drawn, not even the point."""
+    return {
+        "x": {"time": False, "auto": False, "range": (-0.5, max(HISTORY_TRIALS, last_trial + 1) - 0.5)},
+        "y": {"auto": True},
+    }

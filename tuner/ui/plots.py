@@ -44,6 +44,8 @@ DEFAULT_JOINT = "r_hip_roll"
 _PHASE = "phase"
 _HIDDEN_SCALE: uplot.Scale = {"auto": False, "range": (0.0, 1.0)}
 _X_SCALE: uplot.Scale = {"time": False, "auto": True}
+"""Every chart's x scale: a number axis (uPlot's x defaults to a time scale, which labels 1.5 as
+":01.500" and 2 as "1/1/70")."""
 REFERENCE_COLOUR, REFERENCE_DASH = "#e08a00", (3.0, 3.0)
 """The pinned reference trial's curves: dashed orange on every chart."""
 VALUE_AXIS_SIZE = 64.0
