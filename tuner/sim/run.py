@@ -14,7 +14,7 @@ Measured once per control tick, not per physics step: the servos only see a new 
 The per-tick Python work is copies into preallocated arrays (the contacts too, read out after the
 run by :class:`~tuner.sim.contact.ContactLog`) and, in closed loop, the controller and the simulated
 IMU on Python floats; everything derived (CoP, support polygons, ZMP, the verdict) is computed
-afterwards over all ticks at once. That Python is still about 40 % of a closed-loop run, the physics
+afterwards over all ticks at once. That Python is still about 45 % of a closed-loop run, the physics
 the rest (``benchmarks/bench_sim.py``). Quantities derived from the state (body poses, CoM,
 contacts, torques) are those MuJoCo computed at the last physics step of the tick, i.e. one physics step
 (8/3 ms) before the tick's time stamp; ``q``/``qd`` are at the time stamp.
