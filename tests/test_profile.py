@@ -139,6 +139,18 @@ def _edited(old: str, new: str) -> str:
             "servo.13.stiffness=-1.0",
         ),
         (_edited("resistance = 8.57\n", "resistance = -8.57\n"), "motor.resistance=-8.57"),
+        (  # the stiffness divides by it: was a ZeroDivisionError traceback
+            _edited("resistance_range = [7.0, 11.6]", "resistance_range = [0.0, 11.6]"),
+            "motor.resistance=8.57 is not allowed: must be > 0",
+        ),
+        (  # no stiffness to feed forward: was refused by the controller, naming neither file nor figure
+            _edited("voltage = 12.0\nvoltage_range = [11.1, ", "voltage = 0.0\nvoltage_range = [0.0, "),
+            "motor.voltage=0.0 is not allowed: must be > 0",
+        ),
+        (  # was "friction=1.0 … must lie within its range [1.0, 0.5]"
+            _edited("friction_range = [0.5, 1.0]\n", "friction_range = [1.0, 0.5]\n"),
+            r"floor.friction_range=\[1.0, 0.5\] is not allowed: expected \[low, high\] with low <= high",
+        ),
         (_edited("# r_hip_pitch\np_gain = 32", "\np_gain = 255"), "servo.11.p_gain=255"),
         (_edited("# r_shoulder_roll\np_gain = 8", "\np_gain = -1"), "servo.3.p_gain=-1"),
         (_edited("# r_shoulder_roll\np_gain = 8", "\np_gain = 8.5"), "servo.3.p_gain=8.5"),

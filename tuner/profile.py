@@ -173,6 +173,9 @@ class Servo:
 _SECTIONS: dict[str, type] = {"motor": Motor, "gear": Gear, "torso": Torso, "floor": Floor, "bus": Bus}
 _SIGNED = {"com_x", "com_y", "com_z"}
 """Figures that may be negative (positions); every other figure must be >= 0."""
+_POSITIVE = {f.name for f in fields(Motor)}
+"""Figures that must be > 0, range included: stiffness and torque limit are their product or quotient
+(a zero resistance would divide by zero, a zero voltage leave no stiffness to feed forward)."""
 _GAINS = ("p_gain", "i_gain", "d_gain")
 _SERVO_FIGURES = ("stiffness", "damping", "coulomb_friction", "armature")
 
@@ -461,6 +464,10 @@ def _figure(table: dict[str, Any], key: str, prefix: str, origin: str, *, requir
     if not (isinstance(rng, list) and len(rng) == 2 and all(_number(v) for v in rng)):
         raise _bad(origin, f"{where}_range", rng, "expected [low, high], two numbers")
     low, high = float(rng[0]), float(rng[1])
+    if low > high:
+        raise _bad(origin, f"{where}_range", rng, "expected [low, high] with low <= high")
+    if key in _POSITIVE and low <= 0:
+        raise _bad(origin, where, value, f"must be > 0, and so must its range {rng}")
     if key not in _SIGNED and min(value, low) < 0:
         raise _bad(origin, where, value, f"must be >= 0, and so must its range {rng}")
     if not low <= value <= high:
