@@ -55,7 +55,10 @@ def test_params_file_and_flags_combine_flags_winning(tmp_path, capsys):
         (["plan", "--stride", "0.5"], "stride_length=0.5 is not allowed"),
         (["plan", "--params", "missing.toml"], "cannot read parameters"),
         (["simulate", "not-a-gait.npz"], "not-a-gait.npz"),
-        (["simulate", "walk.npz", "--stride", "0.05"], "would be ignored"),
+        (
+            ["simulate", "walk.npz", "--stride", "0.05", "--num-steps", "4"],
+            "flags --stride-length, --num-steps would be ignored",
+        ),
         (["plan", "-o", "no-such-folder/walk.npz"], "No such file or directory"),
         (["serve", "--host", "no-such-host.invalid"], "cannot serve on --host"),
     ],

@@ -160,11 +160,12 @@ def _gait_from_args(args: argparse.Namespace):
     from tuner.gait import Gait, plan
 
     if getattr(args, "gait", None) is not None:
-        flags = [f"--{k[2:]}" for k, v in vars(args).items() if k.startswith("p_") and v is not None]
+        given = [k[2:] for k, v in vars(args).items() if k.startswith("p_") and v is not None]
+        flags = [f"--{name.replace('_', '-')}" for name in given]
         flags += ["--params"] * (args.params is not None) + ["--thesis"] * args.thesis
         if flags:
             raise TunerError(
-                f"{args.gait} is simulated as saved; parameter flags {flags} would be "
+                f"{args.gait} is simulated as saved; parameter flags {', '.join(flags)} would be "
                 "ignored: give either a gait file or parameters"
             )
         with _spooled_stdin(args.gait, ".npz") as path:
