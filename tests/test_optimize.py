@@ -82,6 +82,32 @@ def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, capsys, text, me
     assert not (tmp_path / "s.db").exists()
 
 
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--trials", "0"], "trials=0 is not allowed: an int >= 1"),  # ran nothing, exit code 1
+        (["--trials", "-1"], "trials=-1 is not allowed"),
+        (["--timeout", "-5"], "timeout=-5.0 is not allowed: a finite number of seconds > 0"),
+        (["--timeout", "nan"], "timeout=nan is not allowed"),  # never timed out: a hang
+        (["--trials", "1", "--runs", "2"], "runs=2 is not allowed: an integer within 3..64"),  # a traceback
+    ],
+)
+def test_a_bad_budget_is_one_line_and_exit_code_2_before_the_study_exists(tmp_path, capsys, flags, message):
+    assert main(["optimize", "--storage", str(tmp_path / "s.db"), "--no-record", *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
+    assert not (tmp_path / "s.db").exists()
+
+
+def test_workers_beyond_the_trials_are_not_started(tmp_path):
+    """``--workers 1000 --trials 1`` started 1000 processes, 999 of them with nothing to do."""
+    record = tmp_path / "t.rrd"
+    spec = StudySpec(storage=str(tmp_path / "s.db"), study_name="w", start=GaitParams.thesis_best_trial())
+    study = optimize(spec, n_trials=1, timeout=None, workers=3, record=record)  # refused at the plan check
+    assert len(study.trials) == 1
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["t-w1.rrd"]  # each worker opens its own
+
+
 def test_space_narrows_the_metadata_and_round_trips():
     space = SearchSpace.from_mapping(
         {"stride_length": [0.05, 0.1], "hip_yaw": ["level"], "num_steps": [3, 5]}

@@ -432,8 +432,8 @@ class StudySpec:
             raise ParameterError("objective", self.objective, f"one of {', '.join(OBJECTIVES)}")
         if self.sampler not in ("tpe", "cmaes"):
             raise ParameterError("sampler", self.sampler, "tpe or cmaes")
-        if not (isinstance(self.runs, int) and 1 <= self.runs <= 64):
-            raise ParameterError("runs", self.runs, "an integer within 1..64")
+        if not (isinstance(self.runs, int) and 3 <= self.runs <= 64):  # nominal and the two pushes first
+            raise ParameterError("runs", self.runs, "an integer within 3..64")
 
     def evaluator(self) -> Evaluator:
         """The evaluator of this study's candidates: its robot and its perturbation set, serially."""
@@ -652,6 +652,10 @@ def optimize(
         raise ParameterError("workers", workers, "an int >= 1")
     if n_trials is None and timeout is None:
         raise ParameterError("trials", None, "give --trials N, --timeout SECONDS, or both")
+    if n_trials is not None and n_trials < 1:
+        raise ParameterError("trials", n_trials, "an int >= 1")
+    if timeout is not None and not (math.isfinite(timeout) and timeout > 0):  # NaN never times out
+        raise ParameterError("timeout", timeout, "a finite number of seconds > 0")
     study = create_study(spec)
     before = len(study.trials)
     bar = None
@@ -681,6 +685,7 @@ def optimize(
                     name=f"optimize worker {i + 1}",
                 )
                 for i, n in enumerate(split_trials(n_trials, workers))
+                if n != 0  # more workers than trials: the idle ones would only start (and import)
             ]
             for p in procs:
                 p.start()
