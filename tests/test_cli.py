@@ -69,6 +69,13 @@ def test_bad_input_is_one_clear_line_and_exit_code_2(argv, message, capsys):
     assert err.startswith("error: ") and message in err and "Traceback" not in err
 
 
+@pytest.mark.parametrize("command", ["optimize", "serve"])
+def test_record_and_no_record_conflict(command, capsys):
+    """Both were accepted, --no-record silently winning."""
+    assert main([command, "--record", "x.rrd", "--no-record"]) == 2
+    assert "argument --no-record: not allowed with argument --record" in capsys.readouterr().err
+
+
 def test_unknown_toml_key_names_the_known_ones(tmp_path, capsys):
     toml = tmp_path / "p.toml"
     toml.write_text("strde = 0.05\n")

@@ -90,6 +90,12 @@ def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, capsys, text, me
         (["--timeout", "-5"], "timeout=-5.0 is not allowed: a finite number of seconds > 0"),
         (["--timeout", "nan"], "timeout=nan is not allowed"),  # never timed out: a hang
         (["--trials", "1", "--runs", "2"], "runs=2 is not allowed: an integer within 3..64"),  # a traceback
+        (
+            ["--trials", "1", "--seed", "-1"],
+            "seed=-1 is not allowed: an integer within 0..4294967295",
+        ),  # ditto
+        (["--trials", "1", "--study-name", ""], "study_name='' is not allowed"),  # saved to gaits/.npz
+        (["--trials", "1", "-o", "."], ".: Is a directory"),  # was refused after the study had run
     ],
 )
 def test_a_bad_budget_is_one_line_and_exit_code_2_before_the_study_exists(tmp_path, capsys, flags, message):
@@ -97,6 +103,17 @@ def test_a_bad_budget_is_one_line_and_exit_code_2_before_the_study_exists(tmp_pa
     err = capsys.readouterr().err
     assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
     assert not (tmp_path / "s.db").exists()
+
+
+def test_dash_o_writes_the_best_gait_to_stdout_and_the_report_to_stderr(tmp_path, capsysbinary):
+    """``-o -`` wrote a file named '-'."""
+    db = str(tmp_path / "s.db")
+    argv = ["optimize", "--num-steps", "4", "--runs", "3", "--trials", "1", "--no-record", "--storage", db]
+    assert main([*argv, "-o", "-"]) == 0
+    out, err = capsysbinary.readouterr()
+    (tmp_path / "best.npz").write_bytes(out)
+    assert Gait.load(tmp_path / "best.npz").params.num_steps == 4
+    assert b"deployable (deploy's checks pass without --force)" in err and not os.path.exists("-")
 
 
 def test_workers_beyond_the_trials_are_not_started(tmp_path):

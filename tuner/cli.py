@@ -341,7 +341,13 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         if args.free is not None
         else SearchSpace.default()
     )
-    name = args.study_name or f"gait-{args.objective}"
+    report_text = _reporter(args)
+    name = f"gait-{args.objective}" if args.study_name is None else args.study_name
+    output = args.output or Path("gaits") / f"{name}.npz"
+    if output == STDIO and sys.stdout.isatty():  # refused now, not after the study
+        raise TunerError("-o - writes a binary .npz to stdout, which is a terminal here: redirect it")
+    if output.is_dir():
+        raise TunerError(f"{output}: Is a directory")
     spec = StudySpec(
         storage=args.storage,
         study_name=name,
@@ -364,23 +370,24 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     )
     finished = [t for t in study.trials if t.state.is_finished()]
     best = feasible_trials(study)
-    print(f"study {name!r} in {args.storage}: {len(finished)} trials, {len(best)} feasible")
+    report_text(f"study {name!r} in {args.storage}: {len(finished)} trials, {len(best)} feasible")
     if record is not None:
-        print(f"trials recorded to {record}" + (" (one file per worker)" if args.workers > 1 else ""))
+        report_text(f"trials recorded to {record}" + (" (one file per worker)" if args.workers > 1 else ""))
     if not best:
-        print("no trial met every constraint yet; run more trials (the study resumes)")
+        report_text("no trial met every constraint yet; run more trials (the study resumes)")
         return 1
-    output = args.output or Path("gaits") / f"{name}.npz"
-    gait, deployable = save_best(spec, best[0], output)
-    print("best " + describe_trial(best[0]))
-    print(gait.summary())
-    print(
+    saved: list[tuple[Any, str]] = []
+    _write_output(output, lambda path: saved.append(save_best(spec, best[0], path)), binary=True)
+    gait, deployable = saved[0]
+    report_text("best " + describe_trial(best[0]))
+    report_text(gait.summary())
+    report_text(
         "  "
         + ", ".join(
             f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}" for k, v in best[0].params.items()
         )
     )
-    print(f"saved {output} with its verdict: {deployable}")
+    report_text(f"the best gait, saved with its verdict: {deployable}")
     return 0
 
 
@@ -434,8 +441,9 @@ def _add_search_commands(command_parser: Callable[..., argparse.ArgumentParser],
     p.add_argument("--seed", type=int, help="seed of the sampler (worker i uses seed + i)")
     p.add_argument("--sampler", choices=("tpe", "cmaes"), default="tpe")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
-    p.add_argument("--record", type=Path, help="record every evaluated trial to this .rrd file")
-    p.add_argument("--no-record", action="store_true", help="do not record the trials")
+    keep = p.add_mutually_exclusive_group()
+    keep.add_argument("--record", type=Path, help="record every evaluated trial to this .rrd file")
+    keep.add_argument("--no-record", action="store_true", help="do not record the trials")
     p.add_argument("-o", "--output", type=Path, help="save the best gait here (default gaits/<study>.npz)")
     p.add_argument("--robot", type=Path, help="robot profile (.toml) to search on; default: the shipped one")
     p.add_argument(
@@ -757,8 +765,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--port", type=tcp_port, default=8080)
     p.add_argument("--gaits", type=Path, default=Path("gaits"), help="folder of accepted gaits")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
-    p.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
-    p.add_argument("--no-record", action="store_true", help="do not record the session")
+    keep = p.add_mutually_exclusive_group()
+    keep.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
+    keep.add_argument("--no-record", action="store_true", help="do not record the session")
     p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.set_defaults(func=_cmd_serve)
 

@@ -407,6 +407,10 @@ def _perturbation_set(base: ModelVariant, runs: int) -> tuple[ModelVariant, ...]
     return perturbation_set(base=base, runs=runs)
 
 
+MAX_SEED = 2**32 - 1
+"""Largest seed numpy's generator (under Optuna's samplers) takes."""
+
+
 @dataclass(frozen=True)
 class StudySpec:
     """Everything a study worker needs (picklable: workers are separate processes)."""
@@ -434,6 +438,10 @@ class StudySpec:
             raise ParameterError("sampler", self.sampler, "tpe or cmaes")
         if not (isinstance(self.runs, int) and 3 <= self.runs <= 64):  # nominal and the two pushes first
             raise ParameterError("runs", self.runs, "an integer within 3..64")
+        if not self.study_name.strip():
+            raise ParameterError("study_name", self.study_name, "a non-empty name")
+        if self.seed is not None and not 0 <= self.seed <= MAX_SEED:
+            raise ParameterError("seed", self.seed, f"an integer within 0..{MAX_SEED}")
 
     def evaluator(self) -> Evaluator:
         """The evaluator of this study's candidates: its robot and its perturbation set, serially."""
@@ -652,6 +660,10 @@ def optimize(
         raise ParameterError("workers", workers, "an int >= 1")
     if n_trials is None and timeout is None:
         raise ParameterError("trials", None, "give --trials N, --timeout SECONDS, or both")
+    if spec.seed is not None and spec.seed + workers - 1 > MAX_SEED:  # worker i seeds seed + i
+        raise ParameterError(
+            "seed", spec.seed, f"an integer within 0..{MAX_SEED - workers + 1} for {workers} workers"
+        )
     if n_trials is not None and n_trials < 1:
         raise ParameterError("trials", n_trials, "an int >= 1")
     if timeout is not None and not (math.isfinite(timeout) and timeout > 0):  # NaN never times out
