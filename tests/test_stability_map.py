@@ -44,6 +44,7 @@ def test_axes_default_to_the_current_value_plus_minus_30_percent_within_the_fiel
         (("--x", "step_period"), "a field other than x"),
         (("--nx", "1"), "2..25 cells per axis"),
         (("--x-range", "0.1"), "give LOW,HIGH"),
+        (("--workers", "0"), "workers=0 is not allowed: an int >= 1"),  # ran on every core
     ],
 )
 def test_bad_axes_are_one_line_and_exit_code_2(tmp_path, capsys, args, message):
@@ -51,6 +52,26 @@ def test_bad_axes_are_one_line_and_exit_code_2(tmp_path, capsys, args, message):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "m.png").exists()
+
+
+@pytest.mark.parametrize(("name", "message"), [(".", "Is a directory"), ("no/m.png", "No such file")])
+def test_an_unwritable_png_is_refused_before_the_sweep(tmp_path, capsys, monkeypatch, name, message):
+    """It was refused after every cell had been simulated (11 minutes for the default map)."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("tuner.stability_map.sweep", lambda *a, **k: pytest.fail("swept"))
+    assert main(["map", "-o", name]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_dash_o_writes_the_png_to_stdout(tmp_path, capsysbinary, monkeypatch):
+    """It wrote a file named '-'."""
+    monkeypatch.chdir(tmp_path)
+    cells = ((Cell(0.06, 0.9, 9, 9, 0.02, "walked"), Cell(0.09, 0.9, 3, 9, 0.03, "fell left")),)
+    m = StabilityMap("stride_length", "step_period", (0.06, 0.09), (0.9,), cells, GaitParams())
+    monkeypatch.setattr("tuner.stability_map.sweep", lambda *a, **k: m)
+    assert main(["map", "-o", "-"]) == 0
+    out, err = capsysbinary.readouterr()
+    assert out.startswith(b"\x89PNG") and "2 × 1 cells" in err.decode() and not (tmp_path / "-").exists()
 
 
 @pytest.mark.slow

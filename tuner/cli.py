@@ -178,6 +178,20 @@ def _gait_from_args(args: argparse.Namespace):
     return plan(params_from_args(args))
 
 
+_BINARY_TO_TERMINAL = "-o - writes a binary file to stdout, which is a terminal here: redirect it"
+
+
+def _check_output(path: Path, *, makes_folder: bool) -> None:
+    """Refuse, before a long run (a study, a map), a binary output it could not write at the end."""
+    if path == STDIO:
+        if sys.stdout.isatty():
+            raise TunerError(_BINARY_TO_TERMINAL)
+    elif path.is_dir():
+        raise TunerError(f"{path}: Is a directory")
+    elif not makes_folder and not path.parent.is_dir():
+        raise TunerError(f"{path}: No such file or directory")
+
+
 def _write_output(path: Path, save: Callable[[Path], None], *, binary: bool) -> None:
     """``save(path)``; for ``-`` save to a temporary file and copy it to stdout."""
     if path != STDIO:
@@ -185,7 +199,7 @@ def _write_output(path: Path, save: Callable[[Path], None], *, binary: bool) -> 
         log.info("saved %s", path)
         return
     if binary and sys.stdout.isatty():
-        raise TunerError("-o - writes a binary .npz to stdout, which is a terminal here: redirect it")
+        raise TunerError(_BINARY_TO_TERMINAL)
     with tempfile.TemporaryDirectory(prefix="gait-tuner-") as folder:
         copy = Path(folder) / "out"
         save(copy)
@@ -344,10 +358,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
     report_text = _reporter(args)
     name = f"gait-{args.objective}" if args.study_name is None else args.study_name
     output = args.output or Path("gaits") / f"{name}.npz"
-    if output == STDIO and sys.stdout.isatty():  # refused now, not after the study
-        raise TunerError("-o - writes a binary .npz to stdout, which is a terminal here: redirect it")
-    if output.is_dir():
-        raise TunerError(f"{output}: Is a directory")
+    _check_output(output, makes_folder=True)
     spec = StudySpec(
         storage=args.storage,
         study_name=name,
@@ -404,6 +415,8 @@ def _cmd_map(args: argparse.Namespace) -> int:
             raise TunerError(f"axis limits {text!r}: give LOW,HIGH in SI units, e.g. 0.06,0.12") from None
         return lo, hi
 
+    report_text = _reporter(args)
+    _check_output(args.output, makes_folder=False)
     result = sweep(
         params_from_args(args),
         args.x,
@@ -415,12 +428,12 @@ def _cmd_map(args: argparse.Namespace) -> int:
         workers=args.workers,
         variant=ModelVariant(profile=_robot(args)),
     )
-    save_png(result, args.output)
+    _write_output(args.output, lambda path: save_png(result, path), binary=True)
     if args.json:
         json.dump(result.to_dict(), sys.stdout, indent=1)
         print()
     else:
-        print(f"saved {args.output}: {result.x} × {result.y}, {len(result.xs)} × {len(result.ys)} cells")
+        report_text(f"{result.x} × {result.y}, {len(result.xs)} × {len(result.ys)} cells")
     return 0
 
 

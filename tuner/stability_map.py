@@ -189,6 +189,8 @@ def sweep(
     """
     if x == y:
         raise ParameterError("y", y, f"a field other than x ({x})")
+    if workers is not None and workers < 1:  # 0 and -1 ran on every core
+        raise ParameterError("workers", workers, "an int >= 1 (default: every core)")
     xs = axis_values(x, base, nx, x_limits)
     ys = axis_values(y, base, ny, y_limits)
     variant = ModelVariant() if variant is None else variant
