@@ -524,6 +524,10 @@ def test_no_log_keeps_nothing_and_an_unwritable_log_refuses_before_connecting(
     )
     err = capsys.readouterr().err
     assert "cannot keep the deployment log" in err and "no-such-port" not in err
+    # A folder: the robot walked, then its journal was kept beside it (`--log /tmp`: /tmp.journal).
+    assert main(["deploy", str(gait), "--port", "/dev/no-such-port", "--log", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "cannot keep the deployment log" in err and "it is a folder" in err and "no-such-port" not in err
 
 
 def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) -> None:

@@ -339,6 +339,10 @@ def default_log_path(gait_path: Path | str) -> Path:
 
 def open_journal(log: Path, port: str, gait_name: str) -> Journal:
     """Create the log's folder and its journal; DeployRefused (before connecting) if it cannot be written."""
+    if log.is_dir():  # its journal would go next to it, the .npz never be written
+        raise DeployRefused(
+            f"cannot keep the deployment log {log}: it is a folder (--log FILE.npz or --no-log)"
+        )
     try:
         log.parent.mkdir(parents=True, exist_ok=True)
         return Journal(journal_path(log), port, gait_name)
