@@ -207,6 +207,31 @@ def test_params_from_stdin_and_save_params_round_trip(tmp_path, capsys, monkeypa
     assert json.loads(capsys.readouterr().out)["gait"]["params"] == params.to_dict()
 
 
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["deploy", "-", "--port", "/dev/null"],  # "- is not a gait file", or a file named '-'
+        ["deploy", "walk.npz", "--port", "/dev/null", "--log", "-"],  # a journal '-.journal'
+        ["identify", "excite", "--port", "/dev/null", "-o", "-"],
+        ["review", "-"],
+    ],
+)
+def test_dash_is_refused_where_a_file_must_be_named(argv, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert "'-' (stdin/stdout) is not taken here: name a file" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_identify_fit_reads_stdin_and_checks_its_output_before_the_fit(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(b"not a log")))
+    assert main(["identify", "fit", "-", "-o", str(tmp_path / "p.toml")]) == 2
+    assert capsys.readouterr().err.startswith("error: stdin is not a deployment log")  # was '-'
+    monkeypatch.setattr("tuner.robot.log.DeployLog.load", lambda _path: pytest.fail("read the run"))
+    assert main(["identify", "fit", "run.npz", "-o", str(tmp_path)]) == 2  # refused after the fit
+    assert "Is a directory" in capsys.readouterr().err
+
+
 def test_two_outputs_on_stdout_are_refused(capsys):
     assert main(["plan", "-o", "-", "--save-params", "-"]) == 2
     assert "would all write to stdout" in capsys.readouterr().err

@@ -156,6 +156,25 @@ def _spooled_stdin(path: Path, suffix: str) -> Iterator[Path]:
         yield copy
 
 
+def _load_input(path: Path, suffix: str, load: Callable[[Path], Any]) -> Any:
+    """``load(path)``, or for ``-`` load a spooled copy of stdin, its errors naming stdin."""
+    with _spooled_stdin(path, suffix) as copy:
+        try:
+            return load(copy)
+        except FileFormatError as exc:
+            if path != STDIO:
+                raise
+            raise FileFormatError(str(exc).replace(str(copy), "stdin")) from exc
+
+
+def named_file(text: str) -> Path:
+    """A file argument that is written as the command runs or read more than once (a deploy's gait
+    and log, a recording): '-' would be a file of that name, so it is refused."""
+    if text == "-":
+        raise argparse.ArgumentTypeError("'-' (stdin/stdout) is not taken here: name a file")
+    return Path(text)
+
+
 def _gait_from_args(args: argparse.Namespace):
     from tuner.gait import Gait, plan
 
@@ -168,23 +187,17 @@ def _gait_from_args(args: argparse.Namespace):
                 f"{args.gait} is simulated as saved; parameter flags {', '.join(flags)} would be "
                 "ignored: give either a gait file or parameters"
             )
-        with _spooled_stdin(args.gait, ".npz") as path:
-            try:
-                return Gait.load(path)
-            except FileFormatError as exc:
-                if args.gait != STDIO:
-                    raise
-                raise FileFormatError(str(exc).replace(str(path), "stdin")) from exc
+        return _load_input(args.gait, ".npz", Gait.load)
     return plan(params_from_args(args))
 
 
 _BINARY_TO_TERMINAL = "-o - writes a binary file to stdout, which is a terminal here: redirect it"
 
 
-def _check_output(path: Path, *, makes_folder: bool) -> None:
-    """Refuse, before a long run (a study, a map), a binary output it could not write at the end."""
+def _check_output(path: Path, *, makes_folder: bool, binary: bool = True) -> None:
+    """Refuse, before a long run (a study, a map, a fit), an output it could not write at the end."""
     if path == STDIO:
-        if sys.stdout.isatty():
+        if binary and sys.stdout.isatty():
             raise TunerError(_BINARY_TO_TERMINAL)
     elif path.is_dir():
         raise TunerError(f"{path}: Is a directory")
@@ -717,12 +730,17 @@ def _cmd_identify_fit(args: argparse.Namespace) -> int:
     from tuner.robot.log import DeployLog
     from tuner.sim.identify import fit
 
+    report_text = _reporter(args)
+    _check_output(args.output, makes_folder=False, binary=False)  # before the fit's minute
     base = _robot(args)
-    result = fit(DeployLog.load(args.run), base, source=f"identified from {args.run.name}")
-    print(result.table())
-    profile = dataclasses.replace(result.profile, name=f"{base.name}, identified from {args.run.name}")
-    profile.save(args.output)
-    print(f"saved {args.output}: use it with --robot {args.output} (simulate, serve, deploy, emulate)")
+    run = _load_input(args.run, ".npz", DeployLog.load)
+    origin = "stdin" if args.run == STDIO else args.run.name
+    result = fit(run, base, source=f"identified from {origin}")
+    report_text(result.table())
+    profile = dataclasses.replace(result.profile, name=f"{base.name}, identified from {origin}")
+    _write_output(args.output, lambda path: _write_text(path, profile.to_toml()), binary=False)
+    if args.output != STDIO:
+        report_text(f"use it with --robot {args.output} (simulate, serve, deploy, emulate)")
     return 0
 
 
@@ -815,7 +833,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _add_search_commands(command_parser, param_flags)
 
     p = command_parser("deploy", help="stream a saved gait to a DARwIn-OP over serial")
-    p.add_argument("gait", type=Path, help="a saved gait (.npz) with its simulated verdict")
+    p.add_argument("gait", type=named_file, help="a saved gait (.npz) with its simulated verdict")
     p.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
     p.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
@@ -826,7 +844,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     keep = p.add_mutually_exclusive_group()
     keep.add_argument(
         "--log",
-        type=Path,
+        type=named_file,
         help="save every goal sent and every reading here (.npz; default: "
         "deploy-logs/<gait>-<YYYYmmdd-HHMMSS>.npz next to the gait), also after a fault or Ctrl-C",
     )
@@ -863,7 +881,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     q = steps.add_parser("excite", help="stream the excitation to the robot hung by its handle; log the run")
     q.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
     q.add_argument(
-        "-o", "--output", type=Path, help="the run's log (.npz; default deploy-logs/identify-<time>.npz)"
+        "-o",
+        "--output",
+        type=named_file,
+        help="the run's log (.npz; default deploy-logs/identify-<time>.npz)",
     )
     q.add_argument(
         "--robot", type=Path, help="robot profile (.toml) whose gains are streamed; default: shipped"
@@ -872,15 +893,17 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     q.add_argument("--yes", action="store_true", help="do not ask before moving")
     q.set_defaults(func=_cmd_identify_excite)
     q = steps.add_parser("fit", help="fit the profile's servo figures to a run; write the identified profile")
-    q.add_argument("run", type=Path, help="the run's log from `identify excite`")
-    q.add_argument("-o", "--output", type=Path, required=True, help="the identified profile (.toml)")
+    q.add_argument("run", type=Path, help="the run's log from `identify excite` ('-': stdin)")
+    q.add_argument(
+        "-o", "--output", type=Path, required=True, help="the identified profile (.toml; '-': stdout)"
+    )
     q.add_argument(
         "--robot", type=Path, help="the profile the run was streamed with; default: the shipped one"
     )
     q.set_defaults(func=_cmd_identify_fit)
 
     p = command_parser("review", help="open a session recording in the rerun viewer")
-    p.add_argument("file", type=Path, nargs="?", help="a .rrd file (default: the newest session)")
+    p.add_argument("file", type=named_file, nargs="?", help="a .rrd file (default: the newest session)")
     p.add_argument("--sessions", type=Path, default=Path("sessions"))
     p.add_argument("--json", action="store_true", help="print which recording was opened as JSON")
     p.set_defaults(func=_cmd_review)
