@@ -171,6 +171,27 @@ def test_identification_recovers_a_hidden_robot_over_the_pty(
     assert math.isfinite(float(table.rsplit("fit took ", 1)[1].split(" s")[0]))
 
 
+def test_an_unobservable_figure_is_reported_unidentified_not_an_overflow() -> None:
+    """A run of the plain emulator (no load, no inertia) gave σ ≈ 400 in log space for a friction:
+    `identify fit` ended in "error: math range error"."""
+    from types import SimpleNamespace
+
+    from tuner.sim.identify import _summarise
+
+    n = len(FIGURES)
+    jac = np.random.default_rng(1).normal(size=(40, n)) * [10.0, 10.0, 1e-150, 1e-9]  # friction: no info
+    solution = SimpleNamespace(fun=np.full(40, 0.1), jac=jac, cost=0.2, x=np.zeros(n))
+    problem = SimpleNamespace(
+        replay=SimpleNamespace(group_in_model=np.array([0, 1]), measured_q=np.zeros((20, 2))),
+        base={name: np.array([2.0, 2.0]) for name in FIGURES},
+        evaluations=1,
+    )
+    fitted = {f.figure: f for f in _summarise(GROUPS[0], problem, solution).figures}  # type: ignore[arg-type]
+    assert fitted["stiffness"].identified and fitted["stiffness"].value == 2.0
+    assert not fitted["coulomb_friction"].identified and fitted["coulomb_friction"].high == math.inf
+    assert not fitted["armature"].identified
+
+
 def test_the_excitation_side_needs_only_numpy_and_pyserial() -> None:
     """``identify excite`` runs on the robot's PC: no MuJoCo, scipy, viser or rerun on its path."""
     from test_deploy import BLOCK

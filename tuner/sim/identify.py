@@ -93,7 +93,9 @@ class FittedFigure:
     @property
     def identified(self) -> bool:
         """The range is narrow enough to write (:data:`IDENTIFIABLE`)."""
-        return self.low >= self.value * (1 - IDENTIFIABLE) and self.high <= self.value * (1 + IDENTIFIABLE)
+        return math.isfinite(self.high) and (
+            self.low >= self.value * (1 - IDENTIFIABLE) and self.high <= self.value * (1 + IDENTIFIABLE)
+        )
 
 
 @dataclass(frozen=True)
@@ -439,13 +441,18 @@ def _summarise(group: JointGroup, problem: _GroupProblem, solution: OptimizeResu
     except np.linalg.LinAlgError:
         sigma = np.full(n, np.inf)
     base = {k: float(v[problem.replay.group_in_model].mean()) for k, v in problem.base.items()}
+
+    def scaled(name: str, log_factor: float) -> float:  # an unobservable figure's σ overflows: inf
+        with np.errstate(over="ignore"):
+            return base[name] * float(np.exp(log_factor))
+
     figures = tuple(
         FittedFigure(
             group.name,
             name,
-            base[name] * math.exp(x),
-            base[name] * math.exp(x - CONFIDENCE_Z * s),
-            base[name] * math.exp(x + CONFIDENCE_Z * s),
+            scaled(name, x),
+            scaled(name, x - CONFIDENCE_Z * s),
+            scaled(name, x + CONFIDENCE_Z * s),
             base[name],
         )
         for name, x, s in zip(FIGURES, solution.x, sigma, strict=True)
