@@ -232,6 +232,13 @@ def test_identify_fit_reads_stdin_and_checks_its_output_before_the_fit(tmp_path,
     assert "Is a directory" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("talk", [["-q"], ["-vv"], ["--verbose", "-v"]])
+def test_verbosity_before_the_command_is_the_commands(talk, capsys):
+    """``gait-tuner -q plan`` was "unrecognized arguments: plan" (read as serve's -q)."""
+    assert main([*talk, "plan", "--num-steps", "4", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["gait"]["steps"] == 4
+
+
 def test_two_outputs_on_stdout_are_refused(capsys):
     assert main(["plan", "-o", "-", "--save-params", "-"]) == 2
     assert "would all write to stdout" in capsys.readouterr().err

@@ -19,6 +19,7 @@ import errno
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import sys
@@ -910,6 +911,21 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     return parser
 
 
+_COMMANDS = ("serve", "plan", "simulate", "optimize", "map", "deploy", "emulate", "identify", "review")
+_TALK = re.compile(r"-v+|--verbose|-q|--quiet")
+
+
+def _command_first(argv: list[str]) -> list[str]:
+    """``gait-tuner -v plan …`` → ``plan -v …``: -v / -q are every command's options, and before the
+    command they read as serve's, leaving "unrecognized arguments: plan"."""
+    talk = 0
+    while talk < len(argv) and _TALK.fullmatch(argv[talk]):
+        talk += 1
+    if 0 < talk < len(argv) and argv[talk] in _COMMANDS:
+        return [argv[talk], *argv[:talk], *argv[talk + 1 :]]
+    return argv
+
+
 def _join_negative_values(argv: list[str]) -> list[str]:
     """``--stride -inf`` → ``--stride=-inf``: argparse takes a value starting with '-' for a flag
     unless it looks like a plain negative number, so ``-inf``, ``-1e400`` or ``-nan`` would be
@@ -993,7 +1009,7 @@ def _on_sigterm(_signum: int, frame: FrameType | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    argv = _command_first(sys.argv[1:] if argv is None else list(argv))
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version")):
         argv = ["serve", *argv]
     argv = _join_negative_values(argv)
