@@ -227,6 +227,26 @@ def test_bad_fault_strings(text: str) -> None:
         parse_fault(text)
 
 
+@pytest.mark.parametrize(
+    ("text", "allowed"),
+    [
+        ("drop:2", "drop:P[@T]: drop each reply with probability P (0..1)"),
+        ("melt:1", "one of drop:P[@T], corrupt:P[@T], mute:ID[@T], low-voltage:T, fall:T, close:T"),
+        (
+            "fall",
+            "fall:T: T s after motion starts the robot tips forward: the accelerometer turns from +z to -x",
+        ),
+        ("low-voltage:inf", "low-voltage:T"),  # was accepted: a fault that never comes
+        ("mute:13@inf", "mute:ID[@T]"),
+    ],
+)
+def test_a_bad_fault_says_what_its_kind_allows_in_one_line(text: str, allowed: str) -> None:
+    """It said only FAULT_HELP's first line, which names no kind ("… (motion start):")."""
+    with pytest.raises(ParameterError) as err:
+        parse_fault(text)
+    assert allowed in str(err.value) and "\n" not in str(err.value)
+
+
 def test_fault_strings() -> None:
     assert parse_fault("mute:13@2.5").at == 2.5 and parse_fault("mute:13").at == -np.inf
     assert parse_fault("drop:0.01").value == 0.01 and parse_fault("corrupt:0.5@1").at == 1.0

@@ -22,7 +22,7 @@ import sim_gaits
 from conftest import PATIENT
 
 from tuner import darwin
-from tuner.errors import ParameterError
+from tuner.errors import ParameterError, TunerError
 from tuner.gait import Gait, GaitParams, plan
 from tuner.robot import DeployConfig, DeployLog, Deployment, GaitFrames, connect
 from tuner.robot.bus import Bus
@@ -244,7 +244,7 @@ def test_no_fall_fault_and_no_hang_without_physics() -> None:
         Emulator(faults=["fall:1.0"], backend=PhysicalRobot.for_variant(lockstep=True))
     from tuner.robot.emulator import emulate_cli
 
-    with pytest.raises(ParameterError, match="only with --physics"):
+    with pytest.raises(TunerError, match=r"^--hang: only with --physics"):  # was "--hang/--lockstep/--ro…"
         emulate_cli(False, [], hang=True)
 
 

@@ -38,7 +38,7 @@ from typing import Protocol
 import numpy as np
 
 from tuner.darwin import CONTROL_PERIOD, NO_LOAD_SPEED, RAD_PER_TICK
-from tuner.errors import ParameterError
+from tuner.errors import ParameterError, TunerError
 from tuner.robot.bus import raise_thread_priority, sleep_until
 from tuner.robot.devices import (
     CM730,
@@ -114,24 +114,46 @@ _WITH_START = ("drop", "corrupt", "mute")
 _TIMED = ("low-voltage", "fall", "close")
 
 
+def _fault_grammars() -> dict[str, str]:
+    """:data:`FAULT_HELP`'s table: each kind's grammar (``drop:P[@T]``) → its description, one line."""
+    entries: dict[str, str] = {}
+    for line in FAULT_HELP.splitlines()[1:-1]:
+        if line[2] != " ":
+            grammar, description = line.split(maxsplit=1)
+            entries[grammar] = description
+        else:  # a continuation of the one above
+            entries[grammar] += " " + line.strip()
+    return entries
+
+
+def _fault_usage(kind: str) -> str:
+    """What ``--fault`` allows for ``kind`` (or, for an unknown kind, the kinds), in one line."""
+    grammars = _fault_grammars()
+    for grammar, description in grammars.items():
+        if grammar.startswith(f"{kind}:"):
+            return f"{grammar}: {description}"
+    return f"KIND:ARG, one of {', '.join(grammars)} (gait-tuner emulate --help)"
+
+
 def parse_fault(text: str) -> Fault:
-    """Parse one ``--fault`` string; ParameterError says what is allowed."""
+    """Parse one ``--fault`` string; ParameterError says, in one line, what is allowed for its kind
+    (the whole of :data:`FAULT_HELP` would be cut to its first line, which names no kind)."""
     kind, _, arg = text.strip().partition(":")
     if kind not in (*_WITH_START, *_TIMED) or not arg:
-        raise ParameterError("--fault", text, FAULT_HELP)
+        raise ParameterError("--fault", text, _fault_usage(kind))
     value_text, _, at_text = arg.partition("@") if kind in _WITH_START else (arg, "", "")
     try:
         value = int(value_text) if kind == "mute" else float(value_text)
         at = float(at_text) if at_text else -math.inf
     except ValueError:
-        raise ParameterError("--fault", text, FAULT_HELP) from None
+        raise ParameterError("--fault", text, _fault_usage(kind)) from None
     valid = {
         "mute": value in SERVO_IDS,
         "drop": 0.0 <= value <= 1.0,
         "corrupt": 0.0 <= value <= 1.0,
-    }.get(kind, value >= 0.0)
-    if not valid or (math.isfinite(at) and at < 0) or math.isnan(at):
-        raise ParameterError("--fault", text, FAULT_HELP)
+    }.get(kind, 0.0 <= value < math.inf)  # a time: at inf the fault never comes
+    if not valid or not -math.inf <= at < math.inf or (math.isfinite(at) and at < 0):
+        raise ParameterError("--fault", text, _fault_usage(kind))
     return Fault(kind, value, at)
 
 
@@ -662,8 +684,9 @@ def emulate_cli(
     then), on the floor or ``hang``-ing by the torso, on the wall clock or in ``lockstep`` with the bus,
     built from the robot profile ``robot`` (default: the shipped one), e.g. a hidden one to identify.
     """
-    if not physics and (hang or lockstep or robot is not None):
-        raise ParameterError("--hang/--lockstep/--robot", "without --physics", "only with --physics")
+    given = [flag for flag, on in (("--hang", hang), ("--lockstep", lockstep), ("--robot", robot)) if on]
+    if not physics and given:
+        raise TunerError(f"{', '.join(given)}: only with --physics (options of the physics emulator)")
     physical = None
     if physics:
         from tuner.profile import RobotProfile
