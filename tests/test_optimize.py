@@ -1,6 +1,7 @@
 """``gait-tuner optimize``: constraints exclude what falls, workers share one storage, a kill -9 loses at
 most the running trial, bad search spaces are one line. Tiny budgets on short walks (num_steps 3–4)."""
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -196,6 +197,36 @@ def test_two_workers_share_one_study_and_the_best_gait_is_saved_deployable(tmp_p
     # The same study resumed with another objective is refused in one line.
     again = _cli(*args, "--objective", "energy", "--study-name", "gait-speed", "--trials", "1", "--no-record")
     assert again.returncode == 2 and "needs a new --study-name" in again.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_ends_the_study_saves_the_best_and_exits_with_its_code(tmp_path, sig, code):
+    """The exit code was 0, as if the study had run its budget (README: 130 Ctrl-C, 143 SIGTERM)."""
+    db, out = tmp_path / "s.db", tmp_path / "best.npz"
+    args = ("optimize", "--num-steps", "3", "--runs", "3", "--storage", str(db), "--no-record")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tuner.cli", *args, "--trials", "100", "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", ".")},
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            time.sleep(0.5)
+            with contextlib.suppress(KeyError):  # not created yet
+                study = optuna.load_study(study_name="gait-speed", storage=storage_url(str(db)))
+                if feasible_trials(study):
+                    break
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, stderr
+    assert "interrupted: the finished trials are kept" in stderr and "Traceback" not in stderr
+    assert "saved with its verdict: deployable" in stdout and Gait.load(out).params.num_steps == 3
 
 
 @pytest.mark.slow

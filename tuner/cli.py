@@ -348,14 +348,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_optimize(args: argparse.Namespace) -> int:
-    from tuner.optimize import (
-        SearchSpace,
-        StudySpec,
-        describe_trial,
-        feasible_trials,
-        optimize,
-        save_best,
-    )
+    from tuner.optimize import SearchSpace, StudySpec, create_study, optimize
     from tuner.recording import session_path
     from tuner.sim import ModelVariant
     from tuner.sim.robustness import PERTURBATION_RUNS
@@ -385,14 +378,37 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         runs=PERTURBATION_RUNS if args.runs is None else args.runs,
     )
     record = None if args.no_record else args.record or session_path(args.sessions)
-    study = optimize(
-        spec,
-        n_trials=args.trials,
-        timeout=args.timeout,
-        workers=args.workers,
-        record=record,
-        progress=sys.stderr.isatty(),
-    )
+    interrupted: KeyboardInterrupt | None = None
+    try:
+        study = optimize(
+            spec,
+            n_trials=args.trials,
+            timeout=args.timeout,
+            workers=args.workers,
+            record=record,
+            progress=sys.stderr.isatty(),
+        )
+    except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM end the study: the best so far is still saved
+        log.warning("interrupted: the finished trials are kept")
+        study, interrupted = create_study(spec), exc  # the stored study, as it was left
+    code = _after_optimize(args, spec, study, name, record, output, report_text)
+    if interrupted is None:
+        return code
+    return 128 + signal.SIGTERM if isinstance(interrupted, _Terminated) else 130
+
+
+def _after_optimize(
+    args: argparse.Namespace,
+    spec: Any,
+    study: Any,
+    name: str,
+    record: Path | None,
+    output: Path,
+    report_text: Callable[[str], None],
+) -> int:
+    """Report the study and save its best gait: 0, or 1 when no trial is feasible yet."""
+    from tuner.optimize import describe_trial, feasible_trials, save_best
+
     finished = [t for t in study.trials if t.state.is_finished()]
     best = feasible_trials(study)
     report_text(f"study {name!r} in {args.storage}: {len(finished)} trials, {len(best)} feasible")

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -516,6 +517,12 @@ def _tell_state(spec: StudySpec, outcome: Outcome) -> bool:
     return spec.sampler == "tpe" or outcome.feasible
 
 
+def _no_interrupt_traceback(record: logging.LogRecord) -> bool:
+    """Optuna logs the trial a Ctrl-C / SIGTERM ends with its traceback (a failure of the trial, not
+    of the tuner); the interrupt itself ends the command with one line."""
+    return not (record.exc_info and isinstance(record.exc_info[1], KeyboardInterrupt))
+
+
 def run_worker(
     spec: StudySpec,
     n_trials: int | None,
@@ -536,6 +543,7 @@ def run_worker(
     if nice:
         os.nice(nice)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    logging.getLogger("optuna.study._optimize").addFilter(_no_interrupt_traceback)
     study = optuna.load_study(
         study_name=spec.study_name, storage=open_storage(spec.storage), sampler=make_sampler(spec, worker)
     )
@@ -651,8 +659,8 @@ def optimize(
     record: Path | None = None,
     progress: bool = False,
 ) -> optuna.Study:
-    """Run the study with ``workers`` processes on its storage (this one when 1) and return it
-    (also after Ctrl-C, which ends it).
+    """Run the study with ``workers`` processes on its storage (this one when 1) and return it.
+    Ctrl-C (KeyboardInterrupt) ends it and propagates; the finished trials are in the storage.
 
     ``progress`` shows a tqdm bar of the trials finished (by every worker) and the best so far.
     """
@@ -712,9 +720,7 @@ def optimize(
                         p.terminate()
                     p.join()
         show()
-    except KeyboardInterrupt:  # Ctrl-C ends the study (its running trials fail); the best is still saved
-        print("\ninterrupted: the finished trials are kept", file=sys.stderr)
-    finally:
+    finally:  # Ctrl-C / SIGTERM end the study (its running trials fail) and propagate
         if bar is not None:
             bar.close()
     return study
