@@ -3,8 +3,10 @@
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -72,6 +74,33 @@ def test_dash_o_writes_the_png_to_stdout(tmp_path, capsysbinary, monkeypatch):
     assert main(["map", "-o", "-"]) == 0
     out, err = capsysbinary.readouterr()
     assert out.startswith(b"\x89PNG") and "2 × 1 cells" in err.decode() and not (tmp_path / "-").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_ends_the_sweep_without_a_traceback_per_worker(tmp_path, sig, code):
+    """The forked cell workers inherited the command's handlers: each printed a traceback."""
+    png = tmp_path / "m.png"
+    argv = ["map", "--num-steps", "3", "--nx", "3", "--ny", "3", "--workers", "2", "-o", str(png)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tuner.cli", *argv],
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", ".")},
+        start_new_session=True,  # a Ctrl-C goes to the whole process group, workers included
+    )
+    children = f"/proc/{proc.pid}/task/{proc.pid}/children"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(open(children).read().split()) < 2:
+        time.sleep(0.1)
+    time.sleep(1.0)  # the workers are judging cells
+    if sig == signal.SIGINT:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == code and "Traceback" not in stderr, stderr
+    assert not png.exists()
 
 
 @pytest.mark.slow

@@ -18,6 +18,7 @@ import io
 import math
 import multiprocessing
 import os
+import signal
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -203,13 +204,21 @@ def sweep(
             if on_cell is not None:
                 on_cell(len(cells), len(jobs))
     else:
-        with multiprocessing.get_context("fork").Pool(n_workers) as pool:
+        with multiprocessing.get_context("fork").Pool(n_workers, initializer=_quiet_worker) as pool:
             for cell in pool.imap(_cell_job, jobs):
                 cells.append(cell)
                 if on_cell is not None:
                     on_cell(len(cells), len(jobs))
     rows = tuple(tuple(cells[j * len(xs) : (j + 1) * len(xs)]) for j in range(len(ys)))
     return StabilityMap(x, y, xs, ys, rows, base)
+
+
+def _quiet_worker() -> None:
+    """A forked cell worker inherits the command's signal handlers: Ctrl-C (sent to the whole
+    process group) and the pool's terminate() then printed a traceback per worker. The parent
+    handles Ctrl-C and ends the pool; terminate() ends a worker by SIGTERM's default action."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
 
 
 def _axis_label(name: str) -> tuple[str, float]:
