@@ -28,6 +28,7 @@ from tuner.gait import Gait, GaitParams
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT}
 """Subprocesses run in other folders import this checkout (PYTHONPATH=. would point elsewhere)."""
+README = os.path.join(ROOT, "README.md")
 NUMERIC = [f for f in dataclasses.fields(GaitParams) if f.metadata["range"] is not None]
 
 
@@ -61,6 +62,8 @@ def test_params_file_and_flags_combine_flags_winning(tmp_path, capsys):
         ),
         (["plan", "-o", "no-such-folder/walk.npz"], "No such file or directory"),
         (["serve", "--host", "no-such-host.invalid"], "cannot serve on --host"),
+        (["serve", "--port", "0", "--record", README], "--record names a .rrd file; got"),  # "File exists"
+        (["serve", "--port", "0", "--gaits", README], "--gaits names a folder"),  # served, failed at Accept
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_code_2(argv, message, capsys):

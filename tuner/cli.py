@@ -552,8 +552,19 @@ def _check_package_data() -> None:
         )
 
 
+def _check_serve_paths(args: argparse.Namespace) -> None:
+    """Refuse what serve would take for something else: ``--record x.txt`` (or a folder) was taken
+    for a sessions folder ("…/x.txt/<date>.rrd: File exists"), and a --gaits file failed at Accept."""
+    if args.record is not None and (args.record.suffix != ".rrd" or args.record.is_dir()):
+        raise TunerError(f"--record names a .rrd file; got {args.record} (a folder of sessions: --sessions)")
+    for flag, folder in (("--gaits", args.gaits), ("--sessions", args.sessions)):
+        if folder.exists() and not folder.is_dir():
+            raise TunerError(f"{flag} names a folder; {folder} is a file")
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     _check_address(args.host, args.port)
+    _check_serve_paths(args)
     _check_package_data()
     from tuner.ui.app import serve
 
