@@ -106,6 +106,16 @@ def test_a_bad_budget_is_one_line_and_exit_code_2_before_the_study_exists(tmp_pa
     assert not (tmp_path / "s.db").exists()
 
 
+def test_a_failed_worker_is_named_and_a_bad_record_refused_before_the_study(tmp_path, capsys):
+    """A worker that failed left only "0 trials, 0 feasible" (and "trials recorded to x.txt")."""
+    db = str(tmp_path / "s.db")
+    assert main(["optimize", "--storage", db, "--trials", "2", "--record", str(tmp_path / "x.txt")]) == 2
+    assert "--record names a .rrd file" in capsys.readouterr().err and not os.path.exists(db)
+    spec = StudySpec(storage=db, study_name="w", start=GaitParams.thesis_best_trial())
+    optimize(spec, n_trials=2, timeout=None, workers=2, record=tmp_path / "x.txt")  # each worker refuses it
+    assert "worker 1 (exit code 1), optimize worker 2 (exit code 1) failed" in capsys.readouterr().err
+
+
 def test_dash_o_writes_the_best_gait_to_stdout_and_the_report_to_stderr(tmp_path, capsysbinary):
     """``-o -`` wrote a file named '-'."""
     db = str(tmp_path / "s.db")

@@ -377,6 +377,7 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         variant=ModelVariant(profile=_robot(args)),
         runs=PERTURBATION_RUNS if args.runs is None else args.runs,
     )
+    _check_record(args.record)  # before the study exists (each worker would refuse it)
     record = None if args.no_record else args.record or session_path(args.sessions)
     interrupted: KeyboardInterrupt | None = None
     try:
@@ -552,11 +553,15 @@ def _check_package_data() -> None:
         )
 
 
+def _check_record(record: Path | None) -> None:
+    if record is not None and (record.suffix != ".rrd" or record.is_dir()):
+        raise TunerError(f"--record names a .rrd file; got {record} (a folder of sessions: --sessions)")
+
+
 def _check_serve_paths(args: argparse.Namespace) -> None:
     """Refuse what serve would take for something else: ``--record x.txt`` (or a folder) was taken
     for a sessions folder ("…/x.txt/<date>.rrd: File exists"), and a --gaits file failed at Accept."""
-    if args.record is not None and (args.record.suffix != ".rrd" or args.record.is_dir()):
-        raise TunerError(f"--record names a .rrd file; got {args.record} (a folder of sessions: --sessions)")
+    _check_record(args.record)
     for flag, folder in (("--gaits", args.gaits), ("--sessions", args.sessions)):
         if folder.exists() and not folder.is_dir():
             raise TunerError(f"{flag} names a folder; {folder} is a file")

@@ -719,6 +719,11 @@ def optimize(
                     if p.is_alive():
                         p.terminate()
                     p.join()
+            failed = [f"{p.name} (exit code {p.exitcode})" for p in procs if p.exitcode != 0]
+            if failed:  # its error is on stderr above; the study's count alone would hide it
+                logging.getLogger(__name__).warning(
+                    "%s failed (the error is above): its share of the trials was not run", ", ".join(failed)
+                )
         show()
     finally:  # Ctrl-C / SIGTERM end the study (its running trials fail) and propagate
         if bar is not None:
