@@ -530,6 +530,20 @@ def test_no_log_keeps_nothing_and_an_unwritable_log_refuses_before_connecting(
     assert "cannot keep the deployment log" in err and "it is a folder" in err and "no-such-port" not in err
 
 
+def test_answering_no_moves_nothing_and_keeps_json_stdout_clean(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys
+) -> None:
+    """`deploy --json` answered "n" printed "not moved" on stdout, where only JSON goes."""
+    gait = save_frames(tmp_path / "walk.npz", synthetic_gait(0.2), WALKED)
+    monkeypatch.setattr(checks, "DEFAULT_CONFIG", FAST)
+    monkeypatch.setattr(sys.stdin, "isatty", lambda: True)
+    monkeypatch.setattr("builtins.input", lambda _question: "n")
+    with Emulator(realtime_priority=EMULATOR_PRIORITY) as emu:
+        assert main(["deploy", str(gait), "--port", emu.port, "--no-log", "--json"]) == DEPLOY_NOT_MOVED
+    out, err = capsys.readouterr()
+    assert out == "" and "not moved" in err
+
+
 def test_deploy_log_round_trip_and_refusals(emulator: Emulator, tmp_path: Path) -> None:
     _, log = run(emulator, synthetic_gait(0.3))
     log = replace(log, events=(*log.events, (9.5, "unicode survives: 45° ✓")), reason="")

@@ -660,7 +660,7 @@ def _connect_ask_stream(
                         "cannot ask before moving: stdin is not a terminal (pass --yes to skip asking)"
                     )
                 if input(question).strip().lower() not in ("y", "yes"):
-                    print("not moved")
+                    (log.info if as_json else print)("not moved")  # stdout is the JSON's
                     return DEPLOY_NOT_MOVED
             started = True
             return _stream(deployment, log_path, as_json=as_json)
