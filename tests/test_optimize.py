@@ -70,6 +70,7 @@ def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
         ("hip_yaw = ['sideways']\n", "give a list of some of zero, level"),
         ("stride_length = [0.1\n", "cannot read the search space"),
         ("", "no parameters"),
+        ("num_steps = [2.5, 2.9]\n", "an integer field: give [low, high] holding an integer"),  # a traceback
     ],
 )
 def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, capsys, text, message):

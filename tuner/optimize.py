@@ -184,6 +184,10 @@ class SearchSpace:
                     f"{source}: {name} = {value!r}; give [low, high] with {lo_m:g} <= low < high <= {hi_m:g}"
                     f" {meta['unit']}".rstrip()
                 )
+            if fields[name].type in (int, "int") and math.ceil(value[0]) > math.floor(value[1]):
+                raise OptimizeError(  # the sampler draws integers: was Optuna's ValueError per trial
+                    f"{source}: {name} = {value!r}; an integer field: give [low, high] holding an integer"
+                )
             ranges.append((name, float(value[0]), float(value[1])))
         return cls(tuple(ranges), tuple(choices))
 
