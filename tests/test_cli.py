@@ -28,6 +28,7 @@ from tuner.gait import Gait, GaitParams
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 ENV = {**os.environ, "PYTHONPATH": ROOT}
 """Subprocesses run in other folders import this checkout (PYTHONPATH=. would point elsewhere)."""
+README = os.path.join(ROOT, "README.md")
 NUMERIC = [f for f in dataclasses.fields(GaitParams) if f.metadata["range"] is not None]
 
 
@@ -55,15 +56,27 @@ def test_params_file_and_flags_combine_flags_winning(tmp_path, capsys):
         (["plan", "--stride", "0.5"], "stride_length=0.5 is not allowed"),
         (["plan", "--params", "missing.toml"], "cannot read parameters"),
         (["simulate", "not-a-gait.npz"], "not-a-gait.npz"),
-        (["simulate", "walk.npz", "--stride", "0.05"], "would be ignored"),
+        (
+            ["simulate", "walk.npz", "--stride", "0.05", "--num-steps", "4"],
+            "flags --stride-length, --num-steps would be ignored",
+        ),
         (["plan", "-o", "no-such-folder/walk.npz"], "No such file or directory"),
         (["serve", "--host", "no-such-host.invalid"], "cannot serve on --host"),
+        (["serve", "--port", "0", "--record", README], "--record names a .rrd file; got"),  # "File exists"
+        (["serve", "--port", "0", "--gaits", README], "--gaits names a folder"),  # served, failed at Accept
     ],
 )
 def test_bad_input_is_one_clear_line_and_exit_code_2(argv, message, capsys):
     assert main(argv) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and message in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("command", ["optimize", "serve"])
+def test_record_and_no_record_conflict(command, capsys):
+    """Both were accepted, --no-record silently winning."""
+    assert main([command, "--record", "x.rrd", "--no-record"]) == 2
+    assert "argument --no-record: not allowed with argument --record" in capsys.readouterr().err
 
 
 def test_unknown_toml_key_names_the_known_ones(tmp_path, capsys):
@@ -195,6 +208,38 @@ def test_params_from_stdin_and_save_params_round_trip(tmp_path, capsys, monkeypa
     monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(saved.read_bytes())))
     assert main(["plan", "--params", "-", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["gait"]["params"] == params.to_dict()
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["deploy", "-", "--port", "/dev/null"],  # "- is not a gait file", or a file named '-'
+        ["deploy", "walk.npz", "--port", "/dev/null", "--log", "-"],  # a journal '-.journal'
+        ["identify", "excite", "--port", "/dev/null", "-o", "-"],
+        ["review", "-"],
+    ],
+)
+def test_dash_is_refused_where_a_file_must_be_named(argv, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert "'-' (stdin/stdout) is not taken here: name a file" in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_identify_fit_reads_stdin_and_checks_its_output_before_the_fit(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(sys, "stdin", io.TextIOWrapper(io.BytesIO(b"not a log")))
+    assert main(["identify", "fit", "-", "-o", str(tmp_path / "p.toml")]) == 2
+    assert capsys.readouterr().err.startswith("error: stdin is not a deployment log")  # was '-'
+    monkeypatch.setattr("tuner.robot.log.DeployLog.load", lambda _path: pytest.fail("read the run"))
+    assert main(["identify", "fit", "run.npz", "-o", str(tmp_path)]) == 2  # refused after the fit
+    assert "Is a directory" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("talk", [["-q"], ["-vv"], ["--verbose", "-v"]])
+def test_verbosity_before_the_command_is_the_commands(talk, capsys):
+    """``gait-tuner -q plan`` was "unrecognized arguments: plan" (read as serve's -q)."""
+    assert main([*talk, "plan", "--num-steps", "4", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["gait"]["steps"] == 4
 
 
 def test_two_outputs_on_stdout_are_refused(capsys):

@@ -1,6 +1,7 @@
 """``gait-tuner optimize``: constraints exclude what falls, workers share one storage, a kill -9 loses at
 most the running trial, bad search spaces are one line. Tiny budgets on short walks (num_steps 3–4)."""
 
+import contextlib
 import dataclasses
 import math
 import os
@@ -69,6 +70,7 @@ def _cli(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
         ("hip_yaw = ['sideways']\n", "give a list of some of zero, level"),
         ("stride_length = [0.1\n", "cannot read the search space"),
         ("", "no parameters"),
+        ("num_steps = [2.5, 2.9]\n", "an integer field: give [low, high] holding an integer"),  # a traceback
     ],
 )
 def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, capsys, text, message):
@@ -80,6 +82,59 @@ def test_a_bad_space_file_is_one_line_and_exit_code_2(tmp_path, capsys, text, me
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "s.db").exists()
+
+
+@pytest.mark.parametrize(
+    ("flags", "message"),
+    [
+        (["--trials", "0"], "trials=0 is not allowed: an int >= 1"),  # ran nothing, exit code 1
+        (["--trials", "-1"], "trials=-1 is not allowed"),
+        (["--timeout", "-5"], "timeout=-5.0 is not allowed: a finite number of seconds > 0"),
+        (["--timeout", "nan"], "timeout=nan is not allowed"),  # never timed out: a hang
+        (["--trials", "1", "--runs", "2"], "runs=2 is not allowed: an integer within 3..64"),  # a traceback
+        (
+            ["--trials", "1", "--seed", "-1"],
+            "seed=-1 is not allowed: an integer within 0..4294967295",
+        ),  # ditto
+        (["--trials", "1", "--study-name", ""], "study_name='' is not allowed"),  # saved to gaits/.npz
+        (["--trials", "1", "-o", "."], ".: Is a directory"),  # was refused after the study had run
+    ],
+)
+def test_a_bad_budget_is_one_line_and_exit_code_2_before_the_study_exists(tmp_path, capsys, flags, message):
+    assert main(["optimize", "--storage", str(tmp_path / "s.db"), "--no-record", *flags]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: {message}") and err.count("\n") == 1, err
+    assert not (tmp_path / "s.db").exists()
+
+
+def test_a_failed_worker_is_named_and_a_bad_record_refused_before_the_study(tmp_path, capsys):
+    """A worker that failed left only "0 trials, 0 feasible" (and "trials recorded to x.txt")."""
+    db = str(tmp_path / "s.db")
+    assert main(["optimize", "--storage", db, "--trials", "2", "--record", str(tmp_path / "x.txt")]) == 2
+    assert "--record names a .rrd file" in capsys.readouterr().err and not os.path.exists(db)
+    spec = StudySpec(storage=db, study_name="w", start=GaitParams.thesis_best_trial())
+    optimize(spec, n_trials=2, timeout=None, workers=2, record=tmp_path / "x.txt")  # each worker refuses it
+    assert "worker 1 (exit code 1), optimize worker 2 (exit code 1) failed" in capsys.readouterr().err
+
+
+def test_dash_o_writes_the_best_gait_to_stdout_and_the_report_to_stderr(tmp_path, capsysbinary):
+    """``-o -`` wrote a file named '-'."""
+    db = str(tmp_path / "s.db")
+    argv = ["optimize", "--num-steps", "4", "--runs", "3", "--trials", "1", "--no-record", "--storage", db]
+    assert main([*argv, "-o", "-"]) == 0
+    out, err = capsysbinary.readouterr()
+    (tmp_path / "best.npz").write_bytes(out)
+    assert Gait.load(tmp_path / "best.npz").params.num_steps == 4
+    assert b"deployable (deploy's checks pass without --force)" in err and not os.path.exists("-")
+
+
+def test_workers_beyond_the_trials_are_not_started(tmp_path):
+    """``--workers 1000 --trials 1`` started 1000 processes, 999 of them with nothing to do."""
+    record = tmp_path / "t.rrd"
+    spec = StudySpec(storage=str(tmp_path / "s.db"), study_name="w", start=GaitParams.thesis_best_trial())
+    study = optimize(spec, n_trials=1, timeout=None, workers=3, record=record)  # refused at the plan check
+    assert len(study.trials) == 1
+    assert sorted(p.name for p in tmp_path.glob("*.rrd")) == ["t-w1.rrd"]  # each worker opens its own
 
 
 def test_space_narrows_the_metadata_and_round_trips():
@@ -153,6 +208,36 @@ def test_two_workers_share_one_study_and_the_best_gait_is_saved_deployable(tmp_p
     # The same study resumed with another objective is refused in one line.
     again = _cli(*args, "--objective", "energy", "--study-name", "gait-speed", "--trials", "1", "--no-record")
     assert again.returncode == 2 and "needs a new --study-name" in again.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_ends_the_study_saves_the_best_and_exits_with_its_code(tmp_path, sig, code):
+    """The exit code was 0, as if the study had run its budget (README: 130 Ctrl-C, 143 SIGTERM)."""
+    db, out = tmp_path / "s.db", tmp_path / "best.npz"
+    args = ("optimize", "--num-steps", "3", "--runs", "3", "--storage", str(db), "--no-record")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tuner.cli", *args, "--trials", "100", "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", ".")},
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            time.sleep(0.5)
+            with contextlib.suppress(KeyError):  # not created yet
+                study = optuna.load_study(study_name="gait-speed", storage=storage_url(str(db)))
+                if feasible_trials(study):
+                    break
+        proc.send_signal(sig)
+        stdout, stderr = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == code, stderr
+    assert "interrupted: the finished trials are kept" in stderr and "Traceback" not in stderr
+    assert "saved with its verdict: deployable" in stdout and Gait.load(out).params.num_steps == 3
 
 
 @pytest.mark.slow

@@ -3,8 +3,10 @@
 import io
 import json
 import os
+import signal
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -44,6 +46,7 @@ def test_axes_default_to_the_current_value_plus_minus_30_percent_within_the_fiel
         (("--x", "step_period"), "a field other than x"),
         (("--nx", "1"), "2..25 cells per axis"),
         (("--x-range", "0.1"), "give LOW,HIGH"),
+        (("--workers", "0"), "workers=0 is not allowed: an int >= 1"),  # ran on every core
     ],
 )
 def test_bad_axes_are_one_line_and_exit_code_2(tmp_path, capsys, args, message):
@@ -51,6 +54,53 @@ def test_bad_axes_are_one_line_and_exit_code_2(tmp_path, capsys, args, message):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err, err
     assert not (tmp_path / "m.png").exists()
+
+
+@pytest.mark.parametrize(("name", "message"), [(".", "Is a directory"), ("no/m.png", "No such file")])
+def test_an_unwritable_png_is_refused_before_the_sweep(tmp_path, capsys, monkeypatch, name, message):
+    """It was refused after every cell had been simulated (11 minutes for the default map)."""
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr("tuner.stability_map.sweep", lambda *a, **k: pytest.fail("swept"))
+    assert main(["map", "-o", name]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_dash_o_writes_the_png_to_stdout(tmp_path, capsysbinary, monkeypatch):
+    """It wrote a file named '-'."""
+    monkeypatch.chdir(tmp_path)
+    cells = ((Cell(0.06, 0.9, 9, 9, 0.02, "walked"), Cell(0.09, 0.9, 3, 9, 0.03, "fell left")),)
+    m = StabilityMap("stride_length", "step_period", (0.06, 0.09), (0.9,), cells, GaitParams())
+    monkeypatch.setattr("tuner.stability_map.sweep", lambda *a, **k: m)
+    assert main(["map", "-o", "-"]) == 0
+    out, err = capsysbinary.readouterr()
+    assert out.startswith(b"\x89PNG") and "2 × 1 cells" in err.decode() and not (tmp_path / "-").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("sig", "code"), [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_ends_the_sweep_without_a_traceback_per_worker(tmp_path, sig, code):
+    """The forked cell workers inherited the command's handlers: each printed a traceback."""
+    png = tmp_path / "m.png"
+    argv = ["map", "--num-steps", "3", "--nx", "3", "--ny", "3", "--workers", "2", "-o", str(png)]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "tuner.cli", *argv],
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": os.environ.get("PYTHONPATH", ".")},
+        start_new_session=True,  # a Ctrl-C goes to the whole process group, workers included
+    )
+    children = f"/proc/{proc.pid}/task/{proc.pid}/children"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and len(open(children).read().split()) < 2:
+        time.sleep(0.1)
+    time.sleep(1.0)  # the workers are judging cells
+    if sig == signal.SIGINT:
+        os.killpg(proc.pid, sig)
+    else:
+        proc.send_signal(sig)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == code and "Traceback" not in stderr, stderr
+    assert not png.exists()
 
 
 @pytest.mark.slow

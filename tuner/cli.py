@@ -19,6 +19,7 @@ import errno
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import sys
@@ -156,25 +157,53 @@ def _spooled_stdin(path: Path, suffix: str) -> Iterator[Path]:
         yield copy
 
 
+def _load_input(path: Path, suffix: str, load: Callable[[Path], Any]) -> Any:
+    """``load(path)``, or for ``-`` load a spooled copy of stdin, its errors naming stdin."""
+    with _spooled_stdin(path, suffix) as copy:
+        try:
+            return load(copy)
+        except FileFormatError as exc:
+            if path != STDIO:
+                raise
+            raise FileFormatError(str(exc).replace(str(copy), "stdin")) from exc
+
+
+def named_file(text: str) -> Path:
+    """A file argument that is written as the command runs or read more than once (a deploy's gait
+    and log, a recording): '-' would be a file of that name, so it is refused."""
+    if text == "-":
+        raise argparse.ArgumentTypeError("'-' (stdin/stdout) is not taken here: name a file")
+    return Path(text)
+
+
 def _gait_from_args(args: argparse.Namespace):
     from tuner.gait import Gait, plan
 
     if getattr(args, "gait", None) is not None:
-        flags = [f"--{k[2:]}" for k, v in vars(args).items() if k.startswith("p_") and v is not None]
+        given = [k[2:] for k, v in vars(args).items() if k.startswith("p_") and v is not None]
+        flags = [f"--{name.replace('_', '-')}" for name in given]
         flags += ["--params"] * (args.params is not None) + ["--thesis"] * args.thesis
         if flags:
             raise TunerError(
-                f"{args.gait} is simulated as saved; parameter flags {flags} would be "
+                f"{args.gait} is simulated as saved; parameter flags {', '.join(flags)} would be "
                 "ignored: give either a gait file or parameters"
             )
-        with _spooled_stdin(args.gait, ".npz") as path:
-            try:
-                return Gait.load(path)
-            except FileFormatError as exc:
-                if args.gait != STDIO:
-                    raise
-                raise FileFormatError(str(exc).replace(str(path), "stdin")) from exc
+        return _load_input(args.gait, ".npz", Gait.load)
     return plan(params_from_args(args))
+
+
+_BINARY_TO_TERMINAL = "-o - writes a binary file to stdout, which is a terminal here: redirect it"
+
+
+def _check_output(path: Path, *, makes_folder: bool, binary: bool = True) -> None:
+    """Refuse, before a long run (a study, a map, a fit), an output it could not write at the end."""
+    if path == STDIO:
+        if binary and sys.stdout.isatty():
+            raise TunerError(_BINARY_TO_TERMINAL)
+    elif path.is_dir():
+        raise TunerError(f"{path}: Is a directory")
+    elif not makes_folder and not path.parent.is_dir():
+        raise TunerError(f"{path}: No such file or directory")
 
 
 def _write_output(path: Path, save: Callable[[Path], None], *, binary: bool) -> None:
@@ -184,7 +213,7 @@ def _write_output(path: Path, save: Callable[[Path], None], *, binary: bool) -> 
         log.info("saved %s", path)
         return
     if binary and sys.stdout.isatty():
-        raise TunerError("-o - writes a binary .npz to stdout, which is a terminal here: redirect it")
+        raise TunerError(_BINARY_TO_TERMINAL)
     with tempfile.TemporaryDirectory(prefix="gait-tuner-") as folder:
         copy = Path(folder) / "out"
         save(copy)
@@ -319,14 +348,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def _cmd_optimize(args: argparse.Namespace) -> int:
-    from tuner.optimize import (
-        SearchSpace,
-        StudySpec,
-        describe_trial,
-        feasible_trials,
-        optimize,
-        save_best,
-    )
+    from tuner.optimize import SearchSpace, StudySpec, create_study, optimize
     from tuner.recording import session_path
     from tuner.sim import ModelVariant
     from tuner.sim.robustness import PERTURBATION_RUNS
@@ -340,7 +362,10 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         if args.free is not None
         else SearchSpace.default()
     )
-    name = args.study_name or f"gait-{args.objective}"
+    report_text = _reporter(args)
+    name = f"gait-{args.objective}" if args.study_name is None else args.study_name
+    output = args.output or Path("gaits") / f"{name}.npz"
+    _check_output(output, makes_folder=True)
     spec = StudySpec(
         storage=args.storage,
         study_name=name,
@@ -352,34 +377,59 @@ def _cmd_optimize(args: argparse.Namespace) -> int:
         variant=ModelVariant(profile=_robot(args)),
         runs=PERTURBATION_RUNS if args.runs is None else args.runs,
     )
+    _check_record(args.record)  # before the study exists (each worker would refuse it)
     record = None if args.no_record else args.record or session_path(args.sessions)
-    study = optimize(
-        spec,
-        n_trials=args.trials,
-        timeout=args.timeout,
-        workers=args.workers,
-        record=record,
-        progress=sys.stderr.isatty(),
-    )
+    interrupted: KeyboardInterrupt | None = None
+    try:
+        study = optimize(
+            spec,
+            n_trials=args.trials,
+            timeout=args.timeout,
+            workers=args.workers,
+            record=record,
+            progress=sys.stderr.isatty(),
+        )
+    except KeyboardInterrupt as exc:  # Ctrl-C / SIGTERM end the study: the best so far is still saved
+        log.warning("interrupted: the finished trials are kept")
+        study, interrupted = create_study(spec), exc  # the stored study, as it was left
+    code = _after_optimize(args, spec, study, name, record, output, report_text)
+    if interrupted is None:
+        return code
+    return 128 + signal.SIGTERM if isinstance(interrupted, _Terminated) else 130
+
+
+def _after_optimize(
+    args: argparse.Namespace,
+    spec: Any,
+    study: Any,
+    name: str,
+    record: Path | None,
+    output: Path,
+    report_text: Callable[[str], None],
+) -> int:
+    """Report the study and save its best gait: 0, or 1 when no trial is feasible yet."""
+    from tuner.optimize import describe_trial, feasible_trials, save_best
+
     finished = [t for t in study.trials if t.state.is_finished()]
     best = feasible_trials(study)
-    print(f"study {name!r} in {args.storage}: {len(finished)} trials, {len(best)} feasible")
+    report_text(f"study {name!r} in {args.storage}: {len(finished)} trials, {len(best)} feasible")
     if record is not None:
-        print(f"trials recorded to {record}" + (" (one file per worker)" if args.workers > 1 else ""))
+        report_text(f"trials recorded to {record}" + (" (one file per worker)" if args.workers > 1 else ""))
     if not best:
-        print("no trial met every constraint yet; run more trials (the study resumes)")
+        report_text("no trial met every constraint yet; run more trials (the study resumes)")
         return 1
-    output = args.output or Path("gaits") / f"{name}.npz"
-    gait, deployable = save_best(spec, best[0], output)
-    print("best " + describe_trial(best[0]))
-    print(gait.summary())
-    print(
+    saved: list[tuple[Any, str]] = []
+    _write_output(output, lambda path: saved.append(save_best(spec, best[0], path)), binary=True)
+    gait, deployable = saved[0]
+    report_text("best " + describe_trial(best[0]))
+    report_text(gait.summary())
+    report_text(
         "  "
         + ", ".join(
             f"{k} = {v:.4g}" if isinstance(v, float) else f"{k} = {v}" for k, v in best[0].params.items()
         )
     )
-    print(f"saved {output} with its verdict: {deployable}")
+    report_text(f"the best gait, saved with its verdict: {deployable}")
     return 0
 
 
@@ -396,6 +446,8 @@ def _cmd_map(args: argparse.Namespace) -> int:
             raise TunerError(f"axis limits {text!r}: give LOW,HIGH in SI units, e.g. 0.06,0.12") from None
         return lo, hi
 
+    report_text = _reporter(args)
+    _check_output(args.output, makes_folder=False)
     result = sweep(
         params_from_args(args),
         args.x,
@@ -407,12 +459,12 @@ def _cmd_map(args: argparse.Namespace) -> int:
         workers=args.workers,
         variant=ModelVariant(profile=_robot(args)),
     )
-    save_png(result, args.output)
+    _write_output(args.output, lambda path: save_png(result, path), binary=True)
     if args.json:
         json.dump(result.to_dict(), sys.stdout, indent=1)
         print()
     else:
-        print(f"saved {args.output}: {result.x} × {result.y}, {len(result.xs)} × {len(result.ys)} cells")
+        report_text(f"{result.x} × {result.y}, {len(result.xs)} × {len(result.ys)} cells")
     return 0
 
 
@@ -433,8 +485,9 @@ def _add_search_commands(command_parser: Callable[..., argparse.ArgumentParser],
     p.add_argument("--seed", type=int, help="seed of the sampler (worker i uses seed + i)")
     p.add_argument("--sampler", choices=("tpe", "cmaes"), default="tpe")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
-    p.add_argument("--record", type=Path, help="record every evaluated trial to this .rrd file")
-    p.add_argument("--no-record", action="store_true", help="do not record the trials")
+    keep = p.add_mutually_exclusive_group()
+    keep.add_argument("--record", type=Path, help="record every evaluated trial to this .rrd file")
+    keep.add_argument("--no-record", action="store_true", help="do not record the trials")
     p.add_argument("-o", "--output", type=Path, help="save the best gait here (default gaits/<study>.npz)")
     p.add_argument("--robot", type=Path, help="robot profile (.toml) to search on; default: the shipped one")
     p.add_argument(
@@ -500,8 +553,23 @@ def _check_package_data() -> None:
         )
 
 
+def _check_record(record: Path | None) -> None:
+    if record is not None and (record.suffix != ".rrd" or record.is_dir()):
+        raise TunerError(f"--record names a .rrd file; got {record} (a folder of sessions: --sessions)")
+
+
+def _check_serve_paths(args: argparse.Namespace) -> None:
+    """Refuse what serve would take for something else: ``--record x.txt`` (or a folder) was taken
+    for a sessions folder ("…/x.txt/<date>.rrd: File exists"), and a --gaits file failed at Accept."""
+    _check_record(args.record)
+    for flag, folder in (("--gaits", args.gaits), ("--sessions", args.sessions)):
+        if folder.exists() and not folder.is_dir():
+            raise TunerError(f"{flag} names a folder; {folder} is a file")
+
+
 def _cmd_serve(args: argparse.Namespace) -> int:
     _check_address(args.host, args.port)
+    _check_serve_paths(args)
     _check_package_data()
     from tuner.ui.app import serve
 
@@ -592,7 +660,7 @@ def _connect_ask_stream(
                         "cannot ask before moving: stdin is not a terminal (pass --yes to skip asking)"
                     )
                 if input(question).strip().lower() not in ("y", "yes"):
-                    print("not moved")
+                    (log.info if as_json else print)("not moved")  # stdout is the JSON's
                     return DEPLOY_NOT_MOVED
             started = True
             return _stream(deployment, log_path, as_json=as_json)
@@ -695,12 +763,17 @@ def _cmd_identify_fit(args: argparse.Namespace) -> int:
     from tuner.robot.log import DeployLog
     from tuner.sim.identify import fit
 
+    report_text = _reporter(args)
+    _check_output(args.output, makes_folder=False, binary=False)  # before the fit's minute
     base = _robot(args)
-    result = fit(DeployLog.load(args.run), base, source=f"identified from {args.run.name}")
-    print(result.table())
-    profile = dataclasses.replace(result.profile, name=f"{base.name}, identified from {args.run.name}")
-    profile.save(args.output)
-    print(f"saved {args.output}: use it with --robot {args.output} (simulate, serve, deploy, emulate)")
+    run = _load_input(args.run, ".npz", DeployLog.load)
+    origin = "stdin" if args.run == STDIO else args.run.name
+    result = fit(run, base, source=f"identified from {origin}")
+    report_text(result.table())
+    profile = dataclasses.replace(result.profile, name=f"{base.name}, identified from {origin}")
+    _write_output(args.output, lambda path: _write_text(path, profile.to_toml()), binary=False)
+    if args.output != STDIO:
+        report_text(f"use it with --robot {args.output} (simulate, serve, deploy, emulate)")
     return 0
 
 
@@ -756,8 +829,9 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p.add_argument("--port", type=tcp_port, default=8080)
     p.add_argument("--gaits", type=Path, default=Path("gaits"), help="folder of accepted gaits")
     p.add_argument("--sessions", type=Path, default=Path("sessions"), help="folder of session recordings")
-    p.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
-    p.add_argument("--no-record", action="store_true", help="do not record the session")
+    keep = p.add_mutually_exclusive_group()
+    keep.add_argument("--record", type=Path, default=None, help="record this session to this .rrd file")
+    keep.add_argument("--no-record", action="store_true", help="do not record the session")
     p.add_argument("--robot", type=Path, help="robot profile (.toml) to simulate; default: the shipped one")
     p.set_defaults(func=_cmd_serve)
 
@@ -792,7 +866,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     _add_search_commands(command_parser, param_flags)
 
     p = command_parser("deploy", help="stream a saved gait to a DARwIn-OP over serial")
-    p.add_argument("gait", type=Path, help="a saved gait (.npz) with its simulated verdict")
+    p.add_argument("gait", type=named_file, help="a saved gait (.npz) with its simulated verdict")
     p.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
     p.add_argument("--offsets", type=Path, help="the robot's config.ini with an [Offset] block")
     p.add_argument("--yes", action="store_true", help="do not ask before moving")
@@ -803,7 +877,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     keep = p.add_mutually_exclusive_group()
     keep.add_argument(
         "--log",
-        type=Path,
+        type=named_file,
         help="save every goal sent and every reading here (.npz; default: "
         "deploy-logs/<gait>-<YYYYmmdd-HHMMSS>.npz next to the gait), also after a fault or Ctrl-C",
     )
@@ -840,7 +914,10 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     q = steps.add_parser("excite", help="stream the excitation to the robot hung by its handle; log the run")
     q.add_argument("--port", required=True, help="serial port of the CM-730, e.g. /dev/ttyUSB0")
     q.add_argument(
-        "-o", "--output", type=Path, help="the run's log (.npz; default deploy-logs/identify-<time>.npz)"
+        "-o",
+        "--output",
+        type=named_file,
+        help="the run's log (.npz; default deploy-logs/identify-<time>.npz)",
     )
     q.add_argument(
         "--robot", type=Path, help="robot profile (.toml) whose gains are streamed; default: shipped"
@@ -849,19 +926,36 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     q.add_argument("--yes", action="store_true", help="do not ask before moving")
     q.set_defaults(func=_cmd_identify_excite)
     q = steps.add_parser("fit", help="fit the profile's servo figures to a run; write the identified profile")
-    q.add_argument("run", type=Path, help="the run's log from `identify excite`")
-    q.add_argument("-o", "--output", type=Path, required=True, help="the identified profile (.toml)")
+    q.add_argument("run", type=Path, help="the run's log from `identify excite` ('-': stdin)")
+    q.add_argument(
+        "-o", "--output", type=Path, required=True, help="the identified profile (.toml; '-': stdout)"
+    )
     q.add_argument(
         "--robot", type=Path, help="the profile the run was streamed with; default: the shipped one"
     )
     q.set_defaults(func=_cmd_identify_fit)
 
     p = command_parser("review", help="open a session recording in the rerun viewer")
-    p.add_argument("file", type=Path, nargs="?", help="a .rrd file (default: the newest session)")
+    p.add_argument("file", type=named_file, nargs="?", help="a .rrd file (default: the newest session)")
     p.add_argument("--sessions", type=Path, default=Path("sessions"))
     p.add_argument("--json", action="store_true", help="print which recording was opened as JSON")
     p.set_defaults(func=_cmd_review)
     return parser
+
+
+_COMMANDS = ("serve", "plan", "simulate", "optimize", "map", "deploy", "emulate", "identify", "review")
+_TALK = re.compile(r"-v+|--verbose|-q|--quiet")
+
+
+def _command_first(argv: list[str]) -> list[str]:
+    """``gait-tuner -v plan …`` → ``plan -v …``: -v / -q are every command's options, and before the
+    command they read as serve's, leaving "unrecognized arguments: plan"."""
+    talk = 0
+    while talk < len(argv) and _TALK.fullmatch(argv[talk]):
+        talk += 1
+    if 0 < talk < len(argv) and argv[talk] in _COMMANDS:
+        return [argv[talk], *argv[:talk], *argv[talk + 1 :]]
+    return argv
 
 
 def _join_negative_values(argv: list[str]) -> list[str]:
@@ -947,7 +1041,7 @@ def _on_sigterm(_signum: int, frame: FrameType | None) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+    argv = _command_first(sys.argv[1:] if argv is None else list(argv))
     if not argv or (argv[0].startswith("-") and argv[0] not in ("-h", "--help", "--version")):
         argv = ["serve", *argv]
     argv = _join_negative_values(argv)

@@ -35,6 +35,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import logging
 import math
 import multiprocessing
 import os
@@ -182,6 +183,10 @@ class SearchSpace:
                 raise OptimizeError(
                     f"{source}: {name} = {value!r}; give [low, high] with {lo_m:g} <= low < high <= {hi_m:g}"
                     f" {meta['unit']}".rstrip()
+                )
+            if fields[name].type in (int, "int") and math.ceil(value[0]) > math.floor(value[1]):
+                raise OptimizeError(  # the sampler draws integers: was Optuna's ValueError per trial
+                    f"{source}: {name} = {value!r}; an integer field: give [low, high] holding an integer"
                 )
             ranges.append((name, float(value[0]), float(value[1])))
         return cls(tuple(ranges), tuple(choices))
@@ -407,6 +412,10 @@ def _perturbation_set(base: ModelVariant, runs: int) -> tuple[ModelVariant, ...]
     return perturbation_set(base=base, runs=runs)
 
 
+MAX_SEED = 2**32 - 1
+"""Largest seed numpy's generator (under Optuna's samplers) takes."""
+
+
 @dataclass(frozen=True)
 class StudySpec:
     """Everything a study worker needs (picklable: workers are separate processes)."""
@@ -432,8 +441,12 @@ class StudySpec:
             raise ParameterError("objective", self.objective, f"one of {', '.join(OBJECTIVES)}")
         if self.sampler not in ("tpe", "cmaes"):
             raise ParameterError("sampler", self.sampler, "tpe or cmaes")
-        if not (isinstance(self.runs, int) and 1 <= self.runs <= 64):
-            raise ParameterError("runs", self.runs, "an integer within 1..64")
+        if not (isinstance(self.runs, int) and 3 <= self.runs <= 64):  # nominal and the two pushes first
+            raise ParameterError("runs", self.runs, "an integer within 3..64")
+        if not self.study_name.strip():
+            raise ParameterError("study_name", self.study_name, "a non-empty name")
+        if self.seed is not None and not 0 <= self.seed <= MAX_SEED:
+            raise ParameterError("seed", self.seed, f"an integer within 0..{MAX_SEED}")
 
     def evaluator(self) -> Evaluator:
         """The evaluator of this study's candidates: its robot and its perturbation set, serially."""
@@ -508,6 +521,12 @@ def _tell_state(spec: StudySpec, outcome: Outcome) -> bool:
     return spec.sampler == "tpe" or outcome.feasible
 
 
+def _no_interrupt_traceback(record: logging.LogRecord) -> bool:
+    """Optuna logs the trial a Ctrl-C / SIGTERM ends with its traceback (a failure of the trial, not
+    of the tuner); the interrupt itself ends the command with one line."""
+    return not (record.exc_info and isinstance(record.exc_info[1], KeyboardInterrupt))
+
+
 def run_worker(
     spec: StudySpec,
     n_trials: int | None,
@@ -528,6 +547,7 @@ def run_worker(
     if nice:
         os.nice(nice)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    logging.getLogger("optuna.study._optimize").addFilter(_no_interrupt_traceback)
     study = optuna.load_study(
         study_name=spec.study_name, storage=open_storage(spec.storage), sampler=make_sampler(spec, worker)
     )
@@ -643,8 +663,8 @@ def optimize(
     record: Path | None = None,
     progress: bool = False,
 ) -> optuna.Study:
-    """Run the study with ``workers`` processes on its storage (this one when 1) and return it
-    (also after Ctrl-C, which ends it).
+    """Run the study with ``workers`` processes on its storage (this one when 1) and return it.
+    Ctrl-C (KeyboardInterrupt) ends it and propagates; the finished trials are in the storage.
 
     ``progress`` shows a tqdm bar of the trials finished (by every worker) and the best so far.
     """
@@ -652,6 +672,14 @@ def optimize(
         raise ParameterError("workers", workers, "an int >= 1")
     if n_trials is None and timeout is None:
         raise ParameterError("trials", None, "give --trials N, --timeout SECONDS, or both")
+    if spec.seed is not None and spec.seed + workers - 1 > MAX_SEED:  # worker i seeds seed + i
+        raise ParameterError(
+            "seed", spec.seed, f"an integer within 0..{MAX_SEED - workers + 1} for {workers} workers"
+        )
+    if n_trials is not None and n_trials < 1:
+        raise ParameterError("trials", n_trials, "an int >= 1")
+    if timeout is not None and not (math.isfinite(timeout) and timeout > 0):  # NaN never times out
+        raise ParameterError("timeout", timeout, "a finite number of seconds > 0")
     study = create_study(spec)
     before = len(study.trials)
     bar = None
@@ -681,6 +709,7 @@ def optimize(
                     name=f"optimize worker {i + 1}",
                 )
                 for i, n in enumerate(split_trials(n_trials, workers))
+                if n != 0  # more workers than trials: the idle ones would only start (and import)
             ]
             for p in procs:
                 p.start()
@@ -694,10 +723,13 @@ def optimize(
                     if p.is_alive():
                         p.terminate()
                     p.join()
+            failed = [f"{p.name} (exit code {p.exitcode})" for p in procs if p.exitcode != 0]
+            if failed:  # its error is on stderr above; the study's count alone would hide it
+                logging.getLogger(__name__).warning(
+                    "%s failed (the error is above): its share of the trials was not run", ", ".join(failed)
+                )
         show()
-    except KeyboardInterrupt:  # Ctrl-C ends the study (its running trials fail); the best is still saved
-        print("\ninterrupted: the finished trials are kept", file=sys.stderr)
-    finally:
+    finally:  # Ctrl-C / SIGTERM end the study (its running trials fail) and propagate
         if bar is not None:
             bar.close()
     return study
