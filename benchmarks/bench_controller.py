@@ -16,6 +16,8 @@ Run: ``PYTHONPATH=. python benchmarks/bench_controller.py`` (about 5 minutes on 
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import dataclasses
 import os
 import time

@@ -13,6 +13,8 @@ priority of ours can remove: the load average is printed with each run.
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import argparse
 import contextlib
 import os

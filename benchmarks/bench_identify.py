@@ -12,6 +12,8 @@ and the load average (other work on the machine stretches the wall time, not the
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import argparse
 import os
 import time

@@ -8,6 +8,8 @@ Run: ``PYTHONPATH=. python benchmarks/bench_model.py``.
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import time
 
 import mujoco

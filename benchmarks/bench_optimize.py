@@ -21,6 +21,8 @@ bit (``benchmarks/bench_physics_step.py`` compares the steps' verdicts over gait
 machine is shared: wall times, with the load average printed.
 
 ``--old-tool`` also runs the search tool itself as it was when issue 11 was filed (:data:`OLD_TOOL_COMMIT`,
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 from git history: its own simulation, model and 9-run set), the literal "today's search tool" of the
 target, and prints the optimiser's rate against it.
 

@@ -12,6 +12,8 @@ printed: on a saturated machine the figures degrade.
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import argparse
 import os
 import tempfile

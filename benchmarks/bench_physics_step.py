@@ -20,6 +20,8 @@ Run: ``PYTHONPATH=. nice -n 10 python benchmarks/bench_physics_step.py [--quick 
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import dataclasses
 import resource
 import sys

@@ -10,6 +10,8 @@ against 0.9 × the MX-28 no-load speed (issue 10).
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import statistics
 import time
 from collections.abc import Callable

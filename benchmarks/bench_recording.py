@@ -11,6 +11,8 @@ Times are the best of 3.
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import os
 import sys
 import tempfile

@@ -18,6 +18,8 @@ JSON dict of GaitParams overrides; a gait that falls early makes short, flatteri
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import copy
 import json
 import os

@@ -36,6 +36,8 @@ Run: PYTHONPATH=. .venv/bin/python benchmarks/bench_ui.py [--presses 9]
 
 from __future__ import annotations
 
+import tuner  # noqa: F401  # isort: skip  (first: numpy then loads OpenBLAS single-threaded, as the CLI)
+
 import argparse
 import os
 import statistics

@@ -15,6 +15,7 @@ import viser
 from conftest import CHART_TEXTS
 
 from tuner.gait import GaitParams
+from tuner.optimize import RUNS
 from tuner.ui import app as ui_app
 
 pytestmark = [pytest.mark.browser, pytest.mark.slow]
@@ -40,6 +41,7 @@ def test_a_background_study_shows_best_so_far_and_loads_it_into_the_sliders(chro
     for name, box in tuner.autotune.free.items():
         box.value = name in ("stride_length", "step_period")
     tuner.autotune.trials.value = 3
+    assert (tuner.autotune.runs.min, tuner.autotune.runs.max) == RUNS  # a set a study accepts
     tuner.autotune.runs.value = 4  # nominal, the two pushes, one draw: a study that finishes in minutes
     tuner.autotune.span.value = 10
     with sync_playwright() as p:

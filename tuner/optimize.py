@@ -76,6 +76,8 @@ OBJECTIVES: dict[str, Literal["maximize", "minimize"]] = {
 ``margin`` 1 − the worst run's share of ticks with the CoP on a sole edge (the sole rolling,
 ``Verdict.cop_edge_fraction``: the CoP margin itself is ~0 for every gait); ``energy`` the nominal
 run's cost of transport Σ|τ·q̇|·Δt / (m g · distance) (dimensionless)."""
+RUNS = (3, 64)
+"""Sizes a study's perturbation set may have: at least the nominal robot and the two pushes; count."""
 WORST = {"speed": 0.0, "margin": 0.0, "energy": 1e3}
 """The objective told for a candidate that has no run to measure (finite: Optuna's samplers take no
 NaN and TPE handles no infinity); it is infeasible anyway."""
@@ -441,8 +443,8 @@ class StudySpec:
             raise ParameterError("objective", self.objective, f"one of {', '.join(OBJECTIVES)}")
         if self.sampler not in ("tpe", "cmaes"):
             raise ParameterError("sampler", self.sampler, "tpe or cmaes")
-        if not (isinstance(self.runs, int) and 3 <= self.runs <= 64):  # nominal and the two pushes first
-            raise ParameterError("runs", self.runs, "an integer within 3..64")
+        if not (isinstance(self.runs, int) and RUNS[0] <= self.runs <= RUNS[1]):
+            raise ParameterError("runs", self.runs, f"an integer within {RUNS[0]}..{RUNS[1]}")
         if not self.study_name.strip():
             raise ParameterError("study_name", self.study_name, "a non-empty name")
         if self.seed is not None and not 0 <= self.seed <= MAX_SEED:

@@ -29,6 +29,7 @@ from tuner.gait import GaitParams
 from tuner.optimize import (
     DEFAULT_FREE,
     OBJECTIVES,
+    RUNS,
     SearchSpace,
     StudySpec,
     create_study,
@@ -37,6 +38,7 @@ from tuner.optimize import (
     trial_params,
     worker_main,
 )
+from tuner.sim.robustness import PERTURBATION_RUNS
 from tuner.ui.plots import CHART_PADDING
 
 HISTORY_TRIALS = 10
@@ -76,7 +78,12 @@ class AutoTunePanel:
             self.trials = gui.add_number("Trials", 30, min=1, max=10000, step=1)
             self.minutes = gui.add_number("Minutes", 10.0, min=0.1, max=1440.0, step=0.5)
             self.runs = gui.add_number(
-                "Perturbation runs", 18, min=1, max=64, step=1, hint="runs every candidate must walk"
+                "Perturbation runs",
+                PERTURBATION_RUNS,
+                min=RUNS[0],
+                max=RUNS[1],
+                step=1,
+                hint="runs every candidate must walk",
             )
             self.span = gui.add_slider(
                 "Range ± %", min=0, max=100, step=5, initial_value=30, hint="0 = each field's whole range"
