@@ -107,7 +107,7 @@ def test_round_trip_toml_profile_toml(profile: RobotProfile, tmp_path: Path) -> 
     fitted = Figure(1e-3, 0.0, 2.5e-3, 'a "fit"')
     servos[0] = replace(servos[0], p_gain=254, i_gain=1, d_gain=7, armature=fitted)
     other = replace(
-        profile.with_gains(20, p=0),
+        profile.with_gains(20, p=1),
         name='my robot "Ada" — Ω\\ 2',
         servos=tuple(servos),
         torso=replace(profile.torso, com_y=Figure(-0.0031, -0.004, 1e-9, "measured\nby hanging")),
@@ -154,6 +154,10 @@ def _edited(old: str, new: str) -> str:
         (_edited("# r_hip_pitch\np_gain = 32", "\np_gain = 255"), "servo.11.p_gain=255"),
         (_edited("# r_shoulder_roll\np_gain = 8", "\np_gain = -1"), "servo.3.p_gain=-1"),
         (_edited("# r_shoulder_roll\np_gain = 8", "\np_gain = 8.5"), "servo.3.p_gain=8.5"),
+        (  # was a stiffness=array([0. …]) error from the controller, naming neither file nor servo
+            _edited("# r_shoulder_roll\np_gain = 8", "\np_gain = 0"),
+            r"servo\.3\.p_gain=0 is not allowed: expected an integer 1\.\.254 \(P = 0 leaves the servo limp",
+        ),
         (_edited("p_gain = 8\ni_gain = 0", "p_gain = 8\ni_gain = true"), "servo.1.i_gain=True"),
         (_edited("version = 1\n", "version = 1\ncolour = 3\n"), "unknown key colour"),
         (_edited("max_duty = 0.9625\n", "max_duty = 0.9625\nmin_duty = 0.1\n"), "unknown key motor.min_duty"),
@@ -185,6 +189,9 @@ def test_an_unreadable_file_is_one_line(tmp_path: Path) -> None:
 def test_with_gains_checks_the_range(profile: RobotProfile) -> None:
     with pytest.raises(ProfileError, match=r"servo\.1\.p_gain=300"):
         profile.with_gains(1, p=300)
+    with pytest.raises(ProfileError, match=r"servo\.1\.p_gain=0"):
+        profile.with_gains(1, p=0)
+    assert profile.with_gains(1, p=1, i=0, d=0).gains(1).p == 1  # I and D may be 0
     with pytest.raises(ProfileError, match="servo_id=21"):
         profile.gains(21)
 

@@ -439,8 +439,12 @@ def _table(doc: dict[str, Any], key: str, prefix: str, origin: str) -> dict[str,
 
 
 def _check_gain(value: Any, where: str, origin: str) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= MAX_GAIN:
-        raise _bad(origin, where, value, f"expected an integer 0..{MAX_GAIN}")
+    """A gain register's value; a P gain of 0 is refused: the servo would hold no pose (no stiffness
+    to simulate or feed forward, a leg that folds on the robot)."""
+    low = 1 if where.endswith("p_gain") else 0
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= MAX_GAIN:
+        why = " (P = 0 leaves the servo limp: nothing to stand or walk on)" if value == 0 else ""
+        raise _bad(origin, where, value, f"expected an integer {low}..{MAX_GAIN}{why}")
     return value
 
 
