@@ -34,6 +34,11 @@ def test_axes_default_to_the_current_value_plus_minus_30_percent_within_the_fiel
     assert axis_values("stride_length", here, 3) == pytest.approx((0.063, 0.09, 0.117))
     assert axis_values("body_pitch", GaitParams(), 2, (0.0, 0.1)) == (0.0, 0.1)
     assert axis_values("num_steps", GaitParams(), 3, (2, 3)) == (2.0, 3.0)  # an int axis has no repeats
+    # an int axis keeps to the integers within its limits (rounding the grid gave 2 for 2.5)
+    assert axis_values("num_steps", GaitParams(), 5, (2.5, 6.2)) == (3.0, 4.0, 5.0, 6.0)
+    assert axis_values("num_steps", GaitParams(), 3, (2, 30)) == (2.0, 16.0, 30.0)
+    with pytest.raises(ValueError, match="at least two integers"):
+        axis_values("num_steps", GaitParams(), 3, (2.5, 3.9))
     for bad in (("timing", 3, None), ("stride_length", 1, None), ("stride_length", 3, (0.1, 0.05))):
         with pytest.raises(ValueError, match="not allowed"):
             axis_values(bad[0], GaitParams(), bad[1], bad[2])

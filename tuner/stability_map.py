@@ -131,8 +131,13 @@ def axis_values(
             name, list(limits), f"low < high within [{lo_m:g}, {hi_m:g}] {f.metadata['unit']}"
         )
     values = np.linspace(lo, hi, n)
-    if f.type in (int, "int"):
-        values = np.unique(np.round(values))
+    if f.type in (int, "int"):  # the integers within the limits (rounding the grid left them)
+        first, last = math.ceil(lo), math.floor(hi)
+        if last <= first:
+            raise ParameterError(
+                name, list(limits), "limits holding at least two integers (an integer field)"
+            )
+        values = np.unique(np.round(np.linspace(first, last, min(n, last - first + 1))))
     return tuple(float(v) for v in values)
 
 
