@@ -38,6 +38,7 @@ def test_save_load_round_trip(gait, tmp_path):
     bad.save(path)
     back = Gait.load(path)
     assert back.params == gait.params and back.violations == bad.violations
+    assert str(back.violations[0]).startswith("t=1.500 s swing foot: beyond reach by 0.002 m (step 3")
     assert back.reach_margin == gait.reach_margin and back.duration == gait.duration
     assert {f.name for f in dataclasses.fields(Gait)} >= {spec.name for spec in gaitfile.ARRAYS}
     for spec in gaitfile.ARRAYS:  # the schema is declared once, in tuner.gaitfile
@@ -250,3 +251,12 @@ def test_any_malformed_member_is_one_clear_file_format_error(gait, tmp_path, dat
     for spec in gaitfile.ARRAYS:
         assert np.isfinite(saved.arrays[spec.name].astype(float)).all()
         assert saved.arrays[spec.name].dtype == spec.dtype
+
+
+def test_a_violation_says_what_it_is_by_its_unit():
+    """Out of reach (m), past a joint limit (rad), too fast (rad/s): a speed read "beyond reach by
+    1.338 rad/s"."""
+    words = {unit: str(ReachViolation(1.0, "l_knee", 0.5, unit, "step 2")) for unit in ("m", "rad", "rad/s")}
+    assert "beyond reach by 0.5 m" in words["m"]
+    assert "past its limit by 0.5 rad" in words["rad"]
+    assert "too fast by 0.5 rad/s" in words["rad/s"]

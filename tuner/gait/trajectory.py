@@ -34,12 +34,13 @@ class ReachViolation:
     shortfall: float
     """How far out of reach or past the limit, in ``unit``."""
     unit: str
-    """"m" or "rad"."""
+    """"m" (out of reach), "rad" (past a joint limit) or "rad/s" (faster than a servo may move)."""
     detail: str
     """A sentence for a person (which step, for how long, what was done about it)."""
 
     def __str__(self) -> str:
-        what = f"{self.target}: beyond reach by {self.shortfall:.4g} {self.unit}"
+        how = {"rad": "past its limit", "rad/s": "too fast"}.get(self.unit, "beyond reach")
+        what = f"{self.target}: {how} by {self.shortfall:.4g} {self.unit}"
         return f"t={self.t:.3f} s {what} ({self.detail})"
 
 
