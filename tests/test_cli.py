@@ -242,6 +242,16 @@ def test_verbosity_before_the_command_is_the_commands(talk, capsys):
     assert json.loads(capsys.readouterr().out)["gait"]["steps"] == 4
 
 
+def test_the_commands_verbosity_moves_before_are_the_parsers():
+    """cli._COMMANDS (what ``-v``/``-q`` may precede) is every command the parser has."""
+    import argparse
+
+    from tuner import cli
+
+    sub = next(a for a in cli.build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    assert set(cli._COMMANDS) == set(sub.choices)
+
+
 def test_two_outputs_on_stdout_are_refused(capsys):
     assert main(["plan", "-o", "-", "--save-params", "-"]) == 2
     assert "would all write to stdout" in capsys.readouterr().err

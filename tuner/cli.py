@@ -944,6 +944,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
 
 
 _COMMANDS = ("serve", "plan", "simulate", "optimize", "map", "deploy", "emulate", "identify", "review")
+"""build_parser's commands (tests/test_cli.py holds the two together): -v / -q may come before them."""
 _TALK = re.compile(r"-v+|--verbose|-q|--quiet")
 
 
