@@ -443,10 +443,17 @@ def test_trial_numbers_have_no_gaps_and_match_the_recording(page, tuner, recordi
 
     assert tuner.wait_idle(60)
     thumb = slider(page, "Stride length")
+    before = float(thumb.get_attribute("aria-valuenow") or "nan")
     thumb.focus()
     for key in ("ArrowLeft",) * 4 + ("ArrowRight",) * 2:
         thumb.press(key)
-    assert _wait(lambda: tuner.worker.busy, 5) and tuner.wait_idle(120)
+    shown = float(thumb.get_attribute("aria-valuenow") or "nan")  # mm, the burst's last value
+    assert shown < before, "the keys moved the slider"
+    # the burst's last value evaluated, whether or not the worker was still busy when we looked (a
+    # fast machine finishes it before the last key press returns)
+    assert _wait(
+        lambda: abs(1000.0 * tuner.current.params.stride_length - shown) < 1e-6 and not tuner.worker.busy, 120
+    ), (shown, tuner.current.params.stride_length)
     history = [t.index for t in tuner.history.snapshot()]
     assert history == list(range(1, len(history) + 1)), history
     store = read_recording(recording_path)
