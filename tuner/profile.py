@@ -176,7 +176,9 @@ _SIGNED = {"com_x", "com_y", "com_z"}
 _POSITIVE = {f.name for f in fields(Motor)}
 """Figures that must be > 0, range included: stiffness and torque limit are their product or quotient
 (a zero resistance would divide by zero, a zero voltage leave no stiffness to feed forward)."""
-_GAINS = ("p_gain", "i_gain", "d_gain")
+_GAINS = {"p_gain": 1, "i_gain": 0, "d_gain": 0}
+"""The gain registers a servo table holds, each with the lowest value allowed: a P gain of 0 would leave
+the servo holding no pose (no stiffness to simulate or feed forward, a leg that folds on the robot)."""
 _SERVO_FIGURES = ("stiffness", "damping", "coulomb_friction", "armature")
 
 
@@ -303,7 +305,7 @@ class RobotProfile:
     def with_gains(self, servo_id: int, p: int, i: int = 0, d: int = 0) -> RobotProfile:
         """A copy with ``servo_id``'s gains changed (checked like a file's)."""
         for key, value in zip(_GAINS, (p, i, d), strict=True):
-            _check_gain(value, f"servo.{servo_id}.{key}", "<with_gains>")
+            _check_gain(value, key, f"servo.{servo_id}.{key}", "<with_gains>")
         servos = list(self.servos)
         servos[servo_id - 1] = replace(self.servo(servo_id), p_gain=p, i_gain=i, d_gain=d)
         return replace(self, servos=tuple(servos))
@@ -403,8 +405,10 @@ def _parse(doc: dict[str, Any], origin: str) -> RobotProfile:
         _no_unknown(table, {*_GAINS, *_figure_keys(_SERVO_FIGURES)}, prefix, origin)
         for key in _GAINS:
             if key not in table:
-                raise ProfileError(f"{origin}: {prefix}{key} is missing: expected an integer 0..{MAX_GAIN}")
-        p, i, d = (_check_gain(table[key], prefix + key, origin) for key in _GAINS)
+                raise ProfileError(
+                    f"{origin}: {prefix}{key} is missing: expected an integer {_GAINS[key]}..{MAX_GAIN}"
+                )
+        p, i, d = (_check_gain(table[key], key, prefix + key, origin) for key in _GAINS)
         stiffness, damping, coulomb, armature = (
             _figure(table, key, prefix, origin, required=False) for key in _SERVO_FIGURES
         )
@@ -438,12 +442,14 @@ def _table(doc: dict[str, Any], key: str, prefix: str, origin: str) -> dict[str,
     return table
 
 
-def _check_gain(value: Any, where: str, origin: str) -> int:
-    """A gain register's value; a P gain of 0 is refused: the servo would hold no pose (no stiffness
-    to simulate or feed forward, a leg that folds on the robot)."""
-    low = 1 if where.endswith("p_gain") else 0
+def _check_gain(value: Any, key: str, where: str, origin: str) -> int:
+    low = _GAINS[key]
     if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= MAX_GAIN:
-        why = " (P = 0 leaves the servo limp: nothing to stand or walk on)" if value == 0 else ""
+        why = (
+            " (P = 0 leaves the servo limp: nothing to stand or walk on)"
+            if key == "p_gain" and value == 0
+            else ""
+        )
         raise _bad(origin, where, value, f"expected an integer {low}..{MAX_GAIN}{why}")
     return value
 
